@@ -1,0 +1,192 @@
+"""Load-time assembly of UniTraj-format batches from a :class:`~apekit.data.store.SampleStore`.
+
+One call gathers every sample of a batch with fancy indexing over the flat store and applies
+the agent-centric transform to all of them at once: no Python loop over samples, agents, time
+steps or points (only the string fields are built with list comprehensions).
+
+The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (listed in
+:data:`apekit.data.batch.BATCH_SPEC`), with these documented choices:
+
+- ``center_gt_trajs_mask`` is bool (UniTraj: float32); ``center_gt_final_valid_idx`` is float32
+  as in UniTraj, ``-1`` when no future step is valid.
+- The timestamp column (``11 + T``) is seconds since the first history step of the window.
+- ``dt_s`` ``[B]`` float32 is an apekit addition: the step length of the sample.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Sequence
+
+import numpy as np
+import torch
+
+from apekit.data.config import BuilderConfig
+from apekit.data.schema import NUM_MAP_FEATURE_TYPES, ObjectType
+from apekit.data.store import SampleStore
+
+
+def _rotate(x: np.ndarray, y: np.ndarray, cos: np.ndarray, sin: np.ndarray):
+    return cos * x + sin * y, -sin * x + cos * y
+
+
+def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -> Dict[str, Any]:
+    """The ``input_dict`` of a batch as numpy arrays (and lists of strings)."""
+    a = store.arrays
+    ids = np.asarray(ids, dtype=np.int64)
+    B = ids.shape[0]
+    T, F = cfg.past_len, cfg.future_len
+    scn = a["sample_scene"][ids].astype(np.int64)
+    cur = a["sample_current_step"][ids].astype(np.int64)
+    rows = np.asarray(a["sample_agent_rows"][ids], dtype=np.int64)  # [B, N]
+    N = rows.shape[1]
+    n_steps = a["scene_num_steps"][scn]  # [B]
+    rel = np.arange(-T + 1, F + 1)
+    t_idx = cur[:, None] + rel[None, :]  # [B, T+F]
+    in_t = (t_idx >= 0) & (t_idx < n_steps[:, None])
+    t_cl = np.clip(t_idx, 0, n_steps[:, None] - 1)
+    agent_ok = rows >= 0
+    rows_cl = np.where(agent_ok, rows, 0)
+    flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
+            + t_cl[:, None, :])
+    win = np.asarray(a["track_states"][flat.reshape(-1)]).reshape(B, N, T + F, 10)
+    valid = (win[..., 9] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
+
+    center_world = win[:, 0, T - 1].copy()  # [B, 10] the centre agent at the current step
+    cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (0, 1, 2, 6))
+    cos, sin = np.cos(ch), np.sin(ch)
+    lx, ly = _rotate(win[..., 0] - cx, win[..., 1] - cy, cos, sin)
+    lvx, lvy = _rotate(win[..., 7], win[..., 8], cos, sin)
+    lz = win[..., 2] - cz
+    lh = win[..., 6] - ch
+    vmask = valid.astype(np.float32)
+
+    # ---- past features [B, N, T, 18 + T]
+    pv = vmask[:, :, :T]
+    obj = np.zeros((B, N, T, 18 + T), np.float32)
+    obj[..., 0] = lx[:, :, :T]
+    obj[..., 1] = ly[:, :, :T]
+    if not cfg.zero_masked_attributes:
+        obj[..., 2] = lz[:, :, :T]
+        obj[..., 3:6] = win[:, :, :T, 3:6]
+    otype = a["track_object_type"][a["scene_track_offset"][scn][:, None] + rows_cl]  # [B, N]
+    for col, code in ((6, ObjectType.VEHICLE), (7, ObjectType.PEDESTRIAN), (8, ObjectType.CYCLIST)):
+        obj[..., col] = (otype == int(code))[:, :, None]
+    obj[:, 0, :, 9] = 1.0
+    obj[..., 10] = (rows == a["scene_sdc_row"][scn][:, None])[:, :, None]
+    obj[..., 11 : 11 + T] = np.eye(T, dtype=np.float32)
+    obj[..., 11 + T] = np.arange(T, dtype=np.float32) * cfg.dt_s
+    obj[..., 12 + T] = np.sin(lh[:, :, :T])
+    obj[..., 13 + T] = np.cos(lh[:, :, :T])
+    obj[..., 14 + T] = lvx[:, :, :T]
+    obj[..., 15 + T] = lvy[:, :, :T]
+    acc_x = np.diff(lvx[:, :, :T], axis=2, prepend=lvx[:, :, :1]) / cfg.dt_s
+    acc_y = np.diff(lvy[:, :, :T], axis=2, prepend=lvy[:, :, :1]) / cfg.dt_s
+    # Acceleration Δv/dt only where this and the previous step are valid (else 0).
+    both = pv * np.concatenate([pv[:, :, :1] * 0, pv[:, :, :-1]], axis=2)
+    obj[..., 16 + T] = acc_x * both
+    obj[..., 17 + T] = acc_y * both
+    obj *= pv[..., None]
+    past_mask = valid[:, :, :T]
+    pos = np.stack([lx[:, :, :T], ly[:, :, :T], lz[:, :, :T]], axis=-1) * pv[..., None]
+    has_past = past_mask.any(axis=2)
+    last_t = T - 1 - np.argmax(past_mask[:, :, ::-1], axis=2)
+    last_pos = np.take_along_axis(pos, last_t[:, :, None, None], axis=2)[:, :, 0] * has_past[..., None]
+
+    # ---- futures
+    fv = vmask[:, :, T:]
+    fut = np.stack([lx[:, :, T:], ly[:, :, T:], lvx[:, :, T:], lvy[:, :, T:]], axis=-1) * fv[..., None]
+    fut_mask = valid[:, :, T:]
+    gt_mask = fut_mask[:, 0]
+    any_gt = gt_mask.any(axis=1)
+    final_idx = np.where(any_gt, F - 1 - np.argmax(gt_mask[:, ::-1], axis=1), -1).astype(np.float32)
+    src = win[:, 0].copy()
+    src[~valid[:, 0]] = 0.0
+
+    # ---- map [B, R, P, 29]
+    road = np.asarray(a["sample_road_rows"][ids], dtype=np.int64)
+    road_ok = road >= 0
+    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0)
+    pts = np.asarray(a["segment_points"][seg.reshape(-1)]).reshape(road.shape + a["segment_points"].shape[1:])
+    P = pts.shape[2]
+    pmask = np.asarray(a["segment_valid"][seg.reshape(-1)]).reshape(road.shape + (P,)) & road_ok[..., None]
+    prev0 = np.asarray(a["segment_prev"][seg.reshape(-1)]).reshape(road.shape + (3,))
+    prev = np.concatenate([prev0[:, :, None], pts[:, :, :-1]], axis=2)
+    px, py = _rotate(pts[..., 0] - cx, pts[..., 1] - cy, cos, sin)  # [B,1,1] broadcasts
+    qx, qy = _rotate(prev[..., 0] - cx, prev[..., 1] - cy, cos, sin)
+    pz, qz = pts[..., 2] - cz, prev[..., 2] - cz
+    dx, dy, dz = px - qx, py - qy, pz - qz
+    norm = np.sqrt(dx * dx + dy * dy + dz * dz)
+    inv = np.where(norm > 1e-6, 1.0 / np.maximum(norm, 1e-6), 0.0)
+    mp = np.zeros(road.shape + (P, 9 + NUM_MAP_FEATURE_TYPES), np.float32)
+    mm = pmask.astype(np.float32)
+    for col, arr in enumerate((px, py, pz, dx * inv, dy * inv, dz * inv, qx, qy, qz)):
+        mp[..., col] = arr * mm
+    stype = a["segment_type"][seg.reshape(-1)].reshape(road.shape).astype(np.int64)
+    b_i, r_i, p_i = np.nonzero(pmask)
+    mp[b_i, r_i, p_i, 9 + stype[b_i, r_i]] = 1.0
+    cnt = mm.sum(axis=2, keepdims=True)
+    mcenter = mp[..., :3].sum(axis=2) / np.maximum(cnt, 1.0)
+
+    track_ids = store.track_ids
+    center_rows = a["sample_center_row"][ids]
+    return {
+        "obj_trajs": obj,
+        "obj_trajs_mask": past_mask,
+        "obj_trajs_pos": pos.astype(np.float32),
+        "obj_trajs_last_pos": last_pos.astype(np.float32),
+        "track_index_to_predict": np.zeros(B, np.int64),
+        "center_objects_world": center_world.astype(np.float32),
+        "center_objects_id": [track_ids[s][r] for s, r in zip(scn.tolist(), center_rows.tolist())],
+        "center_objects_type": otype[:, 0].astype(np.int64),
+        "map_center": np.asarray(a["scene_map_center"][scn], np.float32),
+        "obj_trajs_future_state": fut.astype(np.float32),
+        "obj_trajs_future_mask": fut_mask,
+        "center_gt_trajs": fut[:, 0].astype(np.float32),
+        "center_gt_trajs_mask": gt_mask,
+        "center_gt_final_valid_idx": final_idx,
+        "center_gt_trajs_src": src.astype(np.float32),
+        "map_polylines": mp,
+        "map_polylines_mask": pmask,
+        "map_polylines_center": mcenter.astype(np.float32),
+        "scenario_id": [store.scenario_ids[s] for s in scn.tolist()],
+        "dataset_name": [store.dataset_names[s] for s in scn.tolist()],
+        "kalman_difficulty": np.asarray(a["sample_kalman_difficulty"][ids], np.float32),
+        "trajectory_type": np.asarray(a["sample_trajectory_type"][ids], np.int64),
+        "dt_s": np.full(B, cfg.dt_s, np.float32),
+    }
+
+
+def to_torch(input_dict: Dict[str, Any]) -> Dict[str, Any]:
+    """Numpy arrays → torch tensors (zero-copy); lists stay lists."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+            for k, v in input_dict.items()}
+
+
+def assemble_batch(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -> Dict[str, Any]:
+    """A collated batch ``{"batch_size": B, "input_dict": {...}}`` of torch tensors."""
+    d = assemble_numpy(store, ids, cfg)
+    return {"batch_size": len(d["scenario_id"]), "input_dict": to_torch(d)}
+
+
+def collate(items) -> Dict[str, Any]:
+    """DataLoader ``collate_fn``.
+
+    Accepts either a batch already assembled by :meth:`SampleDataset.__getitems__` (returned
+    unchanged) or a list of single samples from ``SampleDataset[i]`` (stacked).
+    """
+    if isinstance(items, dict) and "input_dict" in items:
+        return items
+    items = list(items)
+    if not items:
+        raise ValueError("collate got an empty list of samples")
+    keys = items[0].keys()
+    out: Dict[str, Any] = {}
+    for k in keys:
+        vals = [it[k] for it in items]
+        if isinstance(vals[0], torch.Tensor):
+            out[k] = torch.stack(vals, dim=0)
+        elif isinstance(vals[0], np.ndarray):
+            out[k] = torch.from_numpy(np.stack(vals, axis=0))
+        else:
+            out[k] = list(vals)
+    return {"batch_size": len(items), "input_dict": out}

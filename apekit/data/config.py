@@ -1,0 +1,114 @@
+"""Configuration of the sample builder (what UniTraj keeps in ``config.yaml`` + method YAMLs).
+
+Named presets mirror UniTraj's defaults and the APE paper's horizon:
+
+- ``unitraj-mtr``: past 21 / future 60 steps at 10 Hz, 64 agents, 768 polylines × 20 points.
+- ``unitraj-wayformer``: past 21 / future 60, 32 agents, 384 polylines × 30 points.
+- ``paper``: the APE paper's 8 s horizon: past 11 / future 80 steps, 64 agents, 768 × 20.
+- ``small``: a light setting for CPU training of the ``small`` experts: past 11 / future 80,
+  32 agents, 128 polylines × 20 points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any, Dict, Tuple
+
+from apekit.data.schema import ObjectType
+
+
+@dataclass(frozen=True)
+class BuilderConfig:
+    """How scenarios become samples.
+
+    Attributes:
+        past_len: history steps T, the current step included (index T-1 of the history).
+        future_len: future steps F after the current step.
+        dt_s: step length of the samples in seconds; sources at another rate are resampled.
+        max_num_agents: N, agents kept per sample (the centre agent first, then by distance).
+        max_num_roads: R, map polyline segments kept per sample (nearest first).
+        num_points_per_polyline: P, points per segment.
+        point_spacing_m: map polylines are resampled to this spacing (metres) before splitting.
+        map_range_m: segments farther than this from the centre agent are never kept (metres).
+        object_types: centre-agent types when the source has no ``tracks_to_predict``.
+        min_valid_fraction: a fallback centre agent needs this share of valid steps in its
+            window (past + future).
+        min_moving_distance_m: a fallback vehicle must move at least this far in its window.
+        min_future_valid_steps: a centre agent needs at least this many valid future steps.
+        windows: ``"auto"`` (the source's current step when it designates tracks to predict,
+            sliding windows otherwise), ``"source"`` or ``"sliding"``.
+        window_stride: steps between sliding windows.
+        zero_masked_attributes: zero z and size in ``obj_trajs`` as UniTraj does by default
+            (``masked_attributes: ['z_axis', 'size']``).
+    """
+
+    past_len: int = 21
+    future_len: int = 60
+    dt_s: float = 0.1
+    max_num_agents: int = 64
+    max_num_roads: int = 768
+    num_points_per_polyline: int = 20
+    point_spacing_m: float = 0.5
+    map_range_m: float = 100.0
+    object_types: Tuple[str, ...] = ("VEHICLE",)
+    min_valid_fraction: float = 0.5
+    min_moving_distance_m: float = 2.0
+    min_future_valid_steps: int = 1
+    windows: str = "auto"
+    window_stride: int = 10
+    zero_masked_attributes: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("past_len", "future_len", "max_num_agents", "max_num_roads",
+                     "num_points_per_polyline", "window_stride", "min_future_valid_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"BuilderConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_points_per_polyline < 2:
+            raise ValueError("BuilderConfig.num_points_per_polyline must be >= 2")
+        if self.dt_s <= 0 or self.point_spacing_m <= 0 or self.map_range_m <= 0:
+            raise ValueError("BuilderConfig.dt_s, point_spacing_m and map_range_m must be > 0")
+        if self.windows not in ("auto", "source", "sliding"):
+            raise ValueError(f"BuilderConfig.windows must be auto, source or sliding, not {self.windows!r}")
+        for t in self.object_types:
+            if t.upper() not in ObjectType.__members__:
+                raise ValueError(f"unknown object type {t!r} in BuilderConfig.object_types")
+        object.__setattr__(self, "object_types", tuple(t.upper() for t in self.object_types))
+
+    @property
+    def object_type_codes(self) -> Tuple[int, ...]:
+        return tuple(int(ObjectType[t]) for t in self.object_types)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["object_types"] = list(self.object_types)
+        return d
+
+    def fingerprint(self) -> str:
+        """Stable hash of every field (part of the cache key)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    def replace(self, **changes: Any) -> "BuilderConfig":
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ValueError(f"unknown BuilderConfig field(s): {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: Dict[str, BuilderConfig] = {
+    "unitraj-mtr": BuilderConfig(),
+    "unitraj-wayformer": BuilderConfig(max_num_agents=32, max_num_roads=384, num_points_per_polyline=30),
+    "paper": BuilderConfig(past_len=11, future_len=80),
+    "small": BuilderConfig(past_len=11, future_len=80, max_num_agents=32, max_num_roads=128),
+}
+
+
+def builder_config(preset: str = "unitraj-mtr", **overrides: Any) -> BuilderConfig:
+    """A named preset with keyword overrides; unknown presets or fields raise ``ValueError``."""
+    try:
+        base = PRESETS[preset]
+    except KeyError:
+        raise ValueError(f"unknown builder preset {preset!r}; known: {sorted(PRESETS)}") from None
+    return base.replace(**overrides) if overrides else base

@@ -1,0 +1,171 @@
+"""Scenario → compact per-scene arrays the sample builder and the cache share.
+
+Two vectorised steps, both once per scenario:
+
+- :func:`pack_tracks`: tracks resampled onto the builder's time grid (``dt_s``) and packed as
+  ``[A, T, 10]`` float32 rows ``x, y, z, l, w, h, heading, vx, vy, valid`` (UniTraj's column
+  order of ``center_objects_world``), world frame, metres / radians / m/s.
+- :func:`split_polylines`: every map feature resampled at ``point_spacing_m`` by arc length and
+  cut into fixed-size segments of P points: ``[S, P, 3]`` points, ``[S, P]`` validity, the
+  point before each segment's first point (for UniTraj's "previous point" columns) and the
+  segment type. Features stay separate (no joining across features), so no segment spans a gap
+  between two features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from apekit.data.schema import MapFeatures, Scenario
+from apekit.typing import NDArrayBool, NDArrayFloat32, NDArrayInt
+
+TRACK_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy", "valid")
+
+
+@dataclass(frozen=True)
+class MapSegments:
+    """Fixed-size map segments of one scene (world frame).
+
+    Attributes:
+        points_m: ``[S, P, 3]`` float32 points (zeros where invalid).
+        valid: ``[S, P]`` bool.
+        prev_m: ``[S, 3]`` float32 the point before each segment's first point (the first
+            point itself at a feature's start).
+        feature_type: ``[S]`` int8 :class:`~apekit.data.schema.MapFeatureType` codes.
+        center_m: ``[S, 3]`` float32 mean of the valid points.
+    """
+
+    points_m: NDArrayFloat32
+    valid: NDArrayBool
+    prev_m: NDArrayFloat32
+    feature_type: NDArrayInt
+    center_m: NDArrayFloat32
+
+    @property
+    def num_segments(self) -> int:
+        return int(self.valid.shape[0])
+
+    @staticmethod
+    def empty(num_points: int) -> "MapSegments":
+        return MapSegments(
+            np.zeros((0, num_points, 3), np.float32), np.zeros((0, num_points), bool),
+            np.zeros((0, 3), np.float32), np.zeros(0, np.int8), np.zeros((0, 3), np.float32),
+        )
+
+
+def time_grid(scenario: Scenario, dt_s: float) -> tuple[np.ndarray, int]:
+    """New timestamps ``[T']`` at ``dt_s`` covering the scenario, and the current index on them."""
+    ts = scenario.timestamps_s
+    if scenario.num_steps < 2 or abs(scenario.dt_s - dt_s) < 1e-3 * dt_s:
+        return ts.astype(np.float64), scenario.current_index
+    n = int(np.floor((ts[-1] - ts[0]) / dt_s + 1e-6)) + 1
+    grid = ts[0] + np.arange(n) * dt_s
+    current = int(np.argmin(np.abs(grid - ts[scenario.current_index])))
+    return grid, current
+
+
+def pack_tracks(scenario: Scenario, dt_s: float) -> tuple[NDArrayFloat32, int]:
+    """``[A, T', 10]`` float32 packed tracks on a ``dt_s`` grid, and the current index on it.
+
+    Resampling is linear between the two neighbouring source steps (headings unwrapped first);
+    a resampled step is valid only when both neighbours are valid.
+    """
+    tr = scenario.tracks
+    heading = tr.heading_rad
+    cols = [tr.position_m, tr.size_m, heading[..., None], tr.velocity_mps]
+    dense = np.concatenate(cols, axis=-1)  # [A, T, 9]
+    valid = tr.valid
+    grid, current = time_grid(scenario, dt_s)
+    ts = scenario.timestamps_s
+    if grid.shape[0] != ts.shape[0] or not np.allclose(grid, ts):
+        hi = np.clip(np.searchsorted(ts, grid, side="left"), 1, len(ts) - 1)
+        lo = hi - 1
+        w = ((grid - ts[lo]) / np.maximum(ts[hi] - ts[lo], 1e-9)).clip(0.0, 1.0)
+        exact = np.isclose(grid, ts[hi])
+        lo = np.where(exact, hi, lo)
+        unwrapped = dense.copy()
+        unwrapped[..., 6] = np.unwrap(np.where(valid, heading, 0.0), axis=1)
+        a, b = unwrapped[:, lo], unwrapped[:, hi]
+        dense = a + (b - a) * w[None, :, None]
+        dense[..., 6] = (dense[..., 6] + np.pi) % (2 * np.pi) - np.pi
+        valid = valid[:, lo] & valid[:, hi]
+    packed = np.zeros(dense.shape[:2] + (10,), np.float32)
+    packed[..., :9] = np.where(valid[..., None], dense, 0.0)
+    packed[..., 9] = valid
+    return packed, current
+
+
+def _resample_features(mf: MapFeatures, spacing_m: float):
+    """Resample every feature at ``spacing_m`` by arc length, vectorised over all features.
+
+    Returns flat points ``[Q, 3]``, each point's feature index ``[Q]`` and the new offsets.
+    """
+    pts = mf.points_m
+    m_count = mf.num_features
+    lengths_pts = np.diff(mf.offsets)
+    feat_of_pt = np.repeat(np.arange(m_count), lengths_pts)
+    step = np.zeros(len(pts))
+    if len(pts) > 1:
+        d = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
+        same = feat_of_pt[1:] == feat_of_pt[:-1]
+        step[1:] = np.where(same, d, 0.0)
+    cum = np.cumsum(step)
+    start_cum = cum[mf.offsets[:-1].clip(max=max(len(pts) - 1, 0))] if len(pts) else np.zeros(m_count)
+    arc = cum - np.repeat(start_cum, lengths_pts)  # arc length within each feature
+    total = np.zeros(m_count)
+    nonempty = lengths_pts > 0
+    total[nonempty] = arc[mf.offsets[1:][nonempty] - 1]
+    n_new = np.where(nonempty, np.floor(total / spacing_m).astype(np.int64) + 1, 0)
+    # One extra point for the exact end when the last sample falls short of it.
+    end_gap = total - (n_new - 1) * spacing_m
+    n_new = n_new + ((end_gap > 1e-6 * spacing_m) & nonempty)
+    new_off = np.concatenate([[0], np.cumsum(n_new)])
+    q = int(new_off[-1])
+    feat_new = np.repeat(np.arange(m_count), n_new)
+    k = np.arange(q) - np.repeat(new_off[:-1], n_new)
+    target = np.minimum(k * spacing_m, total[feat_new])
+    # Global monotone arc coordinate: feature m lives in [m * BIG, m * BIG + total_m].
+    big = float(total.max() + 1.0) if m_count else 1.0
+    g_src = arc + feat_of_pt * big
+    g_new = target + feat_new * big
+    hi = np.searchsorted(g_src, g_new, side="left")
+    hi = np.clip(hi, 0, max(len(pts) - 1, 0))
+    hi = np.maximum(hi, mf.offsets[feat_new])  # stay within the feature
+    lo = np.maximum(hi - 1, mf.offsets[feat_new])
+    span = g_src[hi] - g_src[lo]
+    w = np.where(span > 1e-9, (g_new - g_src[lo]) / np.where(span > 1e-9, span, 1.0), 0.0)
+    w = w.clip(0.0, 1.0)
+    out = pts[lo] + (pts[hi] - pts[lo]) * w[:, None] if q else np.zeros((0, 3))
+    return out, feat_new, new_off
+
+
+def split_polylines(mf: MapFeatures, num_points: int, spacing_m: float) -> MapSegments:
+    """Resample features at ``spacing_m`` and cut them into segments of ``num_points`` points."""
+    if mf.num_features == 0 or len(mf.points_m) == 0:
+        return MapSegments.empty(num_points)
+    pts, feat_of_pt, off = _resample_features(mf, spacing_m)
+    n_per_feat = np.diff(off)
+    # Previous point of every resampled point (itself at a feature's first point).
+    prev = np.empty_like(pts)
+    prev[1:] = pts[:-1]
+    first = off[:-1][n_per_feat > 0]
+    prev[first] = pts[first]
+    segs_per_feat = -(-n_per_feat // num_points)  # ceil
+    seg_off = np.concatenate([[0], np.cumsum(segs_per_feat)])
+    s_count = int(seg_off[-1])
+    # Position of every point inside its feature → (segment, slot).
+    k = np.arange(len(pts)) - np.repeat(off[:-1], n_per_feat)
+    seg_idx = np.repeat(seg_off[:-1], n_per_feat) + k // num_points
+    slot = k % num_points
+    points = np.zeros((s_count, num_points, 3), np.float32)
+    valid = np.zeros((s_count, num_points), bool)
+    points[seg_idx, slot] = pts
+    valid[seg_idx, slot] = True
+    seg_prev = np.zeros((s_count, 3), np.float32)
+    seg_prev[seg_idx[slot == 0]] = prev[slot == 0]
+    seg_type = np.repeat(mf.feature_type, segs_per_feat).astype(np.int8)
+    counts = valid.sum(axis=1, keepdims=True)
+    center = (points.sum(axis=1) / np.maximum(counts, 1)).astype(np.float32)
+    return MapSegments(points, valid, seg_prev, seg_type, center)
