@@ -90,16 +90,14 @@ def iter_fields(buf) -> Iterator[Tuple[int, int, Value]]:
         if number == 0:
             raise WireError(f"field number 0 at byte {start}")
         if wire == VARINT:
-            b = view[pos] if pos < end else 0x80
-            if b < 0x80 and pos < end:
-                value: Value = b
+            if pos < end and view[pos] < 0x80:  # one-byte value
+                value: Value = view[pos]
                 pos += 1
             else:
                 value, pos = read_varint(view, pos)
         elif wire == LEN:
-            b = view[pos] if pos < end else 0x80
-            if b < 0x80 and pos < end:
-                n = b
+            if pos < end and view[pos] < 0x80:  # one-byte length
+                n = view[pos]
                 pos += 1
             else:
                 n, pos = read_varint(view, pos)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import struct
 from functools import lru_cache
-from typing import BinaryIO, Iterable, Iterator, List, Tuple
+from typing import Iterable, Iterator, List, Tuple
 
 import numpy as np
 
@@ -206,10 +206,6 @@ _HEADER = struct.Struct("<QI")
 _FOOTER = struct.Struct("<I")
 
 
-def _read_exact(fh: BinaryIO, n: int) -> bytes:
-    return fh.read(n)
-
-
 def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tuple[int, int, bytes]]:
     """Yield ``(offset, length, data)`` per record (``data`` empty when not ``with_data``)."""
     name = os.fspath(path)
@@ -222,7 +218,7 @@ def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tupl
         offset = 0
         while True:
             loc = dict(file=name, record=f"#{index}")
-            header = _read_exact(fh, _HEADER.size)
+            header = fh.read(_HEADER.size)
             if not header:
                 return
             if len(header) < _HEADER.size:
@@ -239,7 +235,7 @@ def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tupl
                     **loc,
                 )
             if with_data or verify:
-                data = _read_exact(fh, length)
+                data = fh.read(length)
                 if len(data) < length:
                     raise CorruptFileError(
                         f"truncated record data: {len(data)} of {length} bytes", **loc
@@ -253,7 +249,7 @@ def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tupl
                         f"truncated record data: {end - here} of {length} bytes", **loc
                     )
                 fh.seek(here + length)
-            footer = _read_exact(fh, _FOOTER.size)
+            footer = fh.read(_FOOTER.size)
             if len(footer) < _FOOTER.size:
                 raise CorruptFileError(
                     f"truncated record: data CRC has {len(footer)} of {_FOOTER.size} bytes", **loc

@@ -400,9 +400,10 @@ def waymo_ade_fde(prep: WaymoPrepared) -> Tuple[NDArrayFloat, NDArrayFloat]:
     if pts.size == 0 or prep.dist.shape[1] == 0:
         nan = np.full((n, pts.size), np.nan)
         return nan, nan.copy()
-    vmask = prep.valid.astype(prep.dist.dtype)
-    csum = np.cumsum(prep.dist * vmask[:, None, :], axis=2)[:, :, pts]  # [N, K', S]
-    ccnt = np.cumsum(vmask, axis=1)[:, pts]  # [N, S]
+    # np.where, not a product: ground truth may be NaN at invalid steps.
+    masked = np.where(prep.valid[:, None, :], prep.dist, 0.0)
+    csum = np.cumsum(masked, axis=2)[:, :, pts]  # [N, K', S]
+    ccnt = np.cumsum(prep.valid, axis=1)[:, pts]  # [N, S]
     min_sum = csum.min(axis=1)  # the count is shared by all modes: min of sums = min of means
     with np.errstate(invalid="ignore", divide="ignore"):
         ade = np.where(ccnt > 0, min_sum / ccnt, np.nan)
@@ -513,7 +514,7 @@ def select_av2(inputs: TrajectoryInputs, k: int = 6) -> Av2Selection:
     e = traj - inputs.gt
     err = np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2)
     vcount = inputs.valid.sum(axis=1)
-    ade = (err * inputs.valid).sum(axis=1) / np.maximum(vcount, 1)
+    ade = np.where(inputs.valid, err, 0.0).sum(axis=1) / np.maximum(vcount, 1)
     min_ade = np.where(final_valid, ade, np.nan)
     p_best = p[n_idx, best]
     return Av2Selection(order, p, fde, best, best_mode, final_valid, min_fde, min_ade, p_best)
@@ -655,7 +656,7 @@ def min_ade(pred: Any, gt: Any, valid: Any = None) -> NDArrayFloat:
     """
     dist, v = _unitraj_dist(pred, gt, valid)
     cnt = v.sum(axis=1)
-    sums = (dist * v[:, None, :]).sum(axis=2).min(axis=1)
+    sums = np.where(v[:, None, :], dist, 0.0).sum(axis=2).min(axis=1)
     return np.where(cnt > 0, sums / np.maximum(cnt, 1), np.nan).astype(np.float64)
 
 
@@ -673,7 +674,7 @@ def ade_per_mode(pred: Any, gt: Any, valid: Any = None) -> NDArrayFloat:
     """``[N, K]`` ADE of every mode over the valid steps (NaN for a sample with none)."""
     dist, v = _unitraj_dist(pred, gt, valid)
     cnt = v.sum(axis=1)
-    sums = (dist * v[:, None, :]).sum(axis=2)
+    sums = np.where(v[:, None, :], dist, 0.0).sum(axis=2)
     return np.where(cnt[:, None] > 0, sums / np.maximum(cnt, 1)[:, None], np.nan).astype(np.float64)
 
 

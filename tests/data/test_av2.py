@@ -127,9 +127,9 @@ def test_map_features(scenario, scenario_dir):
     assert counts["CROSSWALK"] == 6
     assert counts["ROAD_EDGE_BOUNDARY"] == 2
     assert mf.num_features == 71 * 3 + 6 + 2
-    # The left boundary is kept as stored.
+    # The left boundary is kept as stored in x, y; z is flattened to the tracks' plane.
     k = next(iter(lanes))
-    stored = np.array([[p["x"], p["y"], p["z"]] for p in lanes[k]["left_lane_boundary"]])
+    stored = np.array([[p["x"], p["y"], 0.0] for p in lanes[k]["left_lane_boundary"]])
     np.testing.assert_array_equal(mf.polyline(mf.feature_id.index(f"lane:{k}:left")), stored)
     # Crosswalks and drivable areas are closed rings; a crosswalk is edge1 + reversed edge2.
     for m, fid in enumerate(mf.feature_id):

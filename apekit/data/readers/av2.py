@@ -11,8 +11,9 @@ Conventions (AV2 leaves these open, so apekit fixes them here):
   object type, :data:`NOMINAL_SIZE_M` (length x width x height, metres): vehicle 4.5 x 2.0 x 1.6,
   bus 12 x 2.5 x 3.2, pedestrian 0.5 x 0.5 x 1.7, cyclist / motorcyclist 2.0 x 0.7 x 1.7, every
   other type 1 x 1 x 1.
-* **Track height.** AV2 tracks are 2-D; track ``z`` is 0. Map points keep the map's own ``z``
-  (city elevation, tens of metres), so do not mix track and map ``z``.
+* **Height.** AV2 tracks are 2-D, so track ``z`` is 0 and map ``z`` is set to 0 too (the
+  map's city elevation, tens of metres, would otherwise float the map above the agents in the
+  agent-centric frame).
 * **Time.** ``timestamps_s`` spans ``start_timestamp`` .. ``end_timestamp`` (nanoseconds) in
   ``num_timestamps`` equal steps (10 Hz), starting at 0. ``current_index`` is the largest
   ``timestep`` with ``observed`` true (49 in the released data).
@@ -417,7 +418,7 @@ def resample_polylines(points: NDArrayFloat, offsets: NDArrayInt, counts: NDArra
     index_in = np.arange(points.shape[0]) - offsets[:-1][seg]
     n_in = np.diff(offsets)
     # Degenerate (zero-length) polylines fall back to a uniform parameter over their points.
-    u = index_in / (n_in[seg] - 1)
+    u = np.where(total[seg] > 0, s / np.where(total > 0, total, 1.0)[seg], index_in / (n_in[seg] - 1))
     param = 2.0 * seg + u
     counts = np.asarray(counts, dtype=np.int64)
     q_seg = np.repeat(np.arange(counts.size), counts)
@@ -615,6 +616,8 @@ def load_av2_map(map_json: Path, scenario_id: str = "") -> MapFeatures:
     points = np.concatenate([b[2] for b in blocks], axis=0).reshape(-1, 3)
     shifts = np.cumsum([0] + [b[3][-1] for b in blocks[:-1]])
     offsets = np.concatenate([[0]] + [b[3][1:] + s for b, s in zip(blocks, shifts)]).astype(np.int64)
+    points = points.copy()
+    points[:, 2] = 0.0  # tracks are 2-D: keep map and tracks in one plane
     return MapFeatures(feature_id=ids, feature_type=types, points_m=points, offsets=offsets)
 
 

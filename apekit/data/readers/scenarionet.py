@@ -68,6 +68,8 @@ SIGNAL_STATE_CODES: Dict[str, int] = {
     "TRAFFIC_LIGHT_GREEN": 6,
 }
 _NUM_SIGNAL_CODES = 9
+#: Track state keys that must be present (ScenarioNet's own check requires heading too).
+_REQUIRED_STATE = ("position", "velocity", "heading", "valid")
 
 _Loc = Dict[str, Optional[str]]
 
@@ -145,14 +147,11 @@ def _read_tracks(raw_tracks: Mapping, num_steps: int, loc: _Loc) -> Tracks:
         ids.append(tid)
         types.append(int(object_type_from_name(_require(track, "type", f"{base}.type", loc))))
         sp = f"{base}.state"
-
-        def need(name: str) -> Any:
-            return _require(state, name, f"{sp}.{name}", loc)
-
-        fields["pos"].append(_per_step_vec(need("position"), num_steps, 3, f"{sp}.position", loc))
-        fields["vel"].append(_per_step_vec(need("velocity"), num_steps, 2, f"{sp}.velocity", loc))
-        fields["head"].append(_per_step(need("heading"), num_steps, f"{sp}.heading", loc))
-        valid = _per_step(need("valid"), num_steps, f"{sp}.valid", loc)
+        req = {name: _require(state, name, f"{sp}.{name}", loc) for name in _REQUIRED_STATE}
+        fields["pos"].append(_per_step_vec(req["position"], num_steps, 3, f"{sp}.position", loc))
+        fields["vel"].append(_per_step_vec(req["velocity"], num_steps, 2, f"{sp}.velocity", loc))
+        fields["head"].append(_per_step(req["heading"], num_steps, f"{sp}.heading", loc))
+        valid = _per_step(req["valid"], num_steps, f"{sp}.valid", loc)
         if not np.isfinite(valid).all():
             raise InvalidValueError("non-finite valid flag", field=f"{sp}.valid", **loc)
         fields["valid"].append(valid)
@@ -164,9 +163,17 @@ def _read_tracks(raw_tracks: Mapping, num_steps: int, loc: _Loc) -> Tracks:
 
     n = len(ids)
     if n == 0:
-        empty = lambda *shape: np.zeros((0, num_steps) + shape)  # noqa: E731
-        return Tracks((), np.zeros(0, np.int8), empty(3), empty(), empty(2), empty(3),
-                      np.zeros((0, num_steps), bool), np.zeros(0, np.int8))
+        t = num_steps
+        return Tracks(
+            track_id=(),
+            object_type=np.zeros(0, np.int8),
+            position_m=np.zeros((0, t, 3)),
+            heading_rad=np.zeros((0, t)),
+            velocity_mps=np.zeros((0, t, 2)),
+            size_m=np.zeros((0, t, 3)),
+            valid=np.zeros((0, t), bool),
+            category=np.zeros(0, np.int8),
+        )
     valid: NDArrayBool = np.stack(fields["valid"]) != 0  # [A, T]
     position = np.where(valid[..., None], np.stack(fields["pos"]), 0.0)  # [A, T, 3]
     velocity = np.where(valid[..., None], np.stack(fields["vel"]), 0.0)  # [A, T, 2]

@@ -1,0 +1,214 @@
+"""Building blocks of the Wayformer expert: MLPs, fused masked attention, pre-LN blocks.
+
+Every attention goes through :func:`torch.nn.functional.scaled_dot_product_attention` with a
+*key-padding* mask of shape ``[B, 1, 1, S]`` (broadcast over heads and queries), so no
+``[B, H, L, S]`` score or mask tensor is ever materialised on the CPU fast path.
+
+Masking conventions: masks are bool, **True where a token is real** (UniTraj's convention for
+``obj_trajs_mask`` / ``map_polylines_mask``). A query whose keys are all padding would get a
+softmax over an empty set (NaN); :func:`masked_attention` lets such rows attend to every key
+(finite, meaningless numbers) and then zeroes their output, so a residual block leaves those
+tokens unchanged.
+
+Dropout is applied to the outputs of attention and feed-forward sub-layers (residual dropout),
+not to the attention probabilities: SDPA's CPU kernels fall back to the unfused path as soon as
+``dropout_p > 0`` (measured 0.66 s → 8.9 s for one 192 × 11 000 cross-attention at B = 32).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class MLP(nn.Module):
+    """``num_layers`` linear layers with GELU between them (none after the last).
+
+    ``[..., in_dim] -> [..., out_dim]``; hidden layers have width ``out_dim``.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, num_layers: int = 1) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        dim = in_dim
+        for i in range(num_layers):
+            layers.append(nn.Linear(dim, out_dim))
+            if i < num_layers - 1:
+                layers.append(nn.GELU())
+            dim = out_dim
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class FeedForward(nn.Module):
+    """Transformer FFN ``D -> hidden -> D`` with GELU: ``[..., D] -> [..., D]``."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+def masked_attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: Optional[torch.Tensor]
+) -> torch.Tensor:
+    """Fused scaled dot-product attention with a key-padding mask, safe on all-padding rows.
+
+    Args:
+        q: ``[B, H, L, d]`` queries (``B`` may be 1 and broadcast against ``k``).
+        k, v: ``[B, H, S, d]``.
+        key_mask: ``[B, S]`` bool, True where a key is real, or None (all real).
+
+    Returns:
+        ``[B, H, L, d]``; rows whose keys are all padding are exactly zero.
+    """
+    if key_mask is None:
+        return F.scaled_dot_product_attention(q, k, v)
+    has_key = key_mask.any(dim=-1)  # [B]
+    safe = key_mask | ~has_key[:, None]
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=safe[:, None, None, :])
+    return out * has_key[:, None, None, None].to(out.dtype)
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head attention, query from ``x_q`` and keys/values from ``x_kv``.
+
+    ``fused_qkv=True`` (self-attention) projects q, k, v with one ``D -> 3D`` matrix; otherwise
+    q has its own projection and k, v share one ``D -> 2D`` matrix (one GEMM over the long
+    key sequence).
+    """
+
+    def __init__(self, dim: int, num_heads: int, *, fused_qkv: bool) -> None:
+        super().__init__()
+        if dim % num_heads != 0:
+            raise ValueError(f"hidden_size={dim} is not divisible by tx_num_heads={num_heads}")
+        self.dim = dim
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.fused_qkv = fused_qkv
+        if fused_qkv:
+            self.qkv = nn.Linear(dim, 3 * dim)
+        else:
+            self.q = nn.Linear(dim, dim)
+            self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def _split(self, x: torch.Tensor, n: int) -> Tuple[torch.Tensor, ...]:
+        """``[B, S, n*D] -> n x [B, H, S, d]`` (views, no copy)."""
+        b, s, _ = x.shape
+        x = x.view(b, s, n, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return tuple(x.unbind(0))
+
+    def forward(
+        self,
+        x_q: torch.Tensor,
+        x_kv: Optional[torch.Tensor] = None,
+        key_mask: Optional[torch.Tensor] = None,
+    ) -> torch.Tensor:
+        """``x_q`` ``[Bq, L, D]`` (Bq = B or 1), ``x_kv`` ``[B, S, D]`` (None: self-attention),
+        ``key_mask`` ``[B, S]`` bool → ``[B, L, D]``."""
+        if self.fused_qkv:
+            if x_kv is not None:
+                raise ValueError("a fused-qkv attention is self-attention: pass x_kv=None")
+            q, k, v = self._split(self.qkv(x_q), 3)
+        else:
+            if x_kv is None:
+                x_kv = x_q
+            (q,) = self._split(self.q(x_q), 1)
+            k, v = self._split(self.kv(x_kv), 2)
+        if q.shape[0] != k.shape[0]:
+            q = q.expand(k.shape[0], -1, -1, -1)
+        o = masked_attention(q, k, v, key_mask)  # [B, H, L, d]
+        b, _, length, _ = o.shape
+        return self.out(o.transpose(1, 2).reshape(b, length, self.dim))
+
+
+class SelfAttentionBlock(nn.Module):
+    """Pre-LN transformer encoder block: ``x + MHA(LN x)``, then ``x + FFN(LN x)``.
+
+    ``x`` ``[B, S, D]``, ``mask`` ``[B, S]`` bool (True = real key) → ``[B, S, D]``.
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.norm_attn = nn.LayerNorm(dim)
+        self.attn = MultiHeadAttention(dim, num_heads, fused_qkv=True)
+        self.norm_ffn = nn.LayerNorm(dim)
+        self.ffn = FeedForward(dim, ffn_dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        x = x + self.drop(self.attn(self.norm_attn(x), key_mask=mask))
+        return x + self.drop(self.ffn(self.norm_ffn(x)))
+
+
+class CrossAttentionBlock(nn.Module):
+    """Pre-LN cross-attention block (Perceiver style): queries attend to a context.
+
+    ``x + MHA(LN_q x, LN_kv ctx)``, then ``x + FFN(LN x)``. ``x`` ``[Bq, L, D]`` with Bq = B
+    or 1 (learned latents shared by the batch), ``ctx`` ``[B, S, D]``, ``ctx_mask`` ``[B, S]``
+    bool → ``[B, L, D]``.
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.attn = MultiHeadAttention(dim, num_heads, fused_qkv=False)
+        self.norm_ffn = nn.LayerNorm(dim)
+        self.ffn = FeedForward(dim, ffn_dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(
+        self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
+        x = x + self.drop(self.attn(self.norm_q(x), self.norm_kv(ctx), key_mask=ctx_mask))
+        return x + self.drop(self.ffn(self.norm_ffn(x)))
+
+
+class TimeAgentBlock(nn.Module):
+    """Factorised attention on agent tokens: along time within each agent, then along agents
+    within each time step (the Wayformer paper's factorised encoder, one block of each).
+
+    ``x`` ``[B, N, T, D]``, ``mask`` ``[B, N, T]`` bool (True = valid step) → ``[B, N, T, D]``.
+    Padding keys are excluded; a fully padded agent (or time step) is left unchanged by the
+    attention and only passes through the FFN.
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.time = SelfAttentionBlock(dim, num_heads, ffn_dim, dropout)
+        self.agent = SelfAttentionBlock(dim, num_heads, ffn_dim, dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        b, n, t, d = x.shape
+        x = self.time(x.reshape(b * n, t, d), mask.reshape(b * n, t)).view(b, n, t, d)
+        xa = x.transpose(1, 2).reshape(b * t, n, d)
+        ma = mask.transpose(1, 2).reshape(b * t, n)
+        return self.agent(xa, ma).view(b, t, n, d).transpose(1, 2)
+
+
+def compact_valid(mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Indices that move the real tokens of each row to the front, in their original order.
+
+    Args:
+        mask: ``[B, S]`` bool, True where a token is real.
+
+    Returns:
+        ``index`` ``[B, L]`` int64 into the S axis and ``valid`` ``[B, L]`` bool, where
+        ``L = max(1, max_b mask[b].sum())``: the real tokens of row b come first, then padding
+        (``valid`` False). Gathering with ``index`` shrinks every later op from S to L tokens.
+    """
+    length = max(1, int(mask.sum(dim=1).max().item())) if mask.numel() else 1
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)
+    index = order[:, :length]
+    valid = torch.take_along_dim(mask, index, dim=1)
+    return index, valid

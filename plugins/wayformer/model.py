@@ -1,0 +1,451 @@
+"""Wayformer (Nayakanti et al., ICRA 2023) as a deep expert, in plain PyTorch.
+
+Pipeline (shapes for batch B, N agents, T past steps, R polylines of P points, width D):
+
+1. **Input projections**, one MLP per modality (``input_mlp_layers`` layers of width D):
+   the centre agent's history (``obj_trajs`` at ``track_index_to_predict``), the other agents'
+   histories and the map points. Agent features are the 18 non-one-hot columns of
+   ``obj_trajs`` (the ``T`` time-step one-hot columns are dropped: a linear map of a one-hot is
+   a learned per-step vector, which the time embedding already is, and dropping them lets a
+   model built for ``past_len`` take shorter histories). Learned embeddings are added: time
+   step ``[past_len, D]`` (right-aligned: the current step always uses the last row), agent
+   index ``[max_num_agents, D]`` and point index along its polyline
+   ``[max_points_per_lane, D]``. Agent tokens ``[B, N, T, D]``; map tokens ``[B, R*P, D]``.
+2. **Factorised time/agent attention** (``factorized_time_agent``, default True): on the agent
+   tokens only, ``num_factorized_layers`` × (self-attention along time within each agent, then
+   along agents within each time step). With the flag off this stage is skipped and the
+   encoder is exactly UniTraj's latent-query encoder.
+3. **Latent-query fusion** (Perceiver): ``num_queries_enc`` learned latents cross-attend once
+   to the flattened multimodal tokens (``N*T`` agent steps + the real map points), padding
+   excluded, then ``num_encoder_layers`` self-attention blocks over the latents (UniTraj's
+   ``PerceiverEncoder``: one cross-attention layer followed by its self-attention blocks).
+   Padded map points are dropped before the map MLP (:func:`~.layers.compact_valid`), so the
+   cost follows the real map size, not ``max_num_roads × max_points_per_lane``.
+4. **Decoder**: ``num_queries_dec`` learned queries, ``num_decoder_layers`` × (cross-attention
+   to the latents + FFN, then self-attention + FFN), as UniTraj's ``PerceiverDecoder``. The
+   first ``num_modes`` outputs feed a GMM head (``[F, 5]`` per mode) and a logit head.
+   ``log σ`` is clamped to ``[-1.609, 5.0]`` (0.2 m to 148 m, UniTraj's range) and
+   ``ρ = 0.5 tanh(·)``.
+
+``SceneFeatures``: ``center`` ``[B, D]`` is the **mean of the latent array** after the encoder
+(the latents summarise the scene in the centre agent's frame, and they are all the decoder
+sees); ``tokens`` is the latent array ``[B, num_queries_enc, D]`` (``token_mask`` all True);
+``extras["center_agent_token"]`` ``[B, D]`` is the centre agent's current-step token after
+the factorised stage (before fusion with the map).
+
+Loss (UniTraj's ``nll_loss_gmm_direct``): the positive mode is the one whose mean trajectory
+has the smallest summed displacement to the ground truth over the valid future steps
+(``center_gt_trajs_mask``); ``loss_nll`` is that mode's bivariate-Gaussian NLL summed over
+the valid steps (without the constant log 2π), ``loss_cls`` the cross-entropy of the logits
+towards that mode; both are averaged over samples with at least one valid future step, and
+``loss = loss_nll + loss_cls``.
+
+Configuration keys and their UniTraj ``configs/method/wayformer.yaml`` counterparts:
+
+=========================  ============================================================
+key                        UniTraj
+=========================  ============================================================
+``hidden_size``            ``hidden_size`` (also stored as ``d_model``)
+``num_encoder_layers``     ``num_encoder_layers`` (UniTraj ignores it and always uses the
+                           encoder's default of 2 self-attention blocks; here it is used)
+``num_decoder_layers``     ``num_decoder_layers``
+``tx_num_heads``           ``tx_num_heads`` (UniTraj's Perceiver ignores it and uses 4)
+``tx_hidden_size``         ``tx_hidden_size`` (FFN width; UniTraj uses 4 × hidden)
+``num_queries_enc``        ``num_queries_enc``
+``num_queries_dec``        ``num_queries_dec`` (≥ ``num_modes``; the first K are read out)
+``num_modes``              ``num_modes``
+``dropout``                ``dropout`` (here residual dropout, see :mod:`.layers`)
+``max_num_agents``         ``max_num_agents``
+``max_num_roads``          ``max_num_roads``
+``max_points_per_lane``    ``max_points_per_lane``
+``past_len``               ``past_len`` (global config)
+``future_len``             ``future_len`` (global config)
+``num_map_feature``        ``num_map_feature`` (29)
+``factorized_time_agent``  — (apekit: the paper's factorised encoder stage)
+``num_factorized_layers``  — (apekit: time-then-agent block pairs)
+``input_mlp_layers``       — (UniTraj: 1 linear layer; the paper: a 3-layer MLP)
+``variant``                — (apekit: ``small``, ``paper`` or ``unitraj``)
+=========================  ============================================================
+
+Inputs smaller than the configured maxima work (embedding tables are sliced); larger ones
+raise :class:`~apekit.errors.InvalidValueError` (a ``ValueError``) naming the config key.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Dict, Final
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from apekit.errors import InvalidValueError, MissingFieldError
+from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
+from apekit.typing import Batch
+
+from .layers import MLP, CrossAttentionBlock, SelfAttentionBlock, TimeAgentBlock, compact_valid
+
+LOG_STD_MIN: Final = -1.609  # log(0.2 m)
+LOG_STD_MAX: Final = 5.0
+RHO_LIMIT: Final = 0.5
+NUM_AGENT_STATIC_FEATURES: Final = 18  # obj_trajs columns besides the T time-step one-hot
+
+_COMMON: Final[Dict[str, Any]] = {
+    "num_modes": 6,
+    "max_num_agents": 32,
+    "max_num_roads": 384,
+    "max_points_per_lane": 30,
+    "past_len": 21,
+    "future_len": 60,
+    "num_map_feature": 29,
+    "dropout": 0.1,
+}
+
+#: Named configurations. ``unitraj`` reproduces UniTraj's Wayformer (15.2 M parameters:
+#: hidden 256, 1 latent cross-attention + 2 self-attention blocks over 192 latents, 8 decoder
+#: layers over 64 queries, FFN 1024, 4 heads, one linear input layer, no factorised stage).
+VARIANTS: Final[Dict[str, Dict[str, Any]]] = {
+    "small": {
+        **_COMMON,
+        "hidden_size": 64,
+        "num_encoder_layers": 2,
+        "num_decoder_layers": 2,
+        "tx_num_heads": 4,
+        "tx_hidden_size": 256,
+        "num_queries_enc": 32,
+        "num_queries_dec": 6,
+        "input_mlp_layers": 1,
+        "factorized_time_agent": True,
+        "num_factorized_layers": 1,
+    },
+    "paper": {
+        **_COMMON,
+        "hidden_size": 256,
+        "num_encoder_layers": 6,
+        "num_decoder_layers": 8,
+        "tx_num_heads": 4,
+        "tx_hidden_size": 1024,
+        "num_queries_enc": 192,
+        "num_queries_dec": 6,
+        "input_mlp_layers": 3,
+        "factorized_time_agent": True,
+        "num_factorized_layers": 1,
+    },
+    "unitraj": {
+        **_COMMON,
+        "hidden_size": 256,
+        "num_encoder_layers": 2,
+        "num_decoder_layers": 8,
+        "tx_num_heads": 4,
+        "tx_hidden_size": 1024,
+        "num_queries_enc": 192,
+        "num_queries_dec": 64,
+        "input_mlp_layers": 1,
+        "factorized_time_agent": False,
+        "num_factorized_layers": 1,
+    },
+}
+
+_INT_KEYS: Final = (
+    "hidden_size", "num_encoder_layers", "num_decoder_layers", "tx_num_heads", "tx_hidden_size",
+    "num_queries_enc", "num_queries_dec", "num_modes", "max_num_agents", "max_num_roads",
+    "max_points_per_lane", "past_len", "future_len", "num_map_feature", "input_mlp_layers",
+    "num_factorized_layers",
+)
+_ZERO_OK: Final = ("num_encoder_layers",)
+
+
+def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
+    """The full, validated configuration of a variant with ``overrides`` applied.
+
+    ``d_model`` is accepted as an alias of ``hidden_size`` (both end up in the result).
+
+    Raises:
+        ValueError: unknown variant, unknown key, a non-integer or non-positive size,
+            ``num_queries_dec < num_modes``, ``hidden_size`` not divisible by ``tx_num_heads``,
+            ``dropout`` outside ``[0, 1)``, or ``d_model`` ≠ ``hidden_size``.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown Wayformer variant {variant!r}; choose one of {sorted(VARIANTS)}")
+    cfg = copy.deepcopy(VARIANTS[variant])
+    overrides = dict(overrides)
+    if "d_model" in overrides:
+        d_model = overrides.pop("d_model")
+        if "hidden_size" in overrides and overrides["hidden_size"] != d_model:
+            raise ValueError(
+                f"d_model={d_model!r} and hidden_size={overrides['hidden_size']!r} disagree "
+                "(d_model is an alias of hidden_size)"
+            )
+        overrides["hidden_size"] = d_model
+    for key, value in overrides.items():
+        if key not in cfg:
+            raise ValueError(
+                f"unknown Wayformer config key {key!r}; valid keys: {sorted(cfg) + ['d_model']}"
+            )
+        cfg[key] = value
+    for key in _INT_KEYS:
+        value = cfg[key]
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"Wayformer config key {key!r} must be an int, got {value!r}")
+        if value < (0 if key in _ZERO_OK else 1):
+            raise ValueError(f"Wayformer config key {key!r} must be positive, got {value}")
+    if not isinstance(cfg["factorized_time_agent"], bool):
+        raise ValueError(f"factorized_time_agent must be a bool, got {cfg['factorized_time_agent']!r}")
+    cfg["dropout"] = float(cfg["dropout"])
+    if not 0.0 <= cfg["dropout"] < 1.0:
+        raise ValueError(f"dropout must be in [0, 1), got {cfg['dropout']}")
+    if cfg["hidden_size"] % cfg["tx_num_heads"]:
+        raise ValueError(
+            f"hidden_size={cfg['hidden_size']} is not divisible by tx_num_heads={cfg['tx_num_heads']}"
+        )
+    if cfg["num_queries_dec"] < cfg["num_modes"]:
+        raise ValueError(
+            f"num_queries_dec={cfg['num_queries_dec']} must be >= num_modes={cfg['num_modes']}"
+        )
+    cfg["variant"] = variant
+    cfg["d_model"] = cfg["hidden_size"]
+    return cfg
+
+
+def _field(batch: Batch, key: str) -> torch.Tensor:
+    try:
+        return batch["input_dict"][key]
+    except KeyError:
+        raise MissingFieldError("batch lacks a key the Wayformer expert needs", field=key) from None
+
+
+class WayformerExpert(DeepExpert):
+    """Wayformer scene encoder + mode-query decoder (see the module docstring).
+
+    Construct with ``WayformerExpert(variant="small", **overrides)`` or rebuild from a stored
+    configuration with ``WayformerExpert(**expert.config)``.
+    """
+
+    name = "wayformer"
+
+    def __init__(self, variant: str = "small", **overrides: Any) -> None:
+        super().__init__()
+        cfg = resolve_config(variant, **overrides)
+        self.config: Dict[str, Any] = cfg
+        d = cfg["hidden_size"]
+        heads, ffn, drop = cfg["tx_num_heads"], cfg["tx_hidden_size"], cfg["dropout"]
+        self.future_len = cfg["future_len"]
+        self.num_modes = cfg["num_modes"]
+
+        n_in = NUM_AGENT_STATIC_FEATURES
+        self.center_proj = MLP(n_in, d, cfg["input_mlp_layers"])
+        self.agent_proj = MLP(n_in, d, cfg["input_mlp_layers"])
+        self.map_proj = MLP(cfg["num_map_feature"], d, cfg["input_mlp_layers"])
+        self.time_embedding = nn.Parameter(torch.randn(cfg["past_len"], d) * 0.02)
+        self.agent_embedding = nn.Parameter(torch.randn(cfg["max_num_agents"], d) * 0.02)
+        self.point_embedding = nn.Parameter(torch.randn(cfg["max_points_per_lane"], d) * 0.02)
+
+        self.factorized = nn.ModuleList(
+            [TimeAgentBlock(d, heads, ffn, drop) for _ in range(cfg["num_factorized_layers"])]
+            if cfg["factorized_time_agent"]
+            else []
+        )
+        self.latents = nn.Parameter(torch.randn(cfg["num_queries_enc"], d) * 0.02)
+        self.latent_cross = CrossAttentionBlock(d, heads, ffn, drop)
+        self.latent_self = nn.ModuleList(
+            [SelfAttentionBlock(d, heads, ffn, drop) for _ in range(cfg["num_encoder_layers"])]
+        )
+
+        self.mode_queries = nn.Parameter(torch.randn(cfg["num_queries_dec"], d) * 0.1)
+        self.dec_cross = nn.ModuleList(
+            [CrossAttentionBlock(d, heads, ffn, drop) for _ in range(cfg["num_decoder_layers"])]
+        )
+        self.dec_self = nn.ModuleList(
+            [SelfAttentionBlock(d, heads, ffn, drop) for _ in range(cfg["num_decoder_layers"])]
+        )
+        self.out_norm = nn.LayerNorm(d)
+        self.traj_head = nn.Linear(d, self.future_len * 5)
+        self.logit_head = nn.Linear(d, 1)
+
+    # ------------------------------------------------------------------ inputs
+    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor) -> None:
+        cfg = self.config
+        if trajs.dim() != 4 or trajs.shape[-1] != NUM_AGENT_STATIC_FEATURES + trajs.shape[2]:
+            raise InvalidValueError(
+                f"expected [B, N, T, 18+T], got {tuple(trajs.shape)}", field="obj_trajs"
+            )
+        if roads.dim() != 4 or roads.shape[-1] != cfg["num_map_feature"]:
+            raise InvalidValueError(
+                f"expected [B, R, P, num_map_feature={cfg['num_map_feature']}], got "
+                f"{tuple(roads.shape)}",
+                field="map_polylines",
+            )
+        limits = (
+            ("obj_trajs", "agents", trajs.shape[1], "max_num_agents"),
+            ("obj_trajs", "past steps", trajs.shape[2], "past_len"),
+            ("map_polylines", "polylines", roads.shape[1], "max_num_roads"),
+            ("map_polylines", "points per polyline", roads.shape[2], "max_points_per_lane"),
+        )
+        for field, what, size, key in limits:
+            if size > cfg[key]:
+                raise InvalidValueError(
+                    f"batch has {size} {what} but the model was built with {key}={cfg[key]}",
+                    field=field,
+                )
+
+    def _agent_tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Agent tokens ``[B, N, T, D]``, their mask ``[B, N, T]`` and centre index ``[B]``."""
+        ref = self.time_embedding
+        trajs = _field(batch, "obj_trajs").to(device=ref.device, dtype=ref.dtype)
+        mask = _field(batch, "obj_trajs_mask").to(device=ref.device, dtype=torch.bool)
+        center = _field(batch, "track_index_to_predict").to(device=ref.device, dtype=torch.long)
+        b, n, t, _ = trajs.shape
+        if center.shape != (b,) or bool(((center < 0) | (center >= n)).any()):
+            raise InvalidValueError(
+                f"expected [B={b}] indices in [0, {n}), got {center.tolist()}",
+                field="track_index_to_predict",
+            )
+        feats = torch.cat([trajs[..., :11], trajs[..., 11 + t :]], dim=-1)  # [B, N, T, 18]
+        center_feats = torch.take_along_dim(feats, center.view(b, 1, 1, 1), dim=1)
+        is_center = torch.arange(n, device=ref.device)[None, :] == center[:, None]  # [B, N]
+        x = torch.where(
+            is_center[:, :, None, None], self.center_proj(center_feats), self.agent_proj(feats)
+        )
+        x = x + self.time_embedding[-t:][None, None] + self.agent_embedding[:n][None, :, None]
+        return x, mask, center
+
+    def _map_tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Real map points first: tokens ``[B, L, D]`` and mask ``[B, L]``, L ≤ R*P."""
+        ref = self.time_embedding
+        roads = _field(batch, "map_polylines").to(device=ref.device, dtype=ref.dtype)
+        mask = _field(batch, "map_polylines_mask").to(device=ref.device, dtype=torch.bool)
+        b, r, p, c = roads.shape
+        flat_mask = mask.reshape(b, r * p)
+        index, valid = compact_valid(flat_mask)
+        pts = torch.take_along_dim(roads.reshape(b, r * p, c), index[..., None], dim=1)
+        tokens = self.map_proj(pts) + self.point_embedding[index % p]
+        return tokens, valid
+
+    # ------------------------------------------------------------------ expert API
+    def encode(self, batch: Batch) -> SceneFeatures:
+        """Scene encoder → ``SceneFeatures`` (``center`` ``[B, D]`` = mean of the latents)."""
+        self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"))
+        agents, agent_mask, center = self._agent_tokens(batch)
+        for block in self.factorized:
+            agents = block(agents, agent_mask)
+        b, n, t, d = agents.shape
+        center_token = agents[torch.arange(b, device=agents.device), center, t - 1]
+        map_tokens, map_mask = self._map_tokens(batch)
+        tokens = torch.cat([agents.reshape(b, n * t, d), map_tokens], dim=1)
+        mask = torch.cat([agent_mask.reshape(b, n * t), map_mask], dim=1)
+        latents = self.latent_cross(self.latents[None], tokens, mask)
+        for block in self.latent_self:
+            latents = block(latents)
+        return SceneFeatures(
+            center=latents.mean(dim=1),
+            tokens=latents,
+            token_mask=torch.ones(latents.shape[:2], dtype=torch.bool, device=latents.device),
+            extras={"center_agent_token": center_token},
+        )
+
+    def decode(self, features: SceneFeatures, batch: Batch) -> Prediction:
+        """Mode queries over the latents → GMM ``[B, K, F, 5]`` and logits ``[B, K]``."""
+        latents = features.tokens
+        if latents is None:
+            raise ValueError("Wayformer decode needs SceneFeatures.tokens (the latent array)")
+        x = self.mode_queries[None]
+        for cross, self_attn in zip(self.dec_cross, self.dec_self):  # num_decoder_layers >= 1
+            x = self_attn(cross(x, latents))
+        q = self.out_norm(x[:, : self.num_modes])  # [B, K, D]
+        b, k, _ = q.shape
+        raw = self.traj_head(q).view(b, k, self.future_len, 5)
+        gmm = torch.cat(
+            [
+                raw[..., 0:2],
+                raw[..., 2:4].clamp(LOG_STD_MIN, LOG_STD_MAX),
+                RHO_LIMIT * torch.tanh(raw[..., 4:5]),
+            ],
+            dim=-1,
+        )
+        logits = self.logit_head(q).squeeze(-1)
+        return Prediction(
+            trajectories=gmm[..., 0:2],
+            probabilities=torch.softmax(logits, dim=-1),
+            expert=self.name,
+            gmm=gmm,
+            logits=logits,
+            extras={"mode_embeddings": q},
+        )
+
+    def loss(self, batch: Batch, prediction: Prediction) -> Dict[str, torch.Tensor]:
+        """GMM NLL of the closest mode + cross-entropy towards it (see the module docstring)."""
+        return gmm_min_ade_loss(
+            prediction,
+            _field(batch, "center_gt_trajs"),
+            _field(batch, "center_gt_trajs_mask"),
+        )
+
+
+def gmm_min_ade_loss(
+    prediction: Prediction, gt_trajs: torch.Tensor, gt_mask: torch.Tensor
+) -> Dict[str, torch.Tensor]:
+    """UniTraj's Wayformer loss.
+
+    Args:
+        prediction: with ``gmm`` ``[B, K, F, 5]`` and ``logits`` ``[B, K]``.
+        gt_trajs: ``[B, F, >=2]`` ground truth (x, y first), metres, centre-agent frame.
+        gt_mask: ``[B, F]`` bool or float, 1 where a future step is valid.
+
+    Returns:
+        scalars ``loss`` = ``loss_nll`` + ``loss_cls``.
+    """
+    gmm, logits = prediction.gmm, prediction.logits
+    if gmm is None or logits is None:
+        raise ValueError("the Wayformer loss needs Prediction.gmm and Prediction.logits")
+    b, k, f, _ = gmm.shape
+    gt = gt_trajs[..., :2].to(device=gmm.device, dtype=gmm.dtype)
+    if gt.shape[:2] != (b, f):
+        raise InvalidValueError(
+            f"expected [B={b}, F={f}, 4] (F = future_len), got {tuple(gt_trajs.shape)}",
+            field="center_gt_trajs",
+        )
+    valid = gt_mask.to(device=gmm.device, dtype=gmm.dtype)
+    gt = torch.where(valid[..., None] > 0, gt, torch.zeros_like(gt))  # ignore junk at invalid steps
+    with torch.no_grad():
+        dist = torch.linalg.vector_norm(gmm[..., :2] - gt[:, None], dim=-1)  # [B, K, F]
+        positive = (dist * valid[:, None]).sum(dim=-1).argmin(dim=-1)  # [B]
+    sel = torch.take_along_dim(gmm, positive.view(b, 1, 1, 1), dim=1).squeeze(1)  # [B, F, 5]
+    dx, dy = gt[..., 0] - sel[..., 0], gt[..., 1] - sel[..., 1]
+    log_sx, log_sy, rho = sel[..., 2], sel[..., 3], sel[..., 4]
+    one_m_rho2 = 1.0 - rho**2
+    sx, sy = torch.exp(log_sx), torch.exp(log_sy)
+    nll = log_sx + log_sy + 0.5 * torch.log(one_m_rho2) + 0.5 / one_m_rho2 * (
+        (dx / sx) ** 2 + (dy / sy) ** 2 - 2.0 * rho * dx * dy / (sx * sy)
+    )
+    nll = (nll * valid).sum(dim=-1)  # [B]
+    ce = F.cross_entropy(logits, positive, reduction="none")  # [B]
+    has_gt = (valid.sum(dim=-1) > 0).to(gmm.dtype)
+    denom = has_gt.sum().clamp(min=1.0)
+    loss_nll = (nll * has_gt).sum() / denom
+    loss_cls = (ce * has_gt).sum() / denom
+    return {"loss": loss_nll + loss_cls, "loss_nll": loss_nll, "loss_cls": loss_cls}
+
+
+def create_wayformer(variant: str = "small", **overrides: Any) -> WayformerExpert:
+    """Factory: the ``small`` (CPU-trainable), ``paper`` or ``unitraj`` Wayformer.
+
+    Unknown override keys raise ``ValueError`` naming the key. ``create_wayformer(**config)``
+    with a stored ``expert.config`` rebuilds the same architecture.
+    """
+    return WayformerExpert(variant, **overrides)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+__all__ = [
+    "VARIANTS",
+    "WayformerExpert",
+    "create_wayformer",
+    "gmm_min_ade_loss",
+    "resolve_config",
+    "count_parameters",
+]
