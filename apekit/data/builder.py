@@ -19,7 +19,7 @@ from apekit.data.preprocess import MapSegments, pack_tracks, split_polylines
 from apekit.data.schema import Scenario
 from apekit.data.selection import SampleIndex, candidate_samples, select_agents, select_roads
 from apekit.errors import NoEligibleAgentError
-from apekit.metrics.trajectory_type import classify_trajectory_type
+from apekit.metrics.trajectory_type import classify_trajectory
 
 
 @dataclass(frozen=True)
@@ -102,9 +102,9 @@ def build_scene(scenario: Scenario, cfg: BuilderConfig, *, require_samples: bool
     road_rows = select_roads(segments, tracks, steps, rows, cfg)
     past, fut = _center_frame_states(tracks, rows, steps, cfg)
     kd = kalman_difficulty(past[..., :2], past[..., 9] > 0.5, fut[..., :2], fut[..., 9] > 0.5, cfg.dt_s)
-    traj_type = classify_trajectory_type(
-        fut[..., :2], fut[..., 6], fut[..., 7:9], fut[..., 9] > 0.5,
-        start_velocity=past[:, -1, 7:9], start_valid=past[:, -1, 9] > 0.5,
+    traj_type = classify_trajectory(
+        fut[..., :2], fut[..., 9] > 0.5, fut[..., 6], past[:, -1, 7:9],
+        current_valid=past[:, -1, 9] > 0.5, gt_velocity=fut[..., 7:9], dt_s=cfg.dt_s,
     ).astype(np.int8)
     return SceneRecord(
         scenario_id=scenario.scenario_id,

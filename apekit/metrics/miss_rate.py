@@ -175,7 +175,7 @@ def av2_miss_rate(
     return av2_metric("miss_rate", missed, sel, dt_s, inputs.future_len)
 
 
-def miss_rate(
+def missrate(
     pred: Any, probs: Any, gt: Any, gt_valid: Any = None, *, convention: str = "waymo",
     gt_heading: Any = None, current_velocity: Any = None, k: int = 6, object_type: Any = None,
     dt_s: float = DEFAULT_DT_S,

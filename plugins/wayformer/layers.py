@@ -81,31 +81,28 @@ def masked_attention(
 class MultiHeadAttention(nn.Module):
     """Multi-head attention, query from ``x_q`` and keys/values from ``x_kv``.
 
-    ``fused_qkv=True`` (self-attention) projects q, k, v with one ``D -> 3D`` matrix; otherwise
-    q has its own projection and k, v share one ``D -> 2D`` matrix (one GEMM over the long
-    key sequence).
+    q, k and v have separate projections: slicing one fused ``D -> 2D`` output into k and v
+    makes autograd zero-fill and copy the whole ``[B, S, 2D]`` gradient, which costs more on a
+    long key sequence than the second GEMM saves. Heads are split as strided views
+    (``[B, S, D] -> [B, H, S, d]``), the layout SDPA's CPU kernel reads without a copy.
     """
 
-    def __init__(self, dim: int, num_heads: int, *, fused_qkv: bool) -> None:
+    def __init__(self, dim: int, num_heads: int) -> None:
         super().__init__()
         if dim % num_heads != 0:
             raise ValueError(f"hidden_size={dim} is not divisible by tx_num_heads={num_heads}")
         self.dim = dim
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
-        self.fused_qkv = fused_qkv
-        if fused_qkv:
-            self.qkv = nn.Linear(dim, 3 * dim)
-        else:
-            self.q = nn.Linear(dim, dim)
-            self.kv = nn.Linear(dim, 2 * dim)
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
         self.out = nn.Linear(dim, dim)
 
-    def _split(self, x: torch.Tensor, n: int) -> Tuple[torch.Tensor, ...]:
-        """``[B, S, n*D] -> n x [B, H, S, d]`` (views, no copy)."""
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, S, D] -> [B, H, S, d]`` (a view)."""
         b, s, _ = x.shape
-        x = x.view(b, s, n, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        return tuple(x.unbind(0))
+        return x.view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
 
     def forward(
         self,
@@ -113,17 +110,11 @@ class MultiHeadAttention(nn.Module):
         x_kv: Optional[torch.Tensor] = None,
         key_mask: Optional[torch.Tensor] = None,
     ) -> torch.Tensor:
-        """``x_q`` ``[Bq, L, D]`` (Bq = B or 1), ``x_kv`` ``[B, S, D]`` (None: self-attention),
-        ``key_mask`` ``[B, S]`` bool → ``[B, L, D]``."""
-        if self.fused_qkv:
-            if x_kv is not None:
-                raise ValueError("a fused-qkv attention is self-attention: pass x_kv=None")
-            q, k, v = self._split(self.qkv(x_q), 3)
-        else:
-            if x_kv is None:
-                x_kv = x_q
-            (q,) = self._split(self.q(x_q), 1)
-            k, v = self._split(self.kv(x_kv), 2)
+        """``x_q`` ``[Bq, L, D]`` (Bq = B, or 1 for queries shared by the batch), ``x_kv``
+        ``[B, S, D]`` (None: self-attention), ``key_mask`` ``[B, S]`` bool → ``[B, L, D]``."""
+        if x_kv is None:
+            x_kv = x_q
+        q, k, v = self._heads(self.q(x_q)), self._heads(self.k(x_kv)), self._heads(self.v(x_kv))
         if q.shape[0] != k.shape[0]:
             q = q.expand(k.shape[0], -1, -1, -1)
         o = masked_attention(q, k, v, key_mask)  # [B, H, L, d]
@@ -140,7 +131,7 @@ class SelfAttentionBlock(nn.Module):
     def __init__(self, dim: int, num_heads: int, ffn_dim: int, dropout: float) -> None:
         super().__init__()
         self.norm_attn = nn.LayerNorm(dim)
-        self.attn = MultiHeadAttention(dim, num_heads, fused_qkv=True)
+        self.attn = MultiHeadAttention(dim, num_heads)
         self.norm_ffn = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_dim)
         self.drop = nn.Dropout(dropout)
@@ -162,7 +153,7 @@ class CrossAttentionBlock(nn.Module):
         super().__init__()
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
-        self.attn = MultiHeadAttention(dim, num_heads, fused_qkv=False)
+        self.attn = MultiHeadAttention(dim, num_heads)
         self.norm_ffn = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_dim)
         self.drop = nn.Dropout(dropout)

@@ -1,0 +1,294 @@
+"""Waymo mAP and Soft mAP (``../shared/specs/motion-metrics.md`` §3), vectorised.
+
+Per sample and measurement time (skipped where the ground truth is invalid at τ(s)), the kept
+modes (first min(K, 6) by confidence) are hit-tested with Waymo's miss box. Samples
+(confidence, label) go to the bucket of the sample's trajectory type:
+
+- mAP: the first hit is a true positive, every other mode a false positive (later hits too);
+- Soft mAP: the first hit is a true positive, later hits are dropped, non-hits are false positives.
+
+Each measured sample adds 1 to its bucket's ground-truth count. Confidences are raw, pooled over
+all samples of an object type. AP per (type, time, bucket): sort by confidence descending (ties:
+false positives first); AP = Σ (r_i − r_{i−1}) · max_{j≥i} p_j (all-points interpolation,
+r_0 = 0). mAP(type, time) is the mean AP over buckets with at least one sample (0 if none);
+the reported value is the mean over (type, time) pairs whose type occurs in the input.
+
+Right U-turns (code 4) are binned with right turns (5), as Waymo's metric does. Samples whose
+type is unclassifiable (−1) or whose object type Waymo does not score are left out.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+from apekit.errors import InvalidValueError
+from apekit.metrics.displacement import (
+    DEFAULT_DT_S,
+    WAYMO_OBJECT_TYPES,
+    MetricValue,
+    WaymoSteps,
+    check_k,
+    object_type_index,
+    prepare_waymo,
+    to_numpy,
+    validate_inputs,
+)
+from apekit.metrics.miss_rate import validate_miss_box_inputs, waymo_hits
+from apekit.metrics.trajectory_type import NUM_TRAJECTORY_TYPES, classify_trajectory, map_bucket
+from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayInt
+
+
+# --------------------------------------------------------------------------------------------
+# Average precision
+# --------------------------------------------------------------------------------------------
+def _segment_starts(keys: np.ndarray) -> NDArrayBool:
+    """True where a new run of equal consecutive ``keys`` starts."""
+    start = np.empty(keys.shape[0], dtype=bool)
+    if keys.shape[0]:
+        start[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=start[1:])
+    return start
+
+
+def sorted_average_precision(
+    group: NDArrayInt, tie_run: NDArrayInt, is_tp: NDArrayBool, n_gt: NDArrayFloat
+) -> Tuple[NDArrayFloat, NDArrayInt]:
+    """AP of many groups at once from samples already sorted by (group, confidence descending).
+
+    Args:
+        group: ``[M]`` group id of each sample, non-decreasing.
+        tie_run: ``[M]`` id of each sample's run of equal (group, confidence), non-decreasing;
+            inside a run false positives are ranked before true positives (the order of the
+            labels inside a run does not matter).
+        is_tp: ``[M]`` labels.
+        n_gt: ``[G]`` ground-truth count of each group (> 0 wherever a group has samples).
+
+    Returns:
+        (``[G]`` AP, 0 for a group without samples; ``[G]`` number of samples per group).
+    """
+    G = n_gt.shape[0]
+    ap = np.zeros(G, dtype=np.float64)
+    n_samples = np.zeros(G, dtype=np.int64)
+    M = group.shape[0]
+    if M == 0:
+        return ap, n_samples
+    tp = is_tp.astype(np.int64)
+    # Ties: inside each run of equal confidence put the FPs first (relabel by position).
+    rstart = _segment_starts(tie_run)
+    rfirst = np.flatnonzero(rstart)
+    ridx = np.cumsum(rstart) - 1
+    rlen = np.diff(np.append(rfirst, M))
+    rtp = np.add.reduceat(tp, rfirst)
+    pos = np.arange(M) - rfirst[ridx]
+    tp = (pos >= (rlen - rtp)[ridx]).astype(np.int64)
+    # Precision / recall within each group.
+    gstart = _segment_starts(group)
+    gfirst = np.flatnonzero(gstart)
+    gidx = np.cumsum(gstart) - 1
+    gid = group[gfirst]
+    ctp = np.cumsum(tp)
+    ctp = ctp - (ctp[gfirst] - tp[gfirst])[gidx]
+    rank = np.arange(M) - gfirst[gidx] + 1
+    ngt = n_gt[group].astype(np.float64)
+    if (ngt <= 0).any() or (ctp > ngt).any():
+        raise InvalidValueError(
+            "ground-truth count is smaller than the number of true positives", field="n_gt"
+        )
+    precision = ctp / rank
+    recall = ctp / ngt
+    # max_{j >= i} precision_j inside each group: one running max over the reversed array,
+    # offset so that every group starts above everything before it (precision is in [0, 1]).
+    nblocks = gfirst.shape[0]
+    offset = 2.0 * (nblocks - 1 - gidx)[::-1]
+    smax = (np.maximum.accumulate(precision[::-1] + offset) - offset)[::-1]
+    prev = np.empty(M)
+    prev[0] = 0.0
+    prev[1:] = recall[:-1]
+    prev[gfirst] = 0.0
+    area = np.add.reduceat((recall - prev) * smax, gfirst)
+    ap[gid] = area
+    n_samples[gid] = np.diff(np.append(gfirst, M))
+    return ap, n_samples
+
+
+def average_precision(confidences: Any, is_tp: Any, n_gt: int) -> float:
+    """Waymo's AP of one bucket: all-points interpolation, ties ranked false positives first.
+
+    Args:
+        confidences: ``[M]`` raw confidences of the samples.
+        is_tp: ``[M]`` bool labels.
+        n_gt: number of ground truths (>= the number of true positives); recall is TP / n_gt.
+
+    Returns:
+        AP in [0, 1]; 0.0 without samples.
+    """
+    c = np.asarray(to_numpy(confidences), dtype=np.float64).reshape(-1)
+    t = np.asarray(to_numpy(is_tp)).astype(bool).reshape(-1)
+    if c.shape != t.shape:
+        raise InvalidValueError(
+            f"confidences {list(c.shape)} and is_tp {list(t.shape)} differ in length", field="is_tp"
+        )
+    if not np.isfinite(c).all():
+        raise InvalidValueError("confidences has non-finite values", field="confidences")
+    if c.size == 0:
+        return 0.0
+    if int(n_gt) < int(t.sum()) or n_gt <= 0:
+        raise InvalidValueError(
+            f"n_gt={n_gt} is smaller than the number of true positives ({int(t.sum())})", field="n_gt"
+        )
+    order = np.argsort(-c, kind="stable")
+    cs = c[order]
+    run = np.cumsum(_segment_starts(cs)) - 1
+    ap, _ = sorted_average_precision(
+        np.zeros(c.size, dtype=np.int64), run, t[order], np.array([float(n_gt)])
+    )
+    return float(ap[0])
+
+
+# --------------------------------------------------------------------------------------------
+# mAP from hit tests
+# --------------------------------------------------------------------------------------------
+def waymo_map_from_hits(
+    confidences: NDArrayFloat,
+    hits: NDArrayBool,
+    measured: NDArrayBool,
+    bucket: NDArrayInt,
+    type_idx: NDArrayInt,
+    steps: WaymoSteps,
+) -> Tuple[MetricValue, MetricValue]:
+    """mAP and Soft mAP from per-mode hit tests.
+
+    Args:
+        confidences: ``[N, K']`` raw confidences, modes in descending-confidence order.
+        hits: ``[N, K', S]`` miss-box hits in the same mode order.
+        measured: ``[N, S]`` True where the ground truth is valid at τ(s).
+        bucket: ``[N]`` mAP bucket 0–7 (right U-turns already binned), −1 to leave out.
+        type_idx: ``[N]`` Waymo type column 0–2, −1 to leave out.
+        steps: the measurement steps (names the breakdown).
+
+    Returns:
+        (mAP, Soft mAP) as :class:`MetricValue` (``per_sample`` empty: AP is not per sample).
+    """
+    N, K = confidences.shape
+    S = measured.shape[1]
+    T, B = len(WAYMO_OBJECT_TYPES), NUM_TRAJECTORY_TYPES
+    G0 = T * B
+    eligible = (type_idx >= 0) & (bucket >= 0)
+    obj_group = np.where(eligible, type_idx * B + bucket, -1)
+    first_hit = hits & (np.cumsum(hits, axis=1) == 1)
+
+    # One step-independent sort of the eligible (sample, mode) pairs by (group, -confidence).
+    e_obj = np.flatnonzero(eligible)
+    obj = np.repeat(e_obj, K)
+    mode = np.tile(np.arange(K), e_obj.size)
+    conf = confidences[obj, mode]
+    grp = obj_group[obj]
+    order = np.lexsort((-conf, grp))
+    obj, mode, conf, grp = obj[order], mode[order], conf[order], grp[order]
+    run = np.cumsum(_segment_starts(grp) | _segment_starts(conf)) - 1  # tie runs
+    n_runs = int(run[-1]) + 1 if run.size else 0
+
+    # Step-major layout [S, M]: group and run ids offset per step so one pass does all steps.
+    s_off = np.arange(S)[:, None]
+    grp_s = (s_off * G0 + grp[None, :]).ravel()
+    run_s = (s_off * max(n_runs, 1) + run[None, :]).ravel()
+    meas_s = measured[obj].T.ravel()
+    hit_s = hits[obj, mode].T.ravel()
+    first_s = first_hit[obj, mode].T.ravel()
+
+    n_gt_flat = np.zeros(S * G0)
+    m_obj = measured & eligible[:, None]
+    if m_obj.any():
+        key = (np.arange(S)[None, :] * G0 + obj_group[:, None])[m_obj]
+        n_gt_flat = np.bincount(key, minlength=S * G0).astype(np.float64)
+
+    present = np.zeros(T, dtype=bool)
+    present[np.unique(type_idx[type_idx >= 0])] = True
+    names = tuple(WAYMO_OBJECT_TYPES.values())
+
+    results = []
+    for soft in (False, True):  # two variants, not a loop over samples or steps
+        keep = meas_s & ~(hit_s & ~first_s) if soft else meas_s
+        ap, n_samp = sorted_average_precision(grp_s[keep], run_s[keep], first_s[keep], n_gt_flat)
+        ap = ap.reshape(S, T, B)
+        has = n_samp.reshape(S, T, B) > 0
+        nb = has.sum(axis=2)
+        per_ts = np.where(nb > 0, (ap * has).sum(axis=2) / np.maximum(nb, 1), 0.0)  # [S, T]
+        use = np.broadcast_to(present[None, :], (S, T)) if S else np.zeros((0, T), bool)
+        value: Optional[float] = float(per_ts[use].mean()) if use.any() else None
+        breakdown = {
+            f"{names[t]}@{steps.measurement_times_s[s]:g}s": float(per_ts[s, t])
+            for t, s in zip(*np.nonzero(use.T))
+        }
+        notes = steps.notes()
+        n_unclassified = int(((bucket < 0) & (type_idx >= 0)).sum())
+        if n_unclassified:
+            notes += (f"{n_unclassified} sample(s) with an unclassifiable trajectory type left out",)
+        results.append(
+            MetricValue(
+                name="soft_mAP" if soft else "mAP",
+                convention="waymo",
+                value=value,
+                per_sample=np.zeros(0),
+                count=int(n_gt_flat.sum()),
+                measurement_times_s=steps.measurement_times_s,
+                breakdown=breakdown,
+                notes=notes,
+            )
+        )
+    return results[0], results[1]
+
+
+def check_trajectory_type(trajectory_type: Any, n: int) -> NDArrayInt:
+    """``[N]`` codes −1..7 as int64, or :class:`InvalidValueError`."""
+    t = to_numpy(trajectory_type)
+    if t.shape != (n,):
+        raise InvalidValueError(
+            f"trajectory_type must have shape [N] = [{n}], got {list(t.shape)}", field="trajectory_type"
+        )
+    t = t.astype(np.int64)
+    bad = (t < -1) | (t >= NUM_TRAJECTORY_TYPES)
+    if bad.any():
+        raise InvalidValueError(
+            f"trajectory_type codes must be in -1..7, got {int(t[bad][0])}", field="trajectory_type"
+        )
+    return t
+
+
+def mean_average_precision(
+    pred: Any, probs: Any, gt: Any, gt_valid: Any, gt_heading: Any, current_velocity: Any, *,
+    trajectory_type: Any = None, object_type: Any = None, k: int = 6, rules: str = "current",
+    current_xy: Any = None, current_heading: Any = None, gt_velocity: Any = None,
+    dt_s: float = DEFAULT_DT_S,
+) -> Tuple[MetricValue, MetricValue]:
+    """Waymo mAP and Soft mAP.
+
+    Args:
+        pred: ``[N, K, F, 2]`` metres; probs: ``[N, K]`` raw confidences.
+        gt: ``[N, F, 2]``; gt_valid: ``[N, F]`` (None: all valid); gt_heading: ``[N, F]`` rad.
+        current_velocity: ``[N, 2]`` m/s (speed scale and start speed of the classifier).
+        trajectory_type: ``[N]`` codes 0–7 / −1 (e.g. a batch's ``trajectory_type``); None
+            classifies the ground truth with ``rules`` (see :func:`classify_trajectory`, which
+            also takes ``current_xy``, ``current_heading`` and ``gt_velocity``).
+        object_type: ``[N]`` UniTraj codes (None: all vehicles).
+
+    Returns:
+        (mAP, Soft mAP) :class:`MetricValue` pair.
+    """
+    k = check_k(k)
+    inputs = validate_inputs(pred, probs, gt, gt_valid)
+    heading, speed = validate_miss_box_inputs(inputs, gt_heading, current_velocity)
+    type_idx, _ = object_type_index(object_type, inputs.num_samples)
+    if trajectory_type is None:
+        codes = classify_trajectory(
+            inputs.gt, inputs.valid, heading, current_velocity, current_xy=current_xy,
+            current_heading=current_heading, gt_velocity=gt_velocity, rules=rules, dt_s=dt_s,
+        )
+    else:
+        codes = check_trajectory_type(trajectory_type, inputs.num_samples)
+    prep = prepare_waymo(inputs, k, dt_s)
+    hits = waymo_hits(prep, heading, speed)
+    measured = prep.valid[:, prep.steps.measurement_points]
+    return waymo_map_from_hits(prep.confidences, hits, measured, map_bucket(codes), type_idx, prep.steps)

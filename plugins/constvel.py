@@ -1,0 +1,195 @@
+"""Rule experts: constant velocity (the APE paper's rule expert), constant acceleration and
+constant turn rate. Plugin names ``constvel``, ``constacc``, ``constturn``.
+
+All three start from the centre agent's *last valid observed* state in the batch
+(``obj_trajs`` at ``track_index_to_predict``, centre-agent frame): position (columns 0:2),
+velocity (``14+T:16+T``), heading (``sin, cos`` at ``12+T, 13+T``) and acceleration
+(``16+T:18+T``). If the last valid step is ``g`` steps before the current one, the
+extrapolation starts ``g`` steps earlier so the output still begins at ``t + dt``.
+
+Closed forms, vectorised over the batch, ``t_k = (k + g) · dt``, ``k = 1..F``:
+
+- constant velocity: ``x(t) = x_0 + v_0 t`` (the paper's ``x_{t+1} = x_t + v_t dt``);
+- constant acceleration: ``x(t) = x_0 + v_0 t + ½ a_0 t²``, with the speed along the
+  direction of travel clamped at zero (a braking vehicle stops; it does not reverse);
+- constant turn rate and velocity (CTRV): speed ``s`` and yaw rate ``ω`` (heading change over
+  the last ``yaw_rate_window_steps`` valid steps) held: ``x(t) = x_0 + s/ω (sin(θ_0+ωt) − sin θ_0)``,
+  ``y(t) = y_0 − s/ω (cos(θ_0+ωt) − cos θ_0)``; straight line when ``|ω| < 1e-4``.
+
+Modes: ``hypotheses="replicate"`` (default) repeats the single trajectory ``num_modes`` times
+with probability ``1`` on the first mode and ``0`` on the copies (so copies never count as
+extra confident false positives in mAP). ``hypotheses="speed_yaw"`` draws ``num_modes``
+documented hypotheses from :data:`SPEED_YAW_HYPOTHESES` (speed factor, yaw rate in rad/s)
+with the listed prior probabilities renormalised over the first ``num_modes``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict
+
+import torch
+
+from apekit.hookspecs import hookimpl
+from apekit.interfaces import Prediction, RuleExpert
+from apekit.typing import Batch
+
+#: (speed factor, added yaw rate rad/s, prior probability) of the ``speed_yaw`` hypotheses.
+SPEED_YAW_HYPOTHESES = (
+    (1.0, 0.0, 0.40),
+    (1.0, 0.15, 0.15),
+    (1.0, -0.15, 0.15),
+    (0.7, 0.0, 0.12),
+    (1.25, 0.0, 0.10),
+    (0.0, 0.0, 0.08),
+)
+
+
+def last_valid_state(batch: Batch) -> Dict[str, torch.Tensor]:
+    """The centre agent's last valid observed state.
+
+    Returns a dict of ``pos`` ``[B, 2]`` m, ``vel`` ``[B, 2]`` m/s, ``acc`` ``[B, 2]`` m/s²,
+    ``heading`` ``[B]`` rad, ``gap`` ``[B]`` steps between that state and the current step,
+    ``yaw_rate`` ``[B]`` rad/s and ``dt`` ``[B]`` s. An agent with no valid step gets zeros.
+    """
+    d = batch["input_dict"]
+    obj = d["obj_trajs"]
+    mask = d["obj_trajs_mask"]
+    B, _, T, _ = obj.shape
+    idx = d["track_index_to_predict"].long().view(B, 1, 1, 1)
+    traj = torch.take_along_dim(obj, idx.expand(B, 1, T, obj.shape[-1]), dim=1)[:, 0]  # [B, T, C]
+    valid = torch.take_along_dim(mask, idx[..., 0].expand(B, 1, T), dim=1)[:, 0]  # [B, T]
+    steps = torch.arange(T, device=obj.device)
+    last = torch.where(valid, steps, -1).max(dim=1).values
+    any_valid = last >= 0
+    last_c = last.clamp(min=0)
+    state = traj[torch.arange(B, device=obj.device), last_c]  # [B, C]
+    if "dt_s" in d:
+        dt = d["dt_s"].to(obj.dtype).view(B)
+    else:
+        dt = torch.full((B,), 0.1, dtype=obj.dtype, device=obj.device)
+    heading = torch.atan2(state[:, 12 + T], state[:, 13 + T])
+    # Yaw rate from the first valid step of the last few and the last valid step.
+    window = 5
+    recent = valid & (steps[None, :] >= (last_c - window)[:, None]) & (steps[None, :] <= last_c[:, None])
+    first_recent = torch.where(recent, steps, T).min(dim=1).values.clamp(max=T - 1)
+    h0 = traj[torch.arange(B, device=obj.device), first_recent]
+    heading0 = torch.atan2(h0[:, 12 + T], h0[:, 13 + T])
+    dsteps = (last_c - first_recent).clamp(min=0).to(obj.dtype)
+    dh = torch.remainder(heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
+    yaw_rate = torch.where(dsteps > 0, dh / (dsteps * dt).clamp(min=1e-6), torch.zeros_like(dh))
+    zero = ~any_valid
+    out = {
+        "pos": state[:, 0:2],
+        "vel": state[:, 14 + T : 16 + T],
+        "acc": state[:, 16 + T : 18 + T],
+        "heading": heading,
+        "gap": (T - 1 - last_c).to(obj.dtype),
+        "yaw_rate": yaw_rate,
+        "dt": dt,
+    }
+    return {k: (v.masked_fill(zero.view(-1, *([1] * (v.dim() - 1))), 0.0) if k != "dt" else v) for k, v in out.items()}
+
+
+class _KinematicExpert(RuleExpert):
+    """Shared mode handling of the kinematic rule experts."""
+
+    name = ""
+
+    def __init__(self, *, future_len: int = 60, num_modes: int = 1, dt_s: float = 0.1,
+                 hypotheses: str = "replicate") -> None:
+        super().__init__(future_len=future_len, num_modes=num_modes, dt_s=dt_s)
+        if self.future_len < 1 or self.num_modes < 1:
+            raise ValueError("future_len and num_modes must be >= 1")
+        if hypotheses not in ("replicate", "speed_yaw"):
+            raise ValueError(f"hypotheses must be 'replicate' or 'speed_yaw', not {hypotheses!r}")
+        if hypotheses == "speed_yaw" and self.num_modes > len(SPEED_YAW_HYPOTHESES):
+            raise ValueError(f"speed_yaw supports at most {len(SPEED_YAW_HYPOTHESES)} modes")
+        self.hypotheses = hypotheses
+
+    def get_config(self) -> Dict[str, Any]:
+        return {**super().get_config(), "hypotheses": self.hypotheses}
+
+    def _times(self, st: Dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[B, F]`` seconds from the last valid state to each future step."""
+        k = torch.arange(1, self.future_len + 1, dtype=st["dt"].dtype, device=st["dt"].device)
+        return (k[None, :] + st["gap"][:, None]) * st["dt"][:, None]
+
+    def _rollout(self, st: Dict[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def predict(self, batch: Batch) -> Prediction:
+        with torch.no_grad():
+            st = last_valid_state(batch)
+            t = self._times(st)
+            B = t.shape[0]
+            if self.hypotheses == "replicate":
+                traj = self._rollout(st, t)[:, None].expand(B, self.num_modes, self.future_len, 2)
+                probs = torch.zeros(B, self.num_modes, dtype=t.dtype, device=t.device)
+                probs[:, 0] = 1.0
+            else:
+                hyp = torch.tensor(SPEED_YAW_HYPOTHESES[: self.num_modes], dtype=t.dtype, device=t.device)
+                modes = []
+                for speed_factor, yaw, _ in hyp.tolist():
+                    st_m = dict(st, vel=st["vel"] * speed_factor, acc=st["acc"] * speed_factor,
+                                yaw_rate=st["yaw_rate"] + yaw)
+                    modes.append(_ctrv(st_m, t) if yaw != 0.0 else self._rollout(st_m, t))
+                traj = torch.stack(modes, dim=1)
+                probs = (hyp[:, 2] / hyp[:, 2].sum()).expand(B, self.num_modes).clone()
+            return Prediction(trajectories=traj.contiguous().float(), probabilities=probs.float(), expert=self.name)
+
+
+def _ctrv(st: Dict[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
+    speed = st["vel"].norm(dim=-1)[:, None]
+    w = st["yaw_rate"][:, None]
+    th0 = torch.atan2(st["vel"][:, 1], st["vel"][:, 0])[:, None]
+    th0 = torch.where(speed > 0.1, th0, st["heading"][:, None])
+    small = w.abs() < 1e-4
+    w_safe = torch.where(small, torch.ones_like(w), w)
+    x_turn = speed / w_safe * (torch.sin(th0 + w * t) - torch.sin(th0))
+    y_turn = -speed / w_safe * (torch.cos(th0 + w * t) - torch.cos(th0))
+    x_lin = speed * torch.cos(th0) * t
+    y_lin = speed * torch.sin(th0) * t
+    dx = torch.where(small, x_lin, x_turn)
+    dy = torch.where(small, y_lin, y_turn)
+    return st["pos"][:, None, :] + torch.stack([dx, dy], dim=-1)
+
+
+class ConstantVelocity(_KinematicExpert):
+    """``x(t) = x_0 + v_0 t``: velocity and heading held from the last valid observed state."""
+
+    name = "constvel"
+
+    def _rollout(self, st, t):
+        return st["pos"][:, None, :] + st["vel"][:, None, :] * t[..., None]
+
+
+class ConstantAcceleration(_KinematicExpert):
+    """``x(t) = x_0 + v_0 t + ½ a_0 t²`` with the along-track speed clamped at zero."""
+
+    name = "constacc"
+
+    def _rollout(self, st, t):
+        v, a = st["vel"], st["acc"]
+        speed = v.norm(dim=-1, keepdim=True)
+        direction = torch.where(speed > 1e-3, v / speed.clamp(min=1e-3), torch.zeros_like(v))
+        a_long = (a * direction).sum(-1, keepdim=True)
+        # Time until the speed reaches zero under a braking acceleration (inf otherwise).
+        t_stop = torch.where(a_long < -1e-6, speed / (-a_long).clamp(min=1e-6), torch.full_like(speed, float("inf")))
+        te = torch.minimum(t, t_stop)[..., None]  # [B, F, 1]
+        return st["pos"][:, None, :] + v[:, None, :] * te + 0.5 * a[:, None, :] * te**2
+
+
+class ConstantTurnRate(_KinematicExpert):
+    """CTRV: speed and yaw rate held."""
+
+    name = "constturn"
+
+    def _rollout(self, st, t):
+        return _ctrv(st, t)
+
+
+@hookimpl
+def apekit_register_experts(registry) -> None:
+    registry.register_expert("constvel", ConstantVelocity, description="constant velocity (the paper's rule expert)")
+    registry.register_expert("constacc", ConstantAcceleration, description="constant acceleration")
+    registry.register_expert("constturn", ConstantTurnRate, description="constant turn rate and velocity (CTRV)")

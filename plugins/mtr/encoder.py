@@ -1,0 +1,175 @@
+"""MTR's scene encoder: polyline encoders → local-attention transformer → dense future
+prediction of every agent, fused back into the agent tokens.
+
+Input is a UniTraj batch's ``input_dict`` (centre-agent frame, metres). Shapes: B batch,
+N agents, T past steps, R map polylines, P points per polyline, F future steps, D width.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from .layers import PolylineEncoder, build_mlp, knn_neighbors, local_attention, sine_position_embedding
+
+__all__ = ["EncodedScene", "LocalEncoderLayer", "MTREncoder"]
+
+
+@dataclass
+class EncodedScene:
+    """What :class:`MTREncoder` returns.
+
+    Attributes:
+        agent_tokens: [B, N, D] agent features after the transformer and dense-future fusion.
+        agent_valid: [B, N] bool, agents with at least one valid past step.
+        agent_pos: [B, N, 2] agents' last observed x, y (metres).
+        map_tokens: [B, R, D] polyline features after the transformer.
+        map_valid: [B, R] bool, polylines with at least one valid point.
+        map_pos: [B, R, 2] polyline centres (metres).
+        center: [B, D] the centre agent's token (``agent_tokens`` at ``track_index_to_predict``).
+        dense_future: [B, N, F, 4] predicted future x, y (metres), vx, vy (m/s) of every agent.
+    """
+
+    agent_tokens: torch.Tensor
+    agent_valid: torch.Tensor
+    agent_pos: torch.Tensor
+    map_tokens: torch.Tensor
+    map_valid: torch.Tensor
+    map_pos: torch.Tensor
+    center: torch.Tensor
+    dense_future: torch.Tensor
+
+
+class LocalEncoderLayer(nn.Module):
+    """One post-norm transformer layer whose self-attention is restricted to each token's K
+    nearest tokens: ``x = LN(x + Attn_kNN(x + pe, x + pe, x)); x = LN(x + FFN(x))``."""
+
+    def __init__(self, d_model: int, num_heads: int, dropout: float, activation_checkpointing: bool) -> None:
+        super().__init__()
+        if d_model % num_heads != 0:
+            raise ValueError(f"d_model={d_model} is not divisible by num_attn_heads={num_heads}")
+        self.num_heads = num_heads
+        self.activation_checkpointing = activation_checkpointing
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.k_proj = nn.Linear(d_model, d_model)
+        self.v_proj = nn.Linear(d_model, d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.ffn = nn.Sequential(nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Dropout(dropout), nn.Linear(4 * d_model, d_model))
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(
+        self, x: torch.Tensor, pos_embed: torch.Tensor, valid: torch.Tensor, index: torch.Tensor, neighbor_valid: torch.Tensor
+    ) -> torch.Tensor:
+        """``x``, ``pos_embed`` [B, S, D]; ``valid`` [B, S]; ``index``/``neighbor_valid`` [B, S, K]
+        from :func:`knn_neighbors` → [B, S, D] (invalid tokens zero)."""
+        xp = x + pos_embed
+        q, k, v = self.q_proj(xp), self.k_proj(xp), self.v_proj(x)
+        if self.activation_checkpointing and torch.is_grad_enabled():
+            # The gathered [B, S, K, D] keys/values are recomputed in backward instead of stored.
+            attn = checkpoint(local_attention, q, k, v, index, neighbor_valid, self.num_heads, use_reentrant=False)
+        else:
+            attn = local_attention(q, k, v, index, neighbor_valid, self.num_heads)
+        x = self.norm1(x + self.dropout(self.out_proj(attn)))
+        x = self.norm2(x + self.dropout(self.ffn(x)))
+        return x * valid[..., None].to(x.dtype)
+
+
+class MTREncoder(nn.Module):
+    """Agents and map polylines → tokens, local attention over both, dense future of agents.
+
+    Args:
+        num_input_attr_agent: channels of ``obj_trajs`` (18 + T); the validity mask is appended.
+        num_input_attr_map: channels of ``map_polylines`` (29).
+        d_model: D.
+        num_layers: transformer layers.
+        num_heads: attention heads.
+        num_neighbors: K of the local attention.
+        future_len: F of the dense future prediction.
+        agent_mlp_channels / agent_mlp_layers: agent polyline encoder (1 layer before pooling).
+        map_mlp_channels / map_mlp_layers / map_pre_mlp_layers: map polyline encoder.
+        dropout: dropout rate.
+        activation_checkpointing: recompute local attention in backward (saves memory).
+    """
+
+    def __init__(
+        self,
+        *,
+        num_input_attr_agent: int,
+        num_input_attr_map: int,
+        d_model: int,
+        num_layers: int,
+        num_heads: int,
+        num_neighbors: int,
+        future_len: int,
+        agent_mlp_channels: int,
+        agent_mlp_layers: int,
+        map_mlp_channels: int,
+        map_mlp_layers: int,
+        map_pre_mlp_layers: int,
+        dropout: float,
+        activation_checkpointing: bool,
+    ) -> None:
+        super().__init__()
+        self.d_model = d_model
+        self.num_neighbors = num_neighbors
+        self.future_len = future_len
+        self.agent_encoder = PolylineEncoder(num_input_attr_agent + 1, agent_mlp_channels, agent_mlp_layers, 1, d_model)
+        self.map_encoder = PolylineEncoder(num_input_attr_map, map_mlp_channels, map_mlp_layers, map_pre_mlp_layers, d_model)
+        self.layers = nn.ModuleList(
+            LocalEncoderLayer(d_model, num_heads, dropout, activation_checkpointing) for _ in range(num_layers)
+        )
+        self.dense_pos_mlp = build_mlp(d_model, d_model, d_model, 2)
+        self.dense_future_head = build_mlp(2 * d_model, d_model, future_len * 4, 3)
+        self.future_encoder = build_mlp(future_len * 4, d_model, d_model, 2)
+        self.future_fusion = build_mlp(2 * d_model, d_model, d_model, 2)
+        self.future_norm = nn.LayerNorm(d_model)
+
+    def forward(self, d: Mapping[str, Any]) -> EncodedScene:
+        """Encode one batch's ``input_dict`` ``d`` (keys as in the UniTraj batch spec)."""
+        obj = d["obj_trajs"]
+        obj_mask = d["obj_trajs_mask"].bool()
+        roads = d["map_polylines"]
+        road_mask = d["map_polylines_mask"].bool()
+        B, N = obj.shape[:2]
+
+        agent_in = torch.cat([obj, obj_mask[..., None].to(obj.dtype)], dim=-1)
+        agent_tok, agent_valid = self.agent_encoder(agent_in, obj_mask)
+        map_tok, map_valid = self.map_encoder(roads, road_mask)
+        agent_pos = d["obj_trajs_last_pos"][..., :2].to(obj.dtype)
+        map_pos = d["map_polylines_center"][..., :2].to(obj.dtype)
+
+        x = torch.cat([agent_tok, map_tok], dim=1)  # [B, S, D]
+        pos = torch.cat([agent_pos, map_pos], dim=1)
+        valid = torch.cat([agent_valid, map_valid], dim=1)
+        pos_embed = sine_position_embedding(pos, self.d_model)
+        index, neighbor_valid = knn_neighbors(pos, valid, self.num_neighbors)  # once, reused by every layer
+        for layer in self.layers:
+            x = layer(x, pos_embed, valid, index, neighbor_valid)
+        agent_tok, map_tok = x[:, :N], x[:, N:]
+
+        # Dense future of every agent (offsets from its last position), encoded and fused back.
+        dense_in = torch.cat([agent_tok, self.dense_pos_mlp(pos_embed[:, :N])], dim=-1)
+        raw = self.dense_future_head(dense_in).view(B, N, self.future_len, 4)
+        dense_future = torch.cat([raw[..., 0:2] + agent_pos[:, :, None, :], raw[..., 2:4]], dim=-1)
+        future_feat = self.future_encoder(dense_future.flatten(2))
+        fused = self.future_fusion(torch.cat([agent_tok, future_feat], dim=-1))
+        agent_tok = self.future_norm(agent_tok + fused) * agent_valid[..., None].to(x.dtype)
+
+        center_index = d["track_index_to_predict"].long().to(obj.device)
+        center = agent_tok[torch.arange(B, device=obj.device), center_index]
+        return EncodedScene(
+            agent_tokens=agent_tok,
+            agent_valid=agent_valid,
+            agent_pos=agent_pos,
+            map_tokens=map_tok,
+            map_valid=map_valid,
+            map_pos=map_pos,
+            center=center,
+            dense_future=dense_future,
+        )

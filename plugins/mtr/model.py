@@ -1,0 +1,346 @@
+"""The MTR expert (Motion Transformer, Shi et al., NeurIPS 2022) in pure PyTorch, as UniTraj
+configures it, running on CPU and CUDA alike (no custom ops).
+
+``create_mtr(variant="small" | "paper", **overrides)`` builds it; ``MTRExpert(**model.config)``
+rebuilds the same architecture. Configuration keys and their UniTraj (``configs/method/MTR.yaml``)
+equivalents:
+
+=========================  ==========================================================  ========  =======
+key                        UniTraj                                                     small     paper
+=========================  ==========================================================  ========  =======
+``d_model``                ``CONTEXT_ENCODER.D_MODEL`` (also ``MOTION_DECODER.MAP_D_MODEL``)  64   256
+``decoder_d_model``        ``MOTION_DECODER.D_MODEL``                                   64        512
+``num_encoder_layers``     ``CONTEXT_ENCODER.NUM_ATTN_LAYERS``                          2         6
+``num_decoder_layers``     ``MOTION_DECODER.NUM_DECODER_LAYERS``                        2         6
+``num_attn_heads``         ``CONTEXT_ENCODER.NUM_ATTN_HEAD`` / ``MOTION_DECODER.NUM_ATTN_HEAD``  4   8
+``num_attn_neighbors``     ``CONTEXT_ENCODER.NUM_OF_ATTN_NEIGHBORS``                    16        16
+``num_map_neighbors``      ``MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES``                128       128
+``num_intention_points``   ``NUM_QUERY`` (clusters in ``INTENTION_POINTS_FILE``)        64        64
+``num_motion_modes``       ``MOTION_DECODER.NUM_MOTION_MODES`` (= ``num_modes``)        6         6
+``nms_dist_thresh``        ``MOTION_DECODER.NMS_DIST_THRESH`` (metres)                  2.5       2.5
+``future_len``             ``future_len`` (steps at 10 Hz)                              60        80
+``dropout``                ``CONTEXT_ENCODER.DROPOUT_OF_ATTN`` / ``MOTION_DECODER.DROPOUT_OF_ATTN``  0.1  0.1
+``intention_points``       contents of ``INTENTION_POINTS_FILE`` ([Q, 2] list, metres)  fan       fan
+``num_input_attr_agent``   ``CONTEXT_ENCODER.NUM_INPUT_ATTR_AGENT`` (18 + past_len)    39        39
+``num_input_attr_map``     ``CONTEXT_ENCODER.NUM_INPUT_ATTR_MAP`` (map_polylines columns)  29     29
+``agent_mlp_channels``     ``CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT``                 64        256
+``agent_mlp_layers``       ``CONTEXT_ENCODER.NUM_LAYER_IN_MLP_AGENT``                   3         3
+``map_mlp_channels``       ``CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP``                   32        64
+``map_mlp_layers``         ``CONTEXT_ENCODER.NUM_LAYER_IN_MLP_MAP``                     3         5
+``map_pre_mlp_layers``     ``CONTEXT_ENCODER.NUM_LAYER_IN_PRE_MLP_MAP``                 1         3
+``activation_checkpointing``  — (apekit: recompute local attention in backward)        True      True
+``variant``                — (the preset the rest was resolved from)                    "small"   "paper"
+=========================  ==========================================================  ========  =======
+
+The paper preset is MTR's as UniTraj ships it, with the APE paper's 8 s horizon; the agent
+input projection is the 3-layer MLP of width 256 the APE paper states. ``intention_points``
+defaults to :func:`~.intention.default_intention_points` (a documented fan) until
+:meth:`MTRExpert.set_intention_points` installs k-means centres
+(:func:`~.intention.fit_intention_points`). They live in the ``intention_points`` buffer
+(saved in the state dict) and in ``config["intention_points"]``.
+
+Differences from UniTraj's MTR, on purpose: LayerNorm instead of BatchNorm (batch-size
+invariance); one intention set for all agent types (the paper predicts vehicles); no
+velocity regression head; map attention restricted to the polylines nearest each query's
+current endpoint rather than to the 256 nearest the agent plus 128 along the trajectory.
+
+Output modes: ``decode`` always returns the ``num_motion_modes`` modes that endpoint NMS keeps
+from the last layer's Q queries (in training and eval mode alike, so K is constant for the
+router), with probabilities = softmax of the kept logits. The raw Q-query outputs of every layer
+are in ``prediction.extras["layers"]`` (what the loss uses).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Dict, Mapping
+
+import numpy as np
+import torch
+
+from apekit.errors import InvalidValueError, MissingFieldError
+from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
+from apekit.typing import Batch
+
+from .decoder import MTRDecoder, nms_select
+from .encoder import EncodedScene, MTREncoder
+from .intention import default_intention_points
+from .loss import mtr_loss
+
+__all__ = ["PRESETS", "MTRExpert", "create_mtr", "resolve_config"]
+
+_COMMON: Dict[str, Any] = {
+    "num_attn_neighbors": 16,
+    "num_map_neighbors": 128,
+    "num_intention_points": 64,
+    "num_motion_modes": 6,
+    "nms_dist_thresh": 2.5,
+    "dropout": 0.1,
+    "intention_points": None,
+    "num_input_attr_agent": 39,
+    "num_input_attr_map": 29,
+    "agent_mlp_layers": 3,
+    "activation_checkpointing": True,
+}
+
+#: The named configurations ``create_mtr`` starts from.
+PRESETS: Dict[str, Dict[str, Any]] = {
+    "small": {
+        **_COMMON,
+        "d_model": 64,
+        "decoder_d_model": 64,
+        "num_encoder_layers": 2,
+        "num_decoder_layers": 2,
+        "num_attn_heads": 4,
+        "future_len": 60,
+        "agent_mlp_channels": 64,
+        "map_mlp_channels": 32,
+        "map_mlp_layers": 3,
+        "map_pre_mlp_layers": 1,
+    },
+    "paper": {
+        **_COMMON,
+        "d_model": 256,
+        "decoder_d_model": 512,
+        "num_encoder_layers": 6,
+        "num_decoder_layers": 6,
+        "num_attn_heads": 8,
+        "future_len": 80,
+        "agent_mlp_channels": 256,
+        "map_mlp_channels": 64,
+        "map_mlp_layers": 5,
+        "map_pre_mlp_layers": 3,
+    },
+}
+
+_INT_KEYS = (
+    "d_model", "decoder_d_model", "num_encoder_layers", "num_decoder_layers", "num_attn_heads",
+    "num_attn_neighbors", "num_map_neighbors", "num_intention_points", "num_motion_modes", "future_len",
+    "num_input_attr_agent", "num_input_attr_map", "agent_mlp_channels", "agent_mlp_layers",
+    "map_mlp_channels", "map_mlp_layers", "map_pre_mlp_layers",
+)
+
+
+def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None = None) -> Dict[str, Any]:
+    """The full, validated, JSON-able configuration of ``variant`` with ``overrides`` applied.
+
+    ``num_modes`` is accepted as an alias of ``num_motion_modes`` and both are in the result.
+
+    Raises:
+        ValueError: unknown variant, unknown key (named), or an inconsistent value.
+    """
+    if variant not in PRESETS:
+        raise ValueError(f"unknown MTR variant {variant!r}; choose one of {sorted(PRESETS)}")
+    overrides = dict(overrides or {})
+    cfg = copy.deepcopy(PRESETS[variant])
+    if "num_modes" in overrides:
+        alias = overrides.pop("num_modes")
+        if "num_motion_modes" in overrides and int(overrides["num_motion_modes"]) != int(alias):
+            raise ValueError(f"num_modes={alias} contradicts num_motion_modes={overrides['num_motion_modes']}")
+        overrides.setdefault("num_motion_modes", alias)
+    for key, value in overrides.items():
+        if key not in cfg:
+            raise ValueError(f"unknown MTR config key {key!r}; known keys: {sorted(cfg) + ['num_modes', 'variant']}")
+        cfg[key] = value
+    for key in _INT_KEYS:
+        value = cfg[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                or int(value) != value or int(value) < 1:
+            raise ValueError(f"MTR config {key} must be a positive integer, got {value!r}")
+        cfg[key] = int(value)
+    cfg["nms_dist_thresh"] = float(cfg["nms_dist_thresh"])
+    cfg["dropout"] = float(cfg["dropout"])
+    cfg["activation_checkpointing"] = bool(cfg["activation_checkpointing"])
+    if not 0.0 <= cfg["dropout"] < 1.0:
+        raise ValueError(f"MTR config dropout must be in [0, 1), got {cfg['dropout']}")
+    if cfg["nms_dist_thresh"] < 0.0:
+        raise ValueError(f"MTR config nms_dist_thresh must be >= 0 metres, got {cfg['nms_dist_thresh']}")
+    for key in ("d_model", "decoder_d_model"):
+        if cfg[key] % cfg["num_attn_heads"] != 0 or cfg[key] % 4 != 0:
+            raise ValueError(
+                f"MTR config {key}={cfg[key]} must be divisible by 4 and by num_attn_heads={cfg['num_attn_heads']}"
+            )
+    if cfg["num_motion_modes"] > cfg["num_intention_points"]:
+        raise ValueError(
+            f"num_motion_modes={cfg['num_motion_modes']} exceeds num_intention_points={cfg['num_intention_points']}"
+        )
+    if cfg["agent_mlp_layers"] < 2:
+        raise ValueError(f"agent_mlp_layers must be >= 2, got {cfg['agent_mlp_layers']}")
+    if not cfg["map_pre_mlp_layers"] < cfg["map_mlp_layers"]:
+        raise ValueError(
+            f"map_pre_mlp_layers={cfg['map_pre_mlp_layers']} must be < map_mlp_layers={cfg['map_mlp_layers']}"
+        )
+    if cfg["intention_points"] is None:
+        points = default_intention_points(cfg["num_intention_points"], cfg["future_len"])
+    else:
+        points = _check_points(cfg["intention_points"], cfg["num_intention_points"])
+    cfg["intention_points"] = points.astype(np.float32).tolist()
+    cfg["num_modes"] = cfg["num_motion_modes"]
+    cfg["variant"] = variant
+    return cfg
+
+
+def _check_points(points: Any, k: int) -> np.ndarray:
+    arr = np.asarray(points.detach().cpu() if isinstance(points, torch.Tensor) else points, dtype=np.float32)
+    if arr.shape != (k, 2):
+        raise InvalidValueError(
+            f"intention points must have shape [{k}, 2] (num_intention_points={k}), got {list(arr.shape)}",
+            field="intention_points",
+        )
+    if not np.isfinite(arr).all():
+        raise InvalidValueError("intention points hold a non-finite value", field="intention_points")
+    return arr
+
+
+class MTRExpert(DeepExpert):
+    """MTR as an apekit deep expert (see the module docstring for the configuration).
+
+    ``encode`` → :class:`SceneFeatures` with ``center`` [B, d_model] (the centre agent's token
+    after the local-attention encoder and dense-future fusion), ``tokens`` [B, N + R, d_model]
+    (agents then polylines), ``token_mask`` [B, N + R] and ``extras`` holding the
+    :class:`~.encoder.EncodedScene` (``"scene"``) and ``"dense_future"`` [B, N, F, 4].
+
+    ``decode`` → :class:`Prediction` with K = ``num_motion_modes`` NMS-selected modes and
+    ``extras``: ``"layers"`` (per decoder layer ``{"gmm": [B, Q, F, 5], "logits": [B, Q]}``),
+    ``"dense_future"``, ``"selected"`` [B, K] query indices.
+    """
+
+    name = "mtr"
+
+    def __init__(self, variant: str = "small", **overrides: Any) -> None:
+        super().__init__()
+        cfg = resolve_config(variant, overrides)
+        self.config = cfg
+        self.future_len = cfg["future_len"]
+        self.num_modes = cfg["num_motion_modes"]
+        self.encoder = MTREncoder(
+            num_input_attr_agent=cfg["num_input_attr_agent"],
+            num_input_attr_map=cfg["num_input_attr_map"],
+            d_model=cfg["d_model"],
+            num_layers=cfg["num_encoder_layers"],
+            num_heads=cfg["num_attn_heads"],
+            num_neighbors=cfg["num_attn_neighbors"],
+            future_len=cfg["future_len"],
+            agent_mlp_channels=cfg["agent_mlp_channels"],
+            agent_mlp_layers=cfg["agent_mlp_layers"],
+            map_mlp_channels=cfg["map_mlp_channels"],
+            map_mlp_layers=cfg["map_mlp_layers"],
+            map_pre_mlp_layers=cfg["map_pre_mlp_layers"],
+            dropout=cfg["dropout"],
+            activation_checkpointing=cfg["activation_checkpointing"],
+        )
+        self.decoder = MTRDecoder(
+            d_model=cfg["d_model"],
+            decoder_d_model=cfg["decoder_d_model"],
+            num_layers=cfg["num_decoder_layers"],
+            num_heads=cfg["num_attn_heads"],
+            num_map_neighbors=cfg["num_map_neighbors"],
+            future_len=cfg["future_len"],
+            dropout=cfg["dropout"],
+        )
+        self.register_buffer("intention_points", torch.tensor(cfg["intention_points"], dtype=torch.float32))
+        self.register_load_state_dict_post_hook(_sync_intention_config)
+
+    # ------------------------------------------------------------------ intention points
+    def set_intention_points(self, points: Any) -> "MTRExpert":
+        """Install intention points [num_intention_points, 2] (metres), e.g. from
+        :func:`~.intention.fit_intention_points`; updates the buffer and ``config``."""
+        arr = _check_points(points, self.config["num_intention_points"])
+        with torch.no_grad():
+            self.intention_points.copy_(torch.from_numpy(arr))
+        self.config["intention_points"] = arr.tolist()
+        return self
+
+    # ------------------------------------------------------------------ expert API
+    def encode(self, batch: Batch) -> SceneFeatures:
+        d = self._check_batch(batch)
+        scene = self.encoder(d)
+        return SceneFeatures(
+            center=scene.center,
+            tokens=torch.cat([scene.agent_tokens, scene.map_tokens], dim=1),
+            token_mask=torch.cat([scene.agent_valid, scene.map_valid], dim=1),
+            extras={"scene": scene, "dense_future": scene.dense_future},
+        )
+
+    def decode(self, features: SceneFeatures, batch: Batch) -> Prediction:
+        scene: EncodedScene = features.extras["scene"]
+        layers = self.decoder(scene, self.intention_points)
+        last = layers[-1]
+        gmm_all, logits_all = last["gmm"], last["logits"]
+        selected = nms_select(
+            gmm_all[:, :, -1, 0:2], logits_all.softmax(dim=-1), self.config["num_motion_modes"],
+            self.config["nms_dist_thresh"],
+        )  # [B, K]
+        gmm = torch.take_along_dim(gmm_all, selected[:, :, None, None], dim=1)
+        logits = torch.take_along_dim(logits_all, selected, dim=1)
+        return Prediction(
+            trajectories=gmm[..., 0:2],
+            probabilities=logits.softmax(dim=-1),
+            expert=self.name,
+            gmm=gmm,
+            logits=logits,
+            extras={"layers": layers, "dense_future": scene.dense_future, "selected": selected},
+        )
+
+    def loss(self, batch: Batch, prediction: Prediction) -> Dict[str, torch.Tensor]:
+        d = batch["input_dict"]
+        for key in ("center_gt_trajs", "center_gt_trajs_mask", "obj_trajs_future_state", "obj_trajs_future_mask"):
+            if key not in d:
+                raise MissingFieldError("MTR loss needs ground truth", field=f"input_dict.{key}")
+        F = self.config["future_len"]
+        for key in ("center_gt_trajs", "obj_trajs_future_state"):
+            if d[key].shape[-2] != F:
+                raise InvalidValueError(
+                    f"{key} has {d[key].shape[-2]} future steps but the model predicts future_len={F}",
+                    field=f"input_dict.{key}",
+                )
+        if "layers" not in prediction.extras or "dense_future" not in prediction.extras:
+            raise InvalidValueError("prediction lacks MTR's per-layer outputs", field="prediction.extras")
+        return mtr_loss(prediction.extras["layers"], prediction.extras["dense_future"], d, self.intention_points)
+
+    # ------------------------------------------------------------------ helpers
+    _REQUIRED = (
+        "obj_trajs", "obj_trajs_mask", "obj_trajs_last_pos", "map_polylines", "map_polylines_mask",
+        "map_polylines_center", "track_index_to_predict",
+    )
+
+    def _check_batch(self, batch: Batch) -> Mapping[str, Any]:
+        if not isinstance(batch, Mapping) or "input_dict" not in batch:
+            raise MissingFieldError("not a UniTraj batch (no input_dict)", field="input_dict")
+        d = batch["input_dict"]
+        for key in self._REQUIRED:
+            if key not in d:
+                raise MissingFieldError("MTR needs this batch key", field=f"input_dict.{key}")
+        obj, roads = d["obj_trajs"], d["map_polylines"]
+        if obj.dim() != 4 or obj.shape[-1] != self.config["num_input_attr_agent"]:
+            raise InvalidValueError(
+                f"obj_trajs has shape {list(obj.shape)}; the model expects [B, N, T, "
+                f"{self.config['num_input_attr_agent']}] (set num_input_attr_agent = 18 + past_len)",
+                field="input_dict.obj_trajs",
+            )
+        if roads.dim() != 4 or roads.shape[-1] != self.config["num_input_attr_map"]:
+            raise InvalidValueError(
+                f"map_polylines has shape {list(roads.shape)}; the model expects [B, R, P, "
+                f"{self.config['num_input_attr_map']}]",
+                field="input_dict.map_polylines",
+            )
+        if obj.shape[1] < 1 or roads.shape[1] < 1:
+            raise InvalidValueError("MTR needs at least one agent slot and one map polyline slot", field="input_dict")
+        idx = d["track_index_to_predict"]
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= obj.shape[1]):
+            raise InvalidValueError(
+                f"track_index_to_predict out of range [0, {obj.shape[1]})", field="input_dict.track_index_to_predict"
+            )
+        return d
+
+
+def _sync_intention_config(module: MTRExpert, incompatible_keys: Any) -> None:
+    """After ``load_state_dict``, make ``config["intention_points"]`` match the loaded buffer."""
+    module.config["intention_points"] = module.intention_points.detach().cpu().numpy().astype(np.float32).tolist()
+
+
+def create_mtr(variant: str = "small", **overrides: Any) -> MTRExpert:
+    """The MTR expert of preset ``variant`` ("small" trains on 2 CPU cores, "paper" is MTR's
+    configuration with an 80-step horizon), with ``overrides`` applied (unknown keys raise
+    ValueError). ``create_mtr(**model.config)`` rebuilds the same architecture."""
+    return MTRExpert(variant=variant, **overrides)
