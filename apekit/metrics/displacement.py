@@ -112,10 +112,19 @@ def check_all_finite(a: np.ndarray, name: str) -> None:
 
 
 def check_finite_where(a: np.ndarray, mask: NDArrayBool, name: str) -> None:
-    """Like :func:`check_all_finite` but only entries where ``mask`` (broadcast) is True count."""
-    fin = np.isfinite(a)
-    if fin.ndim > mask.ndim:
-        fin = fin.reshape(fin.shape[: mask.ndim] + (-1,)).all(axis=-1)
+    """Like :func:`check_all_finite` but only entries where ``mask`` is True count.
+
+    ``a`` is ``mask.shape`` or ``mask.shape + (C,)`` (e.g. x, y columns).
+    """
+    if a.size == 0:
+        return
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(np.add.reduce(a, axis=None)):
+            return
+    cols = a.reshape(mask.shape + (-1,))
+    fin = np.isfinite(cols[..., 0])
+    for c in range(1, cols.shape[-1]):  # the few trailing columns, not samples
+        fin &= np.isfinite(cols[..., c])
     bad = ~fin & mask
     if bad.any():
         first = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -350,42 +359,66 @@ def waymo_steps(
     )
 
 
+def as_complex(a: NDArrayFloat) -> np.ndarray:
+    """``[..., 2]`` float x, y as ``[...]`` complex x + iy (a view when the layout allows).
+
+    Complex arithmetic lets numpy subtract and take norms of point arrays with contiguous
+    inner loops; ``abs`` of the difference is the L2 error.
+    """
+    ctype = np.complex64 if a.dtype == np.float32 else np.complex128
+    if a.dtype not in (np.float32, np.float64):
+        a = a.astype(np.float64)
+    try:
+        return a.view(ctype)[..., 0]
+    except ValueError:  # last axis not contiguous (a slice of a wider array)
+        return np.ascontiguousarray(a).view(ctype)[..., 0]
+
+
 @dataclass(frozen=True)
 class WaymoPrepared:
-    """The Waymo view of the inputs: kept modes in confidence order, at the 2 Hz points.
+    """The Waymo view of the inputs: the kept modes at the 2 Hz points.
 
     Attributes:
-        order: ``[N, K']`` kept mode indices (K' = min(K, k)), by descending confidence.
-        confidences: ``[N, K']`` raw confidences in that order.
-        pred: ``[N, K', J', 2]`` predictions at the 2 Hz points up to the last measurement.
-        gt: ``[N, J', 2]`` ground truth there; ``valid``: ``[N, J']``.
-        dist: ``[N, K', J']`` L2 errors (metres).
+        modes: ``[N, K']`` kept mode indices (K' = min(K, k): the first K' by descending
+            confidence, stable); arrays below follow this mode order, which is the input order
+            when no mode had to be dropped (sort ``confidences`` to get the ranking).
+        confidences: ``[N, K']`` raw confidences of the kept modes.
+        dist: ``[N, K', J']`` L2 errors (metres) at the 2 Hz points up to the last measurement.
+        valid: ``[N, J']`` ground-truth validity there.
+        diff: ``[N, K', S]`` complex prediction − ground truth at the measurement points
+            (real: x, imaginary: y, metres).
         steps: the :class:`WaymoSteps` used.
     """
 
-    order: NDArrayInt
+    modes: NDArrayInt
     confidences: NDArrayFloat
-    pred: NDArrayFloat
-    gt: NDArrayFloat
-    valid: NDArrayBool
     dist: NDArrayFloat
+    valid: NDArrayBool
+    diff: np.ndarray
     steps: WaymoSteps
 
 
 def prepare_waymo(inputs: TrajectoryInputs, k: int = 6, dt_s: float = DEFAULT_DT_S) -> WaymoPrepared:
-    """Select and reorder modes, subsample to 2 Hz and compute the L2 errors once."""
+    """Select the kept modes, subsample to 2 Hz and compute the errors once."""
     steps = waymo_steps(inputs.future_len, dt_s)
-    order = sort_modes(inputs.probs, k)
-    conf = np.take_along_axis(inputs.probs, order, axis=1)
+    N, K = inputs.num_samples, inputs.num_modes
     last = int(steps.measurement_points.max()) + 1 if steps.measurement_points.size else 0
     pidx = steps.point_index[:last]
-    # Gather the kept modes at the needed 2 Hz points only (never copy the full 10 Hz array).
-    pred = inputs.pred[np.arange(inputs.num_samples)[:, None, None], order[:, :, None], pidx[None, None, :]]
-    gt = inputs.gt[:, pidx]
-    valid = inputs.valid[:, pidx]
-    diff = pred - gt[:, None]
-    dist = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
-    return WaymoPrepared(order, conf, pred, gt, valid, dist, steps)
+    pc = as_complex(inputs.pred)  # [N, K, F]
+    gc = as_complex(inputs.gt)[:, pidx]  # [N, J']
+    stride = int(pidx[0]) + 1 if last else 1
+    sub = pc[:, :, stride - 1 : stride * last : stride]  # [N, K, J'] strided view, no copy
+    if K <= k:
+        modes = np.broadcast_to(np.arange(K), (N, K))
+        conf = inputs.probs
+    else:  # keep the k most confident modes (Waymo scores the first k submitted)
+        modes = sort_modes(inputs.probs, k)
+        conf = np.take_along_axis(inputs.probs, modes, axis=1)
+        sub = np.take_along_axis(sub, modes[:, :, None], axis=1)
+    diff = sub - gc[:, None, :]
+    dist = np.abs(diff)
+    pts = steps.measurement_points
+    return WaymoPrepared(modes, conf, dist, inputs.valid[:, pidx], diff[:, :, pts], steps)
 
 
 def waymo_ade_fde(prep: WaymoPrepared) -> Tuple[NDArrayFloat, NDArrayFloat]:
@@ -396,19 +429,20 @@ def waymo_ade_fde(prep: WaymoPrepared) -> Tuple[NDArrayFloat, NDArrayFloat]:
     the error at s, defined only where the ground truth is valid exactly there.
     """
     pts = prep.steps.measurement_points
-    n = prep.dist.shape[0]
-    if pts.size == 0 or prep.dist.shape[1] == 0:
-        nan = np.full((n, pts.size), np.nan)
+    N, K, J = prep.dist.shape
+    if pts.size == 0:
+        nan = np.full((N, 0), np.nan)
         return nan, nan.copy()
     # np.where, not a product: ground truth may be NaN at invalid steps.
-    masked = np.where(prep.valid[:, None, :], prep.dist, 0.0)
-    csum = np.cumsum(masked, axis=2)[:, :, pts]  # [N, K', S]
-    ccnt = np.cumsum(prep.valid, axis=1)[:, pts]  # [N, S]
-    min_sum = csum.min(axis=1)  # the count is shared by all modes: min of sums = min of means
+    masked = np.where(prep.valid[:, None, :], prep.dist, 0.0).astype(np.float64)
+    upto = (np.arange(J)[:, None] <= pts[None, :]).astype(np.float64)  # [J', S]
+    sums = (masked.reshape(N * K, J) @ upto).reshape(N, K, -1)  # error sums up to each step
+    cnt = prep.valid.astype(np.float64) @ upto  # [N, S], shared by all modes
+    min_sum = sums.min(axis=1)  # same count for every mode: min of sums = min of means
     with np.errstate(invalid="ignore", divide="ignore"):
-        ade = np.where(ccnt > 0, min_sum / ccnt, np.nan)
+        ade = np.where(cnt > 0, min_sum / cnt, np.nan)
     fde = np.where(prep.valid[:, pts], prep.dist[:, :, pts].min(axis=1), np.nan)
-    return ade.astype(np.float64), fde.astype(np.float64)
+    return ade, fde.astype(np.float64)
 
 
 def waymo_aggregate(
@@ -502,19 +536,20 @@ def select_av2(inputs: TrajectoryInputs, k: int = 6) -> Av2Selection:
             field="probabilities",
         )
     p = p / total
-    n_idx = np.arange(inputs.num_samples)
-    last = inputs.pred[n_idx[:, None], order, -1].astype(np.float64)  # [N, K', 2]
-    d = last - inputs.gt[:, None, -1].astype(np.float64)
-    fde = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+    N, K, F = inputs.pred.shape[:3]
+    n_idx = np.arange(N)
+    pc = as_complex(inputs.pred)  # [N, K, F]
+    gc = as_complex(inputs.gt)  # [N, F]
+    last = np.take_along_axis(pc[:, :, -1], order, axis=1)  # [N, K']
+    fde = np.abs(last.astype(np.complex128) - gc[:, -1:].astype(np.complex128))
     best = np.argmin(fde, axis=1)  # first minimum: the more probable mode wins ties
     best_mode = order[n_idx, best]
     final_valid = inputs.valid[:, -1].copy()
     min_fde = np.where(final_valid, fde[n_idx, best], np.nan)
-    traj = inputs.pred[n_idx, best_mode].astype(np.float64)  # [N, F, 2], k* only
-    e = traj - inputs.gt
-    err = np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2)
+    traj = np.take(pc.reshape(N * K, F), n_idx * K + best_mode, axis=0)  # [N, F], k* only
+    err = np.abs(traj - gc)
     vcount = inputs.valid.sum(axis=1)
-    ade = np.where(inputs.valid, err, 0.0).sum(axis=1) / np.maximum(vcount, 1)
+    ade = np.where(inputs.valid, err, 0.0).sum(axis=1, dtype=np.float64) / np.maximum(vcount, 1)
     min_ade = np.where(final_valid, ade, np.nan)
     p_best = p[n_idx, best]
     return Av2Selection(order, p, fde, best, best_mode, final_valid, min_fde, min_ade, p_best)

@@ -161,7 +161,7 @@ def waymo_map_from_hits(
     """mAP and Soft mAP from per-mode hit tests.
 
     Args:
-        confidences: ``[N, K']`` raw confidences, modes in descending-confidence order.
+        confidences: ``[N, K']`` raw confidences of the kept modes (any mode order).
         hits: ``[N, K', S]`` miss-box hits in the same mode order.
         measured: ``[N, S]`` True where the ground truth is valid at τ(s).
         bucket: ``[N]`` mAP bucket 0–7 (right U-turns already binned), −1 to leave out.
@@ -175,18 +175,24 @@ def waymo_map_from_hits(
     S = measured.shape[1]
     T, B = len(WAYMO_OBJECT_TYPES), NUM_TRAJECTORY_TYPES
     G0 = T * B
+    # Modes by descending confidence (stable), then the first hit of each sample and step.
+    rank = np.argsort(-confidences, axis=1, kind="stable")
+    confidences = np.take_along_axis(confidences, rank, axis=1)
+    hits = np.take_along_axis(hits, rank[:, :, None], axis=1)
+    first_hit = hits & (np.cumsum(hits, axis=1) == 1)
     eligible = (type_idx >= 0) & (bucket >= 0)
     obj_group = np.where(eligible, type_idx * B + bucket, -1)
-    first_hit = hits & (np.cumsum(hits, axis=1) == 1)
 
-    # One step-independent sort of the eligible (sample, mode) pairs by (group, -confidence).
-    e_obj = np.flatnonzero(eligible)
-    obj = np.repeat(e_obj, K)
-    mode = np.tile(np.arange(K), e_obj.size)
-    conf = confidences[obj, mode]
-    grp = obj_group[obj]
-    order = np.lexsort((-conf, grp))
-    obj, mode, conf, grp = obj[order], mode[order], conf[order], grp[order]
+    # One step-independent sort of the eligible (sample, mode) pairs by (group, -confidence):
+    # any sort by confidence, then a stable (radix) sort by the small group id.
+    flat_group = np.repeat(obj_group, K)
+    elig = np.flatnonzero(flat_group >= 0)
+    conf = confidences.reshape(-1)[elig]
+    o1 = np.argsort(-conf)
+    o2 = np.argsort(flat_group[elig][o1].astype(np.int16), kind="stable")
+    order = elig[o1[o2]]
+    grp = flat_group[order]
+    conf = conf[o1[o2]]
     run = np.cumsum(_segment_starts(grp) | _segment_starts(conf)) - 1  # tie runs
     n_runs = int(run[-1]) + 1 if run.size else 0
 
@@ -194,9 +200,9 @@ def waymo_map_from_hits(
     s_off = np.arange(S)[:, None]
     grp_s = (s_off * G0 + grp[None, :]).ravel()
     run_s = (s_off * max(n_runs, 1) + run[None, :]).ravel()
-    meas_s = measured[obj].T.ravel()
-    hit_s = hits[obj, mode].T.ravel()
-    first_s = first_hit[obj, mode].T.ravel()
+    meas_s = np.take(measured, order // K, axis=0).T.ravel()
+    hit_s = np.take(hits.reshape(N * K, S), order, axis=0).T.ravel()
+    first_s = np.take(first_hit.reshape(N * K, S), order, axis=0).T.ravel()
 
     n_gt_flat = np.zeros(S * G0)
     m_obj = measured & eligible[:, None]

@@ -59,24 +59,25 @@ def speed_scale(speed_mps: Any) -> NDArrayFloat:
     return np.where(v < SPEED_LOWER_MPS, SCALE_LOWER, np.where(v > SPEED_UPPER_MPS, SCALE_UPPER, mid))
 
 
-def lat_lon_errors(
-    pred_xy: NDArrayFloat, gt_xy: NDArrayFloat, gt_heading: NDArrayFloat
-) -> Tuple[NDArrayFloat, NDArrayFloat]:
+def lat_lon_errors(diff: np.ndarray, gt_heading: NDArrayFloat) -> Tuple[NDArrayFloat, NDArrayFloat]:
     """Lateral and longitudinal errors in the ground-truth heading frame.
 
     Args:
-        pred_xy: ``[N, K, S, 2]`` predictions at the measurement steps (metres).
-        gt_xy: ``[N, S, 2]`` ground truth there; gt_heading: ``[N, S]`` radians.
+        diff: ``[N, K, S]`` complex prediction − ground truth (real x, imaginary y, metres),
+            or ``[N, K, S, 2]`` float.
+        gt_heading: ``[N, S]`` ground-truth headings (radians).
 
     Returns:
-        (lat, lon), each ``[N, K, S]`` metres.
+        (lat, lon), each ``[N, K, S]`` metres: lon = dx cos θ + dy sin θ,
+        lat = −dx sin θ + dy cos θ.
     """
-    d = pred_xy.astype(np.float64) - gt_xy[:, None].astype(np.float64)
+    if np.iscomplexobj(diff):
+        dx, dy = diff.real.astype(np.float64), diff.imag.astype(np.float64)
+    else:
+        dx, dy = diff[..., 0].astype(np.float64), diff[..., 1].astype(np.float64)
     c = np.cos(gt_heading)[:, None]
     s = np.sin(gt_heading)[:, None]
-    lon = d[..., 0] * c + d[..., 1] * s
-    lat = -d[..., 0] * s + d[..., 1] * c
-    return lat, lon
+    return -dx * s + dy * c, dx * c + dy * s
 
 
 def waymo_thresholds(times_s: Tuple[float, ...]) -> Tuple[NDArrayFloat, NDArrayFloat]:
@@ -116,7 +117,7 @@ def validate_miss_box_inputs(
 
 
 def waymo_hits(prep: WaymoPrepared, gt_heading: NDArrayFloat, speed_mps: NDArrayFloat) -> NDArrayBool:
-    """``[N, K', S]`` True where a kept mode (confidence order) is inside the miss box at τ(s).
+    """``[N, K', S]`` True where a kept mode (``prep.modes`` order) is inside the miss box at τ(s).
 
     Entries at steps where the ground truth is invalid are False (the caller skips them).
     """
@@ -125,7 +126,7 @@ def waymo_hits(prep: WaymoPrepared, gt_heading: NDArrayFloat, speed_mps: NDArray
     heading = gt_heading[:, prep.steps.future_index]
     valid = prep.valid[:, pts]
     heading = np.where(valid, heading, 0.0)
-    lat, lon = lat_lon_errors(prep.pred[:, :, pts], prep.gt[:, pts], heading)
+    lat, lon = lat_lon_errors(prep.diff, heading)
     scale = speed_scale(speed_mps)[:, None, None]
     hit = (np.abs(lat) <= scale * lat_thr) & (np.abs(lon) <= scale * lon_thr)
     return hit & valid[:, None, :]

@@ -79,7 +79,8 @@ def nms_select(endpoints: torch.Tensor, scores: torch.Tensor, num_modes: int, di
 
 class GMMHead(nn.Module):
     """Per query: a Gaussian per future step ``[F, 5]`` (μx, μy, log σx, log σy, ρ) and a score
-    logit. log σ is clamped to :data:`LOG_STD_RANGE`, ρ = :data:`RHO_LIMIT` · tanh."""
+    logit. μ is a learned offset from the query's anchor path; log σ is clamped to
+    :data:`LOG_STD_RANGE`, ρ = :data:`RHO_LIMIT` · tanh."""
 
     def __init__(self, dim: int, future_len: int) -> None:
         super().__init__()
@@ -87,13 +88,13 @@ class GMMHead(nn.Module):
         self.reg = build_mlp(dim, dim, future_len * 5, 3, norm=True)
         self.cls = build_mlp(dim, dim, 1, 3, norm=True)
 
-    def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """``x`` [B, Q, E] → (gmm [B, Q, F, 5], logits [B, Q])."""
+    def forward(self, x: torch.Tensor, anchor: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``x`` [B, Q, E], ``anchor`` [B, Q, F, 2] (metres) → (gmm [B, Q, F, 5], logits [B, Q])."""
         B, Q, _ = x.shape
         raw = self.reg(x).view(B, Q, self.future_len, 5)
         log_std = raw[..., 2:4].clamp(*LOG_STD_RANGE)
         rho = RHO_LIMIT * torch.tanh(raw[..., 4:5])
-        gmm = torch.cat([raw[..., 0:2], log_std, rho], dim=-1)
+        gmm = torch.cat([anchor + raw[..., 0:2], log_std, rho], dim=-1)
         return gmm, self.cls(x).squeeze(-1)
 
 
@@ -154,6 +155,12 @@ class MTRDecoder(nn.Module):
     (detached) from the previous layer's prediction; it also picks the ``num_map_neighbors``
     polylines each query may attend to.
 
+    Each query's μ is regressed as an offset from its anchor path, the constant-speed straight
+    line from the origin to its intention point (``anchor_t = (t + 1) / F · intention``). MTR
+    regresses μ directly; with the offset, the queries that are not the positive one of a sample
+    still point towards their own intention (distinct modes from the start of training) and the
+    initial NLL is far smaller.
+
     Map attention is computed densely over the R polylines with a per-query mask of the nearest
     ``num_map_neighbors`` (exactly equivalent to gathering them, and cheaper here because the
     [B, H, Q, R] score tensor is smaller than gathered [B, Q, k, D] keys and values).
@@ -181,6 +188,7 @@ class MTRDecoder(nn.Module):
         self.dynamic_query_mlp = build_mlp(E, E, E, 2)
         self.layers = nn.ModuleList(MTRDecoderLayer(E, d_model, num_heads, dropout) for _ in range(num_layers))
         self.heads = nn.ModuleList(GMMHead(E, future_len) for _ in range(num_layers))
+        self.future_len = future_len
 
     def forward(self, scene: EncodedScene, intention_points: torch.Tensor) -> List[Dict[str, torch.Tensor]]:
         """``scene`` from the encoder, ``intention_points`` [Q, 2] → one dict per layer with
@@ -190,13 +198,18 @@ class MTRDecoder(nn.Module):
         intention = intention_points.to(dtype)[None].expand(B, -1, -1)  # [B, Q, 2]
         static_embed = self.static_query_mlp(sine_position_embedding(intention, self.dim))
         center = self.center_proj(scene.center)
-        content = center[:, None, :].expand(-1, intention.shape[1], -1)
+        # Each query's content starts as centre agent + its own intention embedding, so queries
+        # differ from the first layer on (with MTR's zero start they differ only through attention
+        # weights, which left them nearly identical after init in our small CPU configurations).
+        content = center[:, None, :] + static_embed
 
         agent_values = self.agent_proj(scene.agent_tokens)
         agent_keys = agent_values + sine_position_embedding(scene.agent_pos, self.dim)
         map_values = scene.map_tokens
         map_keys = map_values + sine_position_embedding(scene.map_pos, self.map_dim)
 
+        frac = torch.arange(1, self.future_len + 1, device=intention.device, dtype=dtype) / self.future_len
+        anchor = intention[:, :, None, :] * frac[:, None]  # [B, Q, F, 2]
         endpoint = intention
         outputs: List[Dict[str, torch.Tensor]] = []
         for layer, head in zip(self.layers, self.heads):
@@ -206,7 +219,7 @@ class MTRDecoder(nn.Module):
                 content, static_embed, dynamic_embed, center,
                 agent_keys, agent_values, scene.agent_valid, map_keys, map_values, map_mask,
             )
-            gmm, logits = head(content)
+            gmm, logits = head(content, anchor)
             outputs.append({"gmm": gmm, "logits": logits})
             endpoint = gmm[:, :, -1, 0:2].detach()
         return outputs

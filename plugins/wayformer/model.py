@@ -9,8 +9,9 @@ Pipeline (shapes for batch B, N agents, T past steps, R polylines of P points, w
    a learned per-step vector, which the time embedding already is, and dropping them lets a
    model built for ``past_len`` take shorter histories). Learned embeddings are added: time
    step ``[past_len, D]`` (right-aligned: the current step always uses the last row), agent
-   index ``[max_num_agents, D]`` and point index along its polyline
-   ``[max_points_per_lane, D]``. Agent tokens ``[B, N, T, D]``; map tokens ``[B, R*P, D]``.
+   index ``[max_num_agents, D]`` and point index along its polyline (a one-hot of width
+   ``max_points_per_lane`` fed to the map MLP, whose first-layer columns are the embedding
+   table). Agent tokens ``[B, N, T, D]``; map tokens ``[B, R*P, D]``.
 2. **Factorised time/agent attention** (``factorized_time_agent``, default True): on the agent
    tokens only, ``num_factorized_layers`` × (self-attention along time within each agent, then
    along agents within each time step). With the flag off this stage is skipped and the
@@ -236,10 +237,14 @@ class WayformerExpert(DeepExpert):
         n_in = NUM_AGENT_STATIC_FEATURES
         self.center_proj = MLP(n_in, d, cfg["input_mlp_layers"])
         self.agent_proj = MLP(n_in, d, cfg["input_mlp_layers"])
-        self.map_proj = MLP(cfg["num_map_feature"], d, cfg["input_mlp_layers"])
+        # the map MLP also reads a one-hot of the point's index along its polyline: its first
+        # layer's weight columns are the point-index embedding table (cheaper than gathering
+        # and adding a [B, L, D] embedding on ~10^4 tokens per sample)
+        self.map_proj = MLP(
+            cfg["num_map_feature"] + cfg["max_points_per_lane"], d, cfg["input_mlp_layers"]
+        )
         self.time_embedding = nn.Parameter(torch.randn(cfg["past_len"], d) * 0.02)
         self.agent_embedding = nn.Parameter(torch.randn(cfg["max_num_agents"], d) * 0.02)
-        self.point_embedding = nn.Parameter(torch.randn(cfg["max_points_per_lane"], d) * 0.02)
 
         self.factorized = nn.ModuleList(
             [TimeAgentBlock(d, heads, ffn, drop) for _ in range(cfg["num_factorized_layers"])]
@@ -319,8 +324,8 @@ class WayformerExpert(DeepExpert):
         flat_mask = mask.reshape(b, r * p)
         index, valid = compact_valid(flat_mask)
         pts = torch.take_along_dim(roads.reshape(b, r * p, c), index[..., None], dim=1)
-        tokens = self.map_proj(pts) + self.point_embedding[index % p]
-        return tokens, valid
+        point_onehot = F.one_hot(index % p, self.config["max_points_per_lane"]).to(pts.dtype)
+        return self.map_proj(torch.cat([pts, point_onehot], dim=-1)), valid
 
     # ------------------------------------------------------------------ expert API
     def encode(self, batch: Batch) -> SceneFeatures:

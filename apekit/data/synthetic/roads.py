@@ -107,7 +107,7 @@ class PolylineSet:
     @staticmethod
     def from_points(points_m: NDArrayFloat, counts: NDArrayInt) -> "PolylineSet":
         """Build from ``[P, 2]`` flattened points and ``[K]`` per-polyline counts (each >= 2)."""
-        points_m = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+        points_m = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 2)
         counts = np.asarray(counts, dtype=np.int64).reshape(-1)
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         p = points_m.shape[0]
@@ -115,23 +115,27 @@ class PolylineSet:
             z = np.zeros(0)
             return PolylineSet(np.zeros((0, 2)), offsets, z, z, np.zeros(len(counts)),
                                np.zeros(len(counts)), z)
-        owner = np.repeat(np.arange(len(counts)), counts)
-        step = np.diff(points_m, axis=0)  # [P-1, 2]
-        seg = np.hypot(step[:, 0], step[:, 1])
-        same = owner[1:] == owner[:-1]
-        seg = np.where(same, np.maximum(seg, 1e-6), 0.0)
+        dx = np.diff(points_m[:, 0])
+        dy = np.diff(points_m[:, 1])
+        joints = offsets[1:-1] - 1  # steps that cross from one polyline to the next
+        dx[joints] = 0.0
+        dy[joints] = 0.0
+        seg = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-6)
+        seg[joints] = 0.0
         cum = np.concatenate([[0.0], np.cumsum(seg)])
-        arc = cum - cum[offsets[:-1]][owner]
+        arc = cum - np.repeat(cum[offsets[:-1]], counts)
         length = arc[offsets[1:] - 1]
         base = np.concatenate([[0.0], np.cumsum(length + _GLOBAL_GAP_M)[:-1]])
-        # Tangent: forward difference plus backward difference, where each exists in-polyline.
-        fwd = np.zeros_like(points_m)
-        bwd = np.zeros_like(points_m)
-        fwd[:-1] = np.where(same[:, None], step, 0.0)
-        bwd[1:] = np.where(same[:, None], step, 0.0)
-        tan = fwd + bwd
-        heading = np.arctan2(tan[:, 1], tan[:, 0])
-        return PolylineSet(points_m, offsets, arc, heading, length, base, base[owner] + arc)
+        # Tangent: forward plus backward difference, where each exists inside the polyline.
+        tx = np.zeros(p)
+        ty = np.zeros(p)
+        tx[:-1] += dx
+        tx[1:] += dx
+        ty[:-1] += dy
+        ty[1:] += dy
+        heading = np.arctan2(ty, tx)
+        return PolylineSet(points_m, offsets, arc, heading, length, base,
+                           np.repeat(base, counts) + arc)
 
     def locate(self, k: NDArrayInt, s_m: NDArrayFloat) -> Tuple[NDArrayFloat, NDArrayFloat]:
         """Position ``[..., 2]`` and heading ``[...]`` at arc length ``s_m`` along polyline ``k``.
@@ -203,8 +207,11 @@ def sample_beziers(ctrl: NDArrayFloat, spacing_m: float) -> Tuple[NDArrayFloat, 
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     u = (np.arange(owner.shape[0]) - starts[owner]) / (counts[owner] - 1)
     v = 1.0 - u
-    basis = np.stack([v**3, 3 * u * v**2, 3 * u**2 * v, u**3], axis=-1)  # [P, 4]
-    pts = np.einsum("pk,pkd->pd", basis, ctrl[owner])
+    basis = (v * v * v, 3.0 * u * v * v, 3.0 * u * u * v, u * u * u)
+    pts = np.zeros((owner.shape[0], 2))
+    for j in range(4):  # the four control points
+        pts[:, 0] += basis[j] * ctrl[:, j, 0][owner]
+        pts[:, 1] += basis[j] * ctrl[:, j, 1][owner]
     return pts, counts
 
 
@@ -267,10 +274,16 @@ def offset_polylines(ref: PolylineSet, which: NDArrayInt, offset_m: NDArrayFloat
     local = np.arange(owner.shape[0]) - np.concatenate([[0], np.cumsum(counts)[:-1]])[owner]
     idx_in = np.where(reverse[owner], stop[owner] - local, start[owner] + local)
     idx = ref.offsets[which][owner] + idx_in
-    h = ref.heading_rad[idx]
-    right = np.stack([np.sin(h), -np.cos(h)], axis=-1)
-    sign = np.where(reverse, -1.0, 1.0)[owner]
-    pts = ref.points_m[idx] + (sign * offset_m[owner])[:, None] * right
+    used = np.zeros(ref.points_m.shape[0], bool)
+    used[idx] = True
+    cos_h = np.zeros(used.shape[0])
+    sin_h = np.zeros(used.shape[0])
+    cos_h[used] = np.cos(ref.heading_rad[used])
+    sin_h[used] = np.sin(ref.heading_rad[used])
+    off = (np.where(reverse, -1.0, 1.0) * offset_m)[owner]
+    pts = np.empty((idx.shape[0], 2))
+    pts[:, 0] = ref.points_m[:, 0][idx] + off * sin_h[idx]  # right normal = (sin h, -cos h)
+    pts[:, 1] = ref.points_m[:, 1][idx] - off * cos_h[idx]
     return pts, counts
 
 
