@@ -102,30 +102,39 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     src = win[:, 0].copy()
     src[~valid[:, 0]] = 0.0
 
-    # ---- map [B, R, P, 29]
+    # ---- map [B, R, P, 29]: one batched rotation, then three 3-wide writes and a one-hot scatter
     road = np.asarray(a["sample_road_rows"][ids], dtype=np.int64)
     road_ok = road >= 0
-    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0)
-    pts = np.asarray(a["segment_points"][seg.reshape(-1)]).reshape(road.shape + a["segment_points"].shape[1:])
-    P = pts.shape[2]
-    pmask = np.asarray(a["segment_valid"][seg.reshape(-1)]).reshape(road.shape + (P,)) & road_ok[..., None]
-    prev0 = np.asarray(a["segment_prev"][seg.reshape(-1)]).reshape(road.shape + (3,))
-    prev = np.concatenate([prev0[:, :, None], pts[:, :, :-1]], axis=2)
-    px, py = _rotate(pts[..., 0] - cx, pts[..., 1] - cy, cos, sin)  # [B,1,1] broadcasts
-    qx, qy = _rotate(prev[..., 0] - cx, prev[..., 1] - cy, cos, sin)
-    pz, qz = pts[..., 2] - cz, prev[..., 2] - cz
-    dx, dy, dz = px - qx, py - qy, pz - qz
-    norm = np.sqrt(dx * dx + dy * dy + dz * dz)
-    inv = np.where(norm > 1e-6, 1.0 / np.maximum(norm, 1e-6), 0.0)
-    mp = np.zeros(road.shape + (P, 9 + NUM_MAP_FEATURE_TYPES), np.float32)
-    mm = pmask.astype(np.float32)
-    for col, arr in enumerate((px, py, pz, dx * inv, dy * inv, dz * inv, qx, qy, qz)):
-        mp[..., col] = arr * mm
-    stype = a["segment_type"][seg.reshape(-1)].reshape(road.shape).astype(np.int64)
-    b_i, r_i, p_i = np.nonzero(pmask)
-    mp[b_i, r_i, p_i, 9 + stype[b_i, r_i]] = 1.0
-    cnt = mm.sum(axis=2, keepdims=True)
-    mcenter = mp[..., :3].sum(axis=2) / np.maximum(cnt, 1.0)
+    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0).reshape(-1)
+    R = road.shape[1]
+    P = a["segment_points"].shape[1]
+    pmask = np.asarray(a["segment_valid"][seg]).reshape(B, R, P) & road_ok[..., None]
+    rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
+    ch0, sh0 = np.cos(center_world[:, 6]), np.sin(center_world[:, 6])
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
+    origin = center_world[:, None, 0:3]
+    pts = np.asarray(a["segment_points"][seg]).reshape(B, R * P, 3)
+    local = np.matmul(pts - origin, rot).reshape(B, R, P, 3)
+    prev0 = np.matmul(np.asarray(a["segment_prev"][seg]).reshape(B, R, 3) - origin, rot)
+    mm = pmask.astype(np.float32)[..., None]
+    local *= mm
+    prev = np.empty_like(local)
+    prev[:, :, 0] = prev0
+    prev[:, :, 1:] = local[:, :, :-1]
+    prev *= mm
+    direction = local - prev
+    dx, dy, dz = direction[..., 0], direction[..., 1], direction[..., 2]
+    norm = np.sqrt(dx * dx + dy * dy + dz * dz)[..., None]
+    direction /= np.where(norm > 1e-6, norm, np.inf)
+    mp = np.zeros((B, R, P, 9 + NUM_MAP_FEATURE_TYPES), np.float32)
+    mp[..., 0:3] = local
+    mp[..., 3:6] = direction
+    mp[..., 6:9] = prev
+    stype = a["segment_type"][seg].reshape(B, R).astype(np.int64)
+    flat_valid = np.flatnonzero(pmask)
+    mp.reshape(-1, mp.shape[-1])[flat_valid, 9 + np.repeat(stype.reshape(-1), P)[flat_valid]] = 1.0
+    # Mean of the valid points = the stored world-frame segment centre, rotated.
+    mcenter = np.matmul(np.asarray(a["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
 
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]

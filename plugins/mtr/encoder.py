@@ -16,7 +16,36 @@ from torch.utils.checkpoint import checkpoint
 
 from .layers import PolylineEncoder, build_mlp, knn_neighbors, local_attention, sine_position_embedding
 
-__all__ = ["EncodedScene", "LocalEncoderLayer", "MTREncoder"]
+__all__ = ["EncodedScene", "LocalEncoderLayer", "MTREncoder", "constant_velocity_rollout"]
+
+#: Step length assumed when a batch has no ``dt_s`` (UniTraj's 10 Hz).
+DEFAULT_DT_S = 0.1
+
+
+def constant_velocity_rollout(
+    d: Mapping[str, Any], agent_pos: torch.Tensor, agent_valid: torch.Tensor, future_len: int
+) -> torch.Tensor:
+    """[B, N, F, 4] x, y, vx, vy of every agent moving on at its last observed velocity.
+
+    The velocity is ``obj_trajs[..., 14+T:16+T]`` at the agent's last valid step (the UniTraj
+    layout, used only when ``obj_trajs`` has 18 + T columns; otherwise the velocity is zero); the
+    step length is the batch's ``dt_s`` [B] when present, else :data:`DEFAULT_DT_S`. Invalid agents
+    get zeros. This is the prior the dense-future head predicts a residual from.
+    """
+    obj = d["obj_trajs"]
+    mask = d["obj_trajs_mask"].bool()
+    B, N, T, C = obj.shape
+    vel = obj.new_zeros(B, N, 2)
+    if C == 18 + T:
+        steps = torch.arange(1, T + 1, device=obj.device)
+        last = (mask.long() * steps).argmax(dim=-1)  # [B, N]
+        vel = obj[..., 14 + T : 16 + T].gather(2, last[:, :, None, None].expand(B, N, 1, 2)).squeeze(2)
+    vel = vel * agent_valid[..., None].to(obj.dtype)
+    dt = d.get("dt_s")
+    dt = obj.new_full((B,), DEFAULT_DT_S) if dt is None else torch.as_tensor(dt, dtype=obj.dtype, device=obj.device)
+    t = torch.arange(1, future_len + 1, device=obj.device, dtype=obj.dtype)[None, :] * dt.reshape(-1, 1)  # [B, F]
+    xy = agent_pos[:, :, None, :] * agent_valid[..., None, None].to(obj.dtype) + vel[:, :, None, :] * t[:, None, :, None]
+    return torch.cat([xy, vel[:, :, None, :].expand(B, N, future_len, 2)], dim=-1)
 
 
 @dataclass
@@ -153,10 +182,11 @@ class MTREncoder(nn.Module):
             x = layer(x, pos_embed, valid, index, neighbor_valid)
         agent_tok, map_tok = x[:, :N], x[:, N:]
 
-        # Dense future of every agent (offsets from its last position), encoded and fused back.
+        # Dense future of every agent (offsets from its constant-velocity rollout), encoded and
+        # fused back into the agent tokens.
         dense_in = torch.cat([agent_tok, self.dense_pos_mlp(pos_embed[:, :N])], dim=-1)
         raw = self.dense_future_head(dense_in).view(B, N, self.future_len, 4)
-        dense_future = torch.cat([raw[..., 0:2] + agent_pos[:, :, None, :], raw[..., 2:4]], dim=-1)
+        dense_future = raw + constant_velocity_rollout(d, agent_pos, agent_valid, self.future_len)
         future_feat = self.future_encoder(dense_future.flatten(2))
         fused = self.future_fusion(torch.cat([agent_tok, future_feat], dim=-1))
         agent_tok = self.future_norm(agent_tok + fused) * agent_valid[..., None].to(x.dtype)

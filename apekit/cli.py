@@ -1,0 +1,181 @@
+"""The ``apekit`` command line.
+
+    apekit list                          experts and routers, with the plugin providing each
+    apekit data inspect PATH [--json]    what a source holds, scenario by scenario
+    apekit data build PATH [...]         build (or refresh) the sample cache of a source
+
+Errors in the input print one line naming the file and exit with status 2; ``--debug`` shows
+the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import List, Optional
+
+from apekit.errors import ApekitError
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from apekit.registry import plugin_errors, registry_entries
+
+    entries = registry_entries()
+    if args.json:
+        print(json.dumps([{"kind": e.kind, "name": e.name, "plugin": e.plugin,
+                           "distribution": e.distribution, "description": e.description} for e in entries], indent=2))
+    else:
+        for kind in ("expert", "router"):
+            rows = [e for e in entries if e.kind == kind]
+            print(f"{kind}s:")
+            if not rows:
+                print("  (none)")
+            for e in rows:
+                print(f"  {e.name:<12} {e.distribution:<28} {e.description}")
+    for msg in plugin_errors():
+        print(f"warning: {msg}", file=sys.stderr)
+    return 0
+
+
+def _builder_config(args: argparse.Namespace):
+    from apekit.data.config import builder_config
+
+    overrides = {}
+    if getattr(args, "past_len", None):
+        overrides["past_len"] = args.past_len
+    if getattr(args, "future_len", None):
+        overrides["future_len"] = args.future_len
+    if getattr(args, "stride", None):
+        overrides["window_stride"] = args.stride
+    return builder_config(args.preset, **overrides)
+
+
+def _inspect_rows(path: str, cfg, on_error: str):
+    import numpy as np
+
+    from apekit.data.builder import build_scene
+    from apekit.data.schema import ObjectType
+    from apekit.data.sources import SkipReport, iter_scenarios
+
+    report = SkipReport()
+    rows = []
+    for sc in iter_scenarios(path, on_error=on_error, report=report):
+        codes, counts = np.unique(sc.tracks.object_type, return_counts=True)
+        types = {ObjectType(int(c)).name: int(n) for c, n in zip(codes, counts)}
+        rec = build_scene(sc, cfg)
+        rows.append({
+            "scenario_id": sc.scenario_id,
+            "dataset": sc.dataset_name,
+            "source": sc.source,
+            "steps": sc.num_steps,
+            "dt_s": round(sc.dt_s, 6),
+            "current_index": sc.current_index,
+            "tracks": sc.tracks.num_tracks,
+            "tracks_by_type": types,
+            "map_features": sc.map_features.num_features,
+            "map_features_by_type": sc.map_features.counts_by_type(),
+            "tracks_to_predict": [sc.tracks.track_id[i] for i in sc.tracks_to_predict.tolist()],
+            "samples": rec.num_samples,
+        })
+    return rows, report
+
+
+def _cmd_data_inspect(args: argparse.Namespace) -> int:
+    cfg = _builder_config(args)
+    rows, report = _inspect_rows(args.path, cfg, "skip" if args.skip_errors else "raise")
+    if args.json:
+        print(json.dumps({"path": args.path, "builder": cfg.to_dict(), "scenarios": rows,
+                          "skipped": report.skipped}, indent=2))
+        return 0
+    for r in rows:
+        print(f"{r['scenario_id']}  dataset={r['dataset']}  steps={r['steps']}  dt={r['dt_s']:g}s  "
+              f"current={r['current_index']}  samples={r['samples']}")
+        print("  tracks: " + ", ".join(f"{k}={v}" for k, v in r["tracks_by_type"].items()) + f" (total {r['tracks']})")
+        print("  map:    " + ", ".join(f"{k}={v}" for k, v in r["map_features_by_type"].items()) + f" (total {r['map_features']})")
+        ttp = r["tracks_to_predict"]
+        print(f"  tracks to predict: {', '.join(ttp) if ttp else '(none: eligible agents are used)'}")
+    print(f"{len(rows)} scenario(s), {sum(r['samples'] for r in rows)} sample(s) with builder preset {args.preset}")
+    if len(report):
+        print(report.summary())
+    return 0
+
+
+def _cmd_data_build(args: argparse.Namespace) -> int:
+    from apekit.data.build import load_or_build
+    from apekit.data.sources import SkipReport
+
+    cfg = _builder_config(args)
+    report = SkipReport()
+    store = load_or_build(args.paths, cfg, cache_dir=args.cache_dir, rebuild=args.rebuild,
+                          workers=args.workers, on_error="skip" if args.skip_errors else "raise",
+                          report=report)
+    print(f"{len(store)} samples from {store.num_scenes} scenes; {store.nbytes() / max(len(store), 1) / 1e3:.1f} kB per sample")
+    if len(report):
+        print(report.summary())
+    return 0
+
+
+def _add_builder_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="unitraj-mtr",
+                   help="builder preset: unitraj-mtr, unitraj-wayformer, paper, small (default unitraj-mtr)")
+    p.add_argument("--past-len", type=int, help="history steps T, current included")
+    p.add_argument("--future-len", type=int, help="future steps F")
+    p.add_argument("--stride", type=int, help="sliding-window stride in steps")
+    p.add_argument("--skip-errors", action="store_true", help="skip bad files and report them instead of stopping")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="apekit", description="Adaptive Prediction Ensemble toolkit")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("list", help="list registered experts and routers")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_list)
+
+    data = sub.add_parser("data", help="scenario data tools")
+    dsub = data.add_subparsers(dest="data_command", required=True)
+    p = dsub.add_parser("inspect", help="per scenario: id, dataset, steps, dt, tracks and map features "
+                                         "by type, tracks to predict, samples the builder makes")
+    p.add_argument("path", help="ScenarioNet dir/pickle, WOMD TFRecord (or dir), AV2 scenario dir, or synthetic:<preset>?n=..")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    _add_builder_args(p)
+    p.set_defaults(func=_cmd_data_inspect)
+
+    p = dsub.add_parser("build", help="build the sample cache of one or more sources")
+    p.add_argument("paths", nargs="+")
+    p.add_argument("--cache-dir", help="cache root (default $APEKIT_CACHE or ~/.cache/apekit)")
+    p.add_argument("--rebuild", action="store_true", help="rebuild even if a cache exists")
+    p.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    _add_builder_args(p)
+    p.set_defaults(func=_cmd_data_build)
+
+    for register in _extra_commands:
+        register(sub)
+    return parser
+
+
+#: Functions ``register(subparsers)`` adding more commands (bench, ablate, viz, ...).
+_extra_commands: List = []
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ApekitError as err:
+        if args.debug:
+            raise
+        print(f"apekit: error: {err}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as err:
+        if args.debug:
+            raise
+        print(f"apekit: error: {type(err).__name__}: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""Named synthetic domains: which road network, traffic and sensor each one draws.
+
+The presets are meant to differ the way real datasets differ (road layout, speeds, manoeuvre
+mix, agent mix, sensor noise and how velocity is measured), so that a model trained on one is
+out of distribution on another. Their values describe plausible traffic; they are not tuned to
+make any predictor look good or bad. ``describe()`` prints every parameter a preset draws.
+
+- ``urban``: a signalised city grid, desired speeds ~ N(12, 2) m/s, frequent turns at
+  junctions, stop-and-go at red lights, rare lane changes, some trucks, pedestrians on the
+  sidewalks and cyclists on bike lanes; velocity reported by the tracker (true + noise).
+- ``highway``: a curving divided multi-lane road with ramps, desired speeds ~ N(28, 3) m/s,
+  frequent lane changes, 12 % trucks, no pedestrians; velocity from finite differences of
+  the noisy positions, a longer sensor range with more dropouts at its edge.
+- ``urban_lht``: ``urban`` mirrored into left-hand traffic (a right turn now crosses oncoming
+  traffic), otherwise drawn exactly like ``urban``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Dict, List, Union
+
+from apekit.data.synthetic.roads import HighwayParams, UrbanGridParams
+from apekit.data.synthetic.traffic import SensorParams, TrafficParams
+
+RoadParams = Union[UrbanGridParams, HighwayParams]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A synthetic domain.
+
+    Attributes:
+        name: preset name (``dataset_name`` is ``synthetic-<name>``).
+        summary: one line on what the domain is.
+        roads: road-network parameters (the class selects the generator).
+        traffic: traffic parameters.
+        sensor: observation parameters.
+        left_hand_traffic: mirror the network so vehicles keep left.
+        max_tracks_to_predict: at most this many tracks are marked to predict.
+        predict_radius_m: tracks to predict are within this distance of the ego at the current
+            step.
+    """
+
+    name: str
+    summary: str
+    roads: RoadParams
+    traffic: TrafficParams
+    sensor: SensorParams
+    left_hand_traffic: bool = False
+    max_tracks_to_predict: int = 8
+    predict_radius_m: float = 40.0
+
+    def describe(self) -> str:
+        """Every parameter this preset draws, one per line, grouped by part."""
+        network = "urban grid" if isinstance(self.roads, UrbanGridParams) else "highway"
+        lines = [f"{self.name}: {self.summary}",
+                 f"  traffic side: {'left' if self.left_hand_traffic else 'right'}",
+                 f"  tracks to predict: up to {self.max_tracks_to_predict} moving vehicles "
+                 f"valid over the whole window within {self.predict_radius_m:g} m of the ego",
+                 f"  roads ({network}):"]
+        lines += _describe_fields(self.roads)
+        lines.append("  traffic:")
+        lines += _describe_fields(self.traffic)
+        lines.append("  sensor:")
+        lines += _describe_fields(self.sensor)
+        return "\n".join(lines)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value):
+        return f"{value[0]:g} .. {value[1]:g} (uniform)"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def _describe_fields(obj) -> List[str]:
+    return [f"    {f.name}: {_fmt(getattr(obj, f.name))}" for f in fields(obj)]
+
+
+URBAN = Preset(
+    name="urban",
+    summary="signalised city grid: junctions every 60-120 m, 1-2 lanes per direction, "
+    "turns, stops at red lights, pedestrians and cyclists",
+    roads=UrbanGridParams(),
+    traffic=TrafficParams(
+        speed_mean_mps=12.0,
+        speed_std_mps=2.0,
+        speed_range_mps=(5.0, 17.0),
+        density_veh_per_km=40.0,
+        turn_probability=0.35,
+        lane_change_rate_per_min=0.3,
+        time_headway_s=(1.0, 1.8),
+        min_gap_m=(1.5, 3.0),
+        max_accel_mps2=(1.2, 2.2),
+        comfort_decel_mps2=(1.5, 2.5),
+        lateral_accel_mps2=2.5,
+        truck_fraction=0.03,
+        left_turn_gap_s=5.0,
+        pedestrians_per_km=8.0,
+        cyclists_per_km=3.0,
+        burn_in_s=2.0,
+    ),
+    sensor=SensorParams(
+        position_std_m=0.1,
+        ego_position_std_m=0.02,
+        heading_std_rad=0.02,
+        velocity_source="state",
+        velocity_std_mps=0.15,
+        sensor_range_m=70.0,
+        dropout_at_range=0.05,
+        map_radius_m=150.0,
+    ),
+    predict_radius_m=40.0,
+)
+
+HIGHWAY = Preset(
+    name="highway",
+    summary="divided, gently curving highway: 2-4 lanes per direction, on/off ramps, "
+    "lane changes, trucks",
+    roads=HighwayParams(),
+    traffic=TrafficParams(
+        speed_mean_mps=28.0,
+        speed_std_mps=3.0,
+        speed_range_mps=(20.0, 36.0),
+        density_veh_per_km=18.0,
+        turn_probability=0.15,
+        lane_change_rate_per_min=1.0,
+        time_headway_s=(0.9, 1.6),
+        min_gap_m=(2.0, 3.5),
+        max_accel_mps2=(1.0, 1.8),
+        comfort_decel_mps2=(1.5, 2.5),
+        lateral_accel_mps2=2.0,
+        truck_fraction=0.12,
+        truck_speed_factor=0.8,
+        pedestrians_per_km=0.0,
+        cyclists_per_km=0.0,
+        burn_in_s=2.0,
+    ),
+    sensor=SensorParams(
+        position_std_m=0.15,
+        ego_position_std_m=0.02,
+        heading_std_rad=0.01,
+        velocity_source="finite_difference",
+        velocity_std_mps=0.0,
+        sensor_range_m=110.0,
+        dropout_at_range=0.08,
+        map_radius_m=200.0,
+    ),
+    predict_radius_m=60.0,
+)
+
+URBAN_LHT = Preset(
+    name="urban_lht",
+    summary="the urban grid mirrored into left-hand traffic (otherwise drawn as 'urban')",
+    roads=URBAN.roads,
+    traffic=URBAN.traffic,
+    sensor=URBAN.sensor,
+    left_hand_traffic=True,
+    predict_radius_m=URBAN.predict_radius_m,
+)
+
+_PRESETS: Dict[str, Preset] = {p.name: p for p in (URBAN, HIGHWAY, URBAN_LHT)}
+
+
+def list_presets() -> List[str]:
+    """Names of the built-in presets."""
+    return list(_PRESETS)
+
+
+def get_preset(name: Union[str, Preset]) -> Preset:
+    """The preset called ``name`` (a :class:`Preset` is returned as it is).
+
+    Raises:
+        ValueError: unknown name; the message lists the known ones.
+    """
+    if isinstance(name, Preset):
+        return name
+    try:
+        return _PRESETS[str(name)]
+    except KeyError:
+        raise ValueError(
+            f"unknown synthetic preset {name!r}; known presets: {', '.join(_PRESETS)}"
+        ) from None

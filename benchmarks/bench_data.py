@@ -1,0 +1,82 @@
+"""Data-layer benchmark: sample building, cached loading, bytes per cached sample.
+
+Measures, on the shared nuScenes scenes (../shared/data/scenarionet/nuscenes-*), per builder
+preset:
+- build: reading + building samples in ONE process (samples/s per core), cold (no cache);
+- load: collated batches of B samples from the memory-mapped cache, in one process
+  (samples/s), shuffled order, after one warm-up batch;
+- bytes per cached sample: size of the cache directory / number of samples.
+UniTraj anchors on this kind of machine (../shared/specs/unitraj-batch.md): build 10-36
+samples/s, load 130-190 samples/s, 1.5-2.1 MB per sample.
+
+Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from apekit.data.build import build_store, load_or_build
+from apekit.data.collate import assemble_batch
+from apekit.data.config import builder_config
+
+ANCHOR_BUILD = (10.0, 36.0)
+ANCHOR_LOAD = (130.0, 190.0)
+ANCHOR_BYTES = (1.5e6, 2.1e6)
+
+
+def dir_bytes(p: Path) -> int:
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--stride", type=int, default=1, help="sliding-window stride (1: every step)")
+    ap.add_argument("--presets", default="unitraj-mtr,unitraj-wayformer,small")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    sources = [str(Path(args.data) / "scenarionet" / "nuscenes-boston"),
+               str(Path(args.data) / "scenarionet" / "nuscenes-singapore")]
+    print(f"data: {sources}; window stride {args.stride}; batch {args.batch}; 1 process, torch threads 1")
+    print(f"{'preset':<18} {'samples':>7} {'build/s':>9} {'vs UniTraj':>11} {'load/s':>8} {'vs UniTraj':>11} "
+          f"{'kB/sample':>10} {'vs UniTraj':>11}")
+    for preset in args.presets.split(","):
+        cfg = builder_config(preset, window_stride=args.stride)
+        t0 = time.perf_counter()
+        store = build_store(sources, cfg, workers=1, progress=False)
+        build_s = time.perf_counter() - t0
+        n = len(store)
+        tmp = Path(tempfile.mkdtemp())
+        try:
+            cached = load_or_build(sources, cfg, cache_dir=tmp, workers=1, progress=False)
+            nbytes = dir_bytes(tmp / "samples")
+            rng = np.random.default_rng(0)
+            order = rng.permutation(n)
+            assemble_batch(cached, order[: args.batch], cfg)
+            t0 = time.perf_counter()
+            done = 0
+            for start in range(0, n - args.batch + 1, args.batch):
+                assemble_batch(cached, order[start : start + args.batch], cfg)
+                done += args.batch
+            load_s = time.perf_counter() - t0
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        b_rate, l_rate, per = n / build_s, done / load_s, nbytes / n
+        print(f"{preset:<18} {n:>7} {b_rate:>9.0f} {b_rate / ANCHOR_BUILD[1]:>6.0f}-{b_rate / ANCHOR_BUILD[0]:.0f}x "
+              f"{l_rate:>8.0f} {l_rate / ANCHOR_LOAD[1]:>6.1f}-{l_rate / ANCHOR_LOAD[0]:.1f}x "
+              f"{per / 1e3:>10.1f} {ANCHOR_BYTES[0] / per:>6.0f}-{ANCHOR_BYTES[1] / per:.0f}x smaller")
+    print("targets: build >= 1000 samples/s per core, load >= 5000 samples/s, <= 300 kB per sample")
+
+
+if __name__ == "__main__":
+    main()
