@@ -436,7 +436,7 @@ def waymo_ade_fde(prep: WaymoPrepared) -> Tuple[NDArrayFloat, NDArrayFloat]:
     # np.where, not a product: ground truth may be NaN at invalid steps.
     masked = np.where(prep.valid[:, None, :], prep.dist, 0.0).astype(np.float64)
     upto = (np.arange(J)[:, None] <= pts[None, :]).astype(np.float64)  # [J', S]
-    sums = (masked.reshape(N * K, J) @ upto).reshape(N, K, -1)  # error sums up to each step
+    sums = (masked.reshape(N * K, J) @ upto).reshape(N, K, pts.size)  # error sums up to each step
     cnt = prep.valid.astype(np.float64) @ upto  # [N, S], shared by all modes
     min_sum = sums.min(axis=1)  # same count for every mode: min of sums = min of means
     with np.errstate(invalid="ignore", divide="ignore"):

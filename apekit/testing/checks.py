@@ -20,7 +20,14 @@ from apekit.testing.batches import random_batch
 
 def _batch(expert: Expert, B: int = 3, seed: int = 0, **kw):
     F = int(getattr(expert, "future_len", None) or expert.config.get("future_len", 60))
-    kw.setdefault("past_len", int(getattr(expert, "config", {}).get("past_len", 11)) if hasattr(expert, "config") else 11)
+    cfg = getattr(expert, "config", {}) or {}
+    if "past_len" in cfg:
+        past = int(cfg["past_len"])
+    elif "num_input_attr_agent" in cfg:  # UniTraj's key: 18 + past_len agent columns
+        past = int(cfg["num_input_attr_agent"]) - 18
+    else:
+        past = 11
+    kw.setdefault("past_len", past)
     return random_batch(B, future_len=F, seed=seed, **kw)
 
 

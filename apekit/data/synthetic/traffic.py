@@ -288,8 +288,17 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     siblings = _merge_siblings(succ, L)
     has_sib = (siblings >= 0).any(axis=1)
     has_sib_any = bool(has_sib.any())
+    # The single predecessor of each lane (a connector's incoming lane), -1 if not one.
+    rows_, cols_ = np.nonzero(succ >= 0)
+    sib_pred = np.full(L, -1, np.int64)
+    sib_pred[succ[rows_, cols_]] = rows_
+    sib_pred[net.predecessor_count() != 1] = -1
     opp_conn = _oncoming_connectors(net)
+    is_conn = net.is_junction
     base = lanes.base_m
+
+    nxt = _choose(succ, cdf, lane, rng.random(n))
+    nxt2 = _choose(succ, cdf, nxt, rng.random(n))
 
     # Signals, for every step at once: [K, L] "lane end is red or yellow".
     times = t0_s + dt_s * np.arange(num_steps)
@@ -300,9 +309,6 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         signal_block[:, net.signals.lane] = st != SignalState.GO
         signal_green[:, net.signals.lane] = st == SignalState.GO
 
-    nxt = _choose(succ, cdf, lane, rng.random(n))
-    nxt2 = _choose(succ, cdf, nxt, rng.random(n))
-
     big = 1e9
     active = np.ones(n, bool)
     # Initial speeds: desired speed, capped by curvature, by the equilibrium speed for the gap
@@ -310,6 +316,8 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     ld = _find_leaders(base, lane_len, lane, s, half, active, nxt, nxt2, L, big)
     room = np.maximum(ld.gap - s0, 0.0)
     v = np.minimum(np.minimum(v0, v_curve[lane]), room / T_h)
+    held = signal_block[0][lane] | lane_ends[lane]  # queue up at red lights from the start
+    v = np.where(held, np.minimum(v, np.sqrt(2.0 * b_c * np.maximum(lane_len[lane] - s - half - 1.0, 0.0))), v)
     for _ in range(4):
         v_ahead = np.where(ld.ahead >= 0, v[ld.ahead], big)
         v = np.minimum(v, np.sqrt(v_ahead**2 + 2.0 * b_c * room))
@@ -364,8 +372,16 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             cv = np.where(oc >= 0, last_on[np.maximum(oc, 0)], -1)
             in_junction = (cv >= 0) & (s[np.maximum(cv, 0)] < lane_len[np.maximum(oc, 0)] - 3.0)
             must_stop[ti] |= conflict.any(axis=1) | in_junction.any(axis=1)
-        # Merging into a lane that other lanes also feed: yield to whoever on a sibling lane
-        # is nearer the merge point (as if it were a leader on the merged lane).
+        # Do not enter a junction whose exit has no room for this vehicle.
+        into = (nxt >= 0) & is_conn[np.maximum(nxt, 0)] & (lead < 0) & (ahead >= 0)
+        room_after = gap - remaining - lane_len[np.maximum(nxt, 0)]
+        must_stop |= into & (room_after < length + 3.0) & (v_lead < 3.0)
+        can_stop = lane_ends[lane] | (stop_gap > v * v / (2.0 * b_stop))
+        obstacle = must_stop & can_stop & active
+
+        # Merging into a lane that other lanes also feed: yield to whoever on a sibling lane,
+        # or about to enter one and not held at its end, is nearer the merge point (as if it
+        # were a leader on the merged lane).
         if has_sib_any:
             here = has_sib[lane] & active
             soon = ~here & active & (nxt >= 0) & has_sib[np.maximum(nxt, 0)] & (remaining < 40.0)
@@ -375,21 +391,24 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
                 r_i = np.where(here[mi], remaining[mi], remaining[mi] + lane_len[ml])
                 sib = siblings[ml]  # [m, G]
                 sj = np.maximum(sib, 0)
-                j = np.where(sib >= 0, last_on[sj], -1)
+                j_on = np.where(sib >= 0, last_on[sj], -1)
+                pq = np.where(sib >= 0, sib_pred[sj], -1)
+                j_ap = np.where(pq >= 0, last_on[np.maximum(pq, 0)], -1)
+                ja = np.maximum(j_ap, 0)
+                j_ap = np.where((j_ap >= 0) & (nxt[ja] == sib) & ~obstacle[ja], j_ap, -1)
+                r_on = lane_len[sj] - s[np.maximum(j_on, 0)]
+                r_ap = lane_len[np.maximum(pq, 0)] - s[ja] + lane_len[sj]
+                j = np.concatenate([j_on, j_ap], axis=1)
+                r_j = np.concatenate([r_on, r_ap], axis=1)
                 jj = np.maximum(j, 0)
-                r_j = lane_len[sj] - s[jj]
                 g = r_i[:, None] - r_j - half[mi][:, None] - half[jj]
-                g = np.where((j >= 0) & (r_j < r_i[:, None]), g, big)
+                g = np.where((j >= 0) & (r_j < r_i[:, None]) & (jj != mi[:, None]), g, big)
                 best = np.argmin(g, axis=1)
                 gm = g[np.arange(mi.size), best]
                 closer = gm < gap[mi]
                 mc = mi[closer]
                 gap[mc] = gm[closer]
                 v_lead[mc] = v[jj[np.arange(mi.size), best][closer]]
-        can_stop = lane_ends[lane] | (stop_gap > v * v / (2.0 * b_stop))
-        obstacle = must_stop & can_stop & (stop_gap < gap)
-        gap = np.where(obstacle, stop_gap, gap)
-        v_lead = np.where(obstacle, 0.0, v_lead)
 
         # --- desired speed: curvature limits here and on the next lane ----------------------
         v_des = np.minimum(v0, v_curve[lane])
@@ -397,9 +416,19 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         v_des = np.minimum(v_des, np.sqrt(v_next**2 + 2.0 * b_c * np.maximum(remaining, 0.0)))
         v_des = np.maximum(v_des, 0.5)
 
-        # --- IDM -----------------------------------------------------------------------------
+        # --- IDM behind the leading vehicle; a standing obstacle brakes at the deceleration
+        # that stops just before it (IDM would over-react to an obstacle that appears at
+        # a short distance, such as a signal turning yellow) -------------------------------
+        free = 1.0 - (v / v_des) ** 4
         s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / sqrt_ab)
-        acc = a_max * (1.0 - (v / v_des) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
+        acc = a_max * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
+        if obstacle.any():
+            room = np.maximum(stop_gap - 1.0, 0.05)
+            b_req = v * v / (2.0 * room)
+            s_star_o = s0 + v * T_h + v * v / sqrt_ab
+            a_idm_o = a_max * (free - (s_star_o / np.maximum(stop_gap, 0.1)) ** 2)
+            a_obs = np.where(b_req > 0.3 * b_c, -1.05 * b_req, a_idm_o)
+            acc = np.where(obstacle, np.minimum(acc, a_obs), acc)
         acc = np.clip(acc, -p.max_decel_mps2, a_max)
         v_new = np.maximum(v + acc * dt_s, 0.0)
         ds = np.where(active, 0.5 * (v + v_new) * dt_s, 0.0)

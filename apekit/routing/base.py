@@ -1,0 +1,129 @@
+"""The router interface and the candidate container every router consumes.
+
+A router scores E candidate predictions per sample (``score -> [B, E]``, higher = more
+reliable) and ``select`` takes the argmax: the chosen expert's full K-mode prediction. Works
+for any E ≥ 2.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
+
+import torch
+from torch import nn
+
+from apekit.interfaces import Prediction, SceneFeatures
+from apekit.typing import Batch
+
+
+@dataclass
+class Candidates:
+    """E experts' predictions stacked.
+
+    Attributes:
+        trajectories: ``[B, E, K, F, 2]`` metres, centre-agent frame (modes padded to the
+            largest K by repeating the last mode with probability 0).
+        probabilities: ``[B, E, K]``.
+        names: E expert names, in candidate order.
+    """
+
+    trajectories: torch.Tensor
+    probabilities: torch.Tensor
+    names: Tuple[str, ...]
+
+    @property
+    def num_experts(self) -> int:
+        return int(self.trajectories.shape[1])
+
+    def take(self, choice: torch.Tensor) -> Prediction:
+        """The chosen candidate per sample (``choice`` ``[B]`` int64) as one Prediction."""
+        B = self.trajectories.shape[0]
+        ar = torch.arange(B, device=choice.device)
+        return Prediction(
+            trajectories=self.trajectories[ar, choice],
+            probabilities=self.probabilities[ar, choice],
+            expert="routed",
+            extras={"choice": choice},
+        )
+
+    def detach(self) -> "Candidates":
+        return Candidates(self.trajectories.detach(), self.probabilities.detach(), self.names)
+
+    def index_select(self, idx: torch.Tensor) -> "Candidates":
+        return Candidates(self.trajectories[idx], self.probabilities[idx], self.names)
+
+
+def _pad_modes(p: Prediction, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    traj, probs = p.trajectories, p.probabilities
+    if traj.shape[1] == k:
+        return traj, probs
+    if traj.shape[1] > k:
+        raise ValueError(f"{p.expert}: {traj.shape[1]} modes, more than the padding target {k}")
+    extra = k - traj.shape[1]
+    traj = torch.cat([traj, traj[:, -1:].expand(-1, extra, -1, -1)], dim=1)
+    probs = torch.cat([probs, probs.new_zeros(probs.shape[0], extra)], dim=1)
+    return traj, probs
+
+
+def stack_candidates(predictions: Sequence[Prediction], num_modes: Optional[int] = None) -> Candidates:
+    """Stack E predictions (same B and F) into :class:`Candidates`, padding modes to a common K."""
+    if len(predictions) < 2:
+        raise ValueError("routing needs at least 2 candidate predictions")
+    F = {p.future_len for p in predictions}
+    if len(F) != 1:
+        raise ValueError(f"candidates disagree on the horizon: {[(p.expert, p.future_len) for p in predictions]}")
+    k = num_modes or max(p.num_modes for p in predictions)
+    padded = [_pad_modes(p, k) for p in predictions]
+    return Candidates(
+        trajectories=torch.stack([t for t, _ in padded], dim=1).float(),
+        probabilities=torch.stack([q for _, q in padded], dim=1).float(),
+        names=tuple(p.expert for p in predictions),
+    )
+
+
+@dataclass
+class RoutingDecision:
+    """What a router decided for a batch.
+
+    Attributes:
+        choice: ``[B]`` int64 index of the chosen candidate.
+        scores: ``[B, E]`` the router's scores.
+        prediction: the routed prediction (the chosen candidate's K modes).
+    """
+
+    choice: torch.Tensor
+    scores: torch.Tensor
+    prediction: Prediction
+
+
+class Router(nn.Module, abc.ABC):
+    """Scores candidates; the argmax is routed.
+
+    Class attributes:
+        name: the registry name.
+        trainable: True if the router learns (the concurrent training loop updates it).
+        needs_ground_truth: True for analysis routers (the oracle) that read the batch's future.
+    """
+
+    name: str = ""
+    trainable: bool = False
+    needs_ground_truth: bool = False
+
+    @abc.abstractmethod
+    def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
+        """``[B, E]`` scores, higher = more reliable."""
+
+    def select(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> RoutingDecision:
+        """Route: the candidate with the highest score (first one on exact ties)."""
+        scores = self.score(features, batch, candidates)
+        if scores.shape != candidates.probabilities.shape[:2]:
+            raise ValueError(f"router {self.name!r} returned scores {tuple(scores.shape)}, expected [B, E]")
+        choice = scores.argmax(dim=1)
+        pred = candidates.take(choice)
+        pred.expert = f"ape:{self.name}"
+        return RoutingDecision(choice=choice, scores=scores, prediction=pred)
+
+    def get_config(self) -> dict:
+        return dict(getattr(self, "config", {}))

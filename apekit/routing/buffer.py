@@ -1,0 +1,89 @@
+"""The footprint buffer: every training batch's candidates and their ranks, replayed by the
+router's updates (the APE paper's "all footprints" buffer, separate from the training set).
+
+Each entry is one sample: the scene features the router reads (``[D]``, detached, as the
+encoder produced them at that step), the E candidates (``[E, K, F, 2]`` trajectories,
+``[E, K]`` probabilities) and their minADE_K against the ground truth (``[E]``).
+
+Policies (``policy=``):
+
+- ``"reservoir"`` (default): reservoir sampling (Vitter's algorithm R) — once full, the n-th
+  sample seen replaces a random slot with probability ``capacity / n``, so the buffer is a
+  uniform sample of *all* footprints, early bad predictions and late good ones alike.
+- ``"fifo"``: a ring buffer of the most recent ``capacity`` samples.
+
+Randomness comes from the ``torch.Generator`` passed in, so a seeded run is reproducible and a
+resumed run can restore it (:meth:`state_dict`).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional
+
+import torch
+
+
+class FootprintBuffer:
+    """Bounded replay buffer of (features, candidates, minADE) per sample."""
+
+    def __init__(self, capacity: int = 10000, policy: str = "reservoir") -> None:
+        if capacity < 1:
+            raise ValueError("FootprintBuffer capacity must be >= 1")
+        if policy not in ("reservoir", "fifo"):
+            raise ValueError(f"FootprintBuffer policy must be 'reservoir' or 'fifo', not {policy!r}")
+        self.capacity = int(capacity)
+        self.policy = policy
+        self.seen = 0  # samples ever added
+        self._data: Dict[str, torch.Tensor] = {}
+
+    def __len__(self) -> int:
+        return min(self.seen, self.capacity)
+
+    def _allocate(self, example: Dict[str, torch.Tensor]) -> None:
+        self._data = {k: torch.zeros((self.capacity,) + tuple(v.shape[1:]), dtype=v.dtype) for k, v in example.items()}
+
+    def add(self, generator: torch.Generator, **fields: torch.Tensor) -> None:
+        """Add a batch: every field has a leading batch dimension (``features``,
+        ``trajectories``, ``probabilities``, ``min_ade``)."""
+        fields = {k: v.detach().to("cpu") for k, v in fields.items()}
+        n = next(iter(fields.values())).shape[0]
+        if not self._data:
+            self._allocate(fields)
+        elif set(fields) != set(self._data):
+            raise ValueError(f"buffer fields {sorted(self._data)} differ from {sorted(fields)}")
+        positions = self.seen + torch.arange(n)
+        if self.policy == "fifo":
+            slots = positions % self.capacity
+            keep = torch.ones(n, dtype=torch.bool)
+        else:
+            fill = positions < self.capacity
+            # Algorithm R: sample j ~ U[0, position]; keep if j < capacity.
+            j = (torch.rand(n, generator=generator) * (positions + 1).double()).long()
+            slots = torch.where(fill, positions, j)
+            keep = fill | (j < self.capacity)
+        slots, src = slots[keep], torch.nonzero(keep).flatten()
+        for k, v in fields.items():
+            self._data[k][slots] = v[src].to(self._data[k].dtype)
+        self.seen += n
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+        """A uniform random minibatch (with replacement when the buffer holds fewer)."""
+        size = len(self)
+        if size == 0:
+            raise ValueError("the footprint buffer is empty")
+        idx = torch.randint(0, size, (batch_size,), generator=generator)
+        return {k: v[idx] for k, v in self._data.items()}
+
+    def state_dict(self) -> Dict[str, object]:
+        size = len(self)
+        return {"capacity": self.capacity, "policy": self.policy, "seen": self.seen,
+                "data": {k: v[:size].clone() for k, v in self._data.items()}}
+
+    def load_state_dict(self, state: Dict[str, object]) -> None:
+        self.capacity, self.policy, self.seen = int(state["capacity"]), str(state["policy"]), int(state["seen"])
+        data = state["data"]
+        self._data = {}
+        if data:
+            self._allocate({k: v for k, v in data.items()})
+            for k, v in data.items():
+                self._data[k][: v.shape[0]] = v

@@ -1,0 +1,116 @@
+"""The learned concurrent router (plugin ``learned``), the APE paper's routing function.
+
+Architecture (``../shared/specs/ape-method.md``): a head on the deep expert's *shared* scene
+encoder — it reads ``SceneFeatures.center`` ``[B, D]`` detached, so its updates never move the
+encoder — with
+
+- a scene projection head: ``D → width`` (2-layer MLP);
+- a candidate encoder: each of a candidate's K modes (``[F, 2]`` trajectory, subsampled to
+  ``num_traj_points`` points, plus its probability) through a per-mode MLP, pooled over modes
+  by max and by probability-weighted sum;
+- optionally a learned embedding of the candidate's slot (which expert proposed it);
+- 3 dense layers of width ``width`` (256 by default) on the concatenation, to a scalar score.
+
+Loss (:func:`bradley_terry_loss`): ``−log σ(R(chosen) − R(rejected))`` over every ordered pair of
+candidates ranked by minADE_K against the ground truth, σ the logistic sigmoid. The paper's text
+calls σ a ReLU; with a ReLU the loss is flat (zero gradient) for every wrongly ordered pair
+(negative margin), which is exactly when the router must learn, so apekit uses the sigmoid of
+the Bradley–Terry / RLHF reward-model loss the paper cites.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from apekit.hookspecs import hookimpl
+from apekit.interfaces import SceneFeatures
+from apekit.routing.base import Candidates, Router
+from apekit.routing.ranking import preference_pairs
+from apekit.typing import Batch
+
+
+def _mlp(i: int, h: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, o))
+
+
+def bradley_terry_loss(scores: torch.Tensor, ade: torch.Tensor) -> torch.Tensor:
+    """Mean ``−log σ(s_chosen − s_rejected)`` over all candidate pairs. ``scores``, ``ade``: ``[B, E]``."""
+    b, chosen, rejected = preference_pairs(ade)
+    if b.numel() == 0:
+        return scores.sum() * 0.0
+    margin = scores[b, chosen] - scores[b, rejected]
+    return F.softplus(-margin).mean()  # = −log σ(margin), numerically stable
+
+
+class LearnedRouter(Router):
+    """Scores each candidate given the scene embedding.
+
+    Args:
+        embedding_dim: D of the deep expert's ``SceneFeatures.center``.
+        future_len: F of the candidates.
+        num_modes: K of the candidates (max over experts).
+        num_experts: E, for the slot embedding.
+        width: width of the dense layers (paper: 256).
+        num_traj_points: points kept per mode trajectory (evenly spaced, the last included).
+        use_expert_embedding: add a learned embedding of the candidate slot.
+    """
+
+    name = "learned"
+    trainable = True
+
+    def __init__(self, *, embedding_dim: int, future_len: int, num_modes: int = 6, num_experts: int = 2,
+                 width: int = 256, num_traj_points: int = 16, use_expert_embedding: bool = True) -> None:
+        super().__init__()
+        self.config = dict(embedding_dim=int(embedding_dim), future_len=int(future_len), num_modes=int(num_modes),
+                           num_experts=int(num_experts), width=int(width), num_traj_points=int(num_traj_points),
+                           use_expert_embedding=bool(use_expert_embedding))
+        n_pts = min(int(num_traj_points), int(future_len))
+        idx = torch.linspace(0, future_len - 1, n_pts).round().long()
+        self.register_buffer("point_index", idx, persistent=False)
+        self.scene_proj = _mlp(embedding_dim, width, width)
+        self.mode_enc = _mlp(n_pts * 2 + 1, width, width)
+        self.expert_embed = nn.Embedding(num_experts, width) if use_expert_embedding else None
+        self.head = nn.Sequential(
+            nn.Linear(3 * width + (width if use_expert_embedding else 0), width), nn.ReLU(),
+            nn.Linear(width, width), nn.ReLU(),
+            nn.Linear(width, width), nn.ReLU(),
+            nn.Linear(width, 1),
+        )
+
+    def score_from_embedding(self, center: torch.Tensor, trajectories: torch.Tensor,
+                             probabilities: torch.Tensor) -> torch.Tensor:
+        """Scores ``[B, E]`` from ``center`` ``[B, D]``, ``trajectories`` ``[B, E, K, F, 2]``,
+        ``probabilities`` ``[B, E, K]``."""
+        B, E, K = probabilities.shape
+        if self.expert_embed is not None and E > self.expert_embed.num_embeddings:
+            raise ValueError(f"router built for {self.expert_embed.num_embeddings} experts got {E}")
+        pts = trajectories[..., self.point_index, :] / 10.0  # decametres keep inputs O(1)
+        mode_in = torch.cat([pts.flatten(-2), probabilities[..., None]], dim=-1)  # [B, E, K, 2n+1]
+        modes = self.mode_enc(mode_in)  # [B, E, K, W]
+        pooled_max = modes.max(dim=2).values
+        pooled_avg = (modes * probabilities[..., None]).sum(dim=2)
+        scene = self.scene_proj(center.detach())[:, None].expand(B, E, -1)
+        parts = [scene, pooled_max, pooled_avg]
+        if self.expert_embed is not None:
+            parts.append(self.expert_embed.weight[:E][None].expand(B, E, -1))
+        return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
+
+    def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
+        if features is None:
+            raise ValueError("the learned router needs the deep expert's SceneFeatures")
+        return self.score_from_embedding(features.center, candidates.trajectories, candidates.probabilities)
+
+    def loss(self, center: torch.Tensor, trajectories: torch.Tensor, probabilities: torch.Tensor,
+             min_ade: torch.Tensor) -> torch.Tensor:
+        """Bradley–Terry loss of one (replayed) minibatch."""
+        return bradley_terry_loss(self.score_from_embedding(center, trajectories, probabilities), min_ade)
+
+
+@hookimpl
+def apekit_register_routers(registry) -> None:
+    registry.register_router("learned", LearnedRouter,
+                             description="learned concurrent router on the deep expert's encoder (APE)")
