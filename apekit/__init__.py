@@ -18,10 +18,12 @@ from apekit.registry import (
     plugin_errors,
 )
 
+from apekit.wrap import wrap
+
 __version__ = "0.1.0"
 
 __all__ = [
     "DeepExpert", "Expert", "Prediction", "RuleExpert", "SceneFeatures",
     "create_expert", "create_router", "is_expert", "is_router", "list_experts", "list_routers",
-    "plugin_errors", "__version__",
+    "plugin_errors", "wrap", "__version__",
 ]

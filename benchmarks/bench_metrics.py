@@ -68,22 +68,28 @@ def main() -> None:
     print(f"numpy {np.__version__}, python {platform.python_version()}, "
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, one process")
 
-    times = {"waymo": [], "av2": []}
+    wall = {"waymo": [], "av2": []}
+    cpu = {"waymo": [], "av2": []}
     results = {}
     for _ in range(args.repeats):
-        for conv in times:
-            t0 = time.perf_counter()
+        for conv in wall:
+            t0, c0 = time.perf_counter(), time.process_time()
             results[conv] = evaluate(convention=conv, k=6, **data)
-            times[conv].append(time.perf_counter() - t0)
-    both = [a + b for a, b in zip(times["waymo"], times["av2"])]
-    for conv, ts in times.items():
+            wall[conv].append(time.perf_counter() - t0)
+            cpu[conv].append(time.process_time() - c0)
+    for conv, ts in wall.items():
         r = results[conv]
-        print(f"{conv:5s}: best {min(ts):.3f} s, median {statistics.median(ts):.3f} s over "
-              f"{len(ts)} runs | minADE {r.minADE:.4f} minFDE {r.minFDE:.4f} MR {r.miss_rate:.4f} "
-              f"mAP {r.mAP:.4f} softmAP {r.soft_mAP:.4f}"
+        print(f"{conv:5s}: wall best {min(ts):.3f} s, median {statistics.median(ts):.3f} s; "
+              f"cpu best {min(cpu[conv]):.3f} s ({len(ts)} runs) | minADE {r.minADE:.4f} "
+              f"minFDE {r.minFDE:.4f} MR {r.miss_rate:.4f} mAP {r.mAP:.4f} softmAP {r.soft_mAP:.4f}"
               + (f" brier-minFDE {r.brier_minFDE:.4f}" if r.brier_minFDE is not None else ""))
-    print(f"both : best {min(both):.3f} s, median {statistics.median(both):.3f} s "
-          f"(target < 2 s) -> {'PASS' if min(both) < 2.0 else 'SLOWER THAN TARGET'}")
+    both = [a + b for a, b in zip(wall["waymo"], wall["av2"])]
+    both_cpu = [a + b for a, b in zip(cpu["waymo"], cpu["av2"])]
+    verdict = "PASS" if min(both) < 2.0 else "SLOWER THAN TARGET"
+    print(f"both : wall best {min(both):.3f} s, median {statistics.median(both):.3f} s; "
+          f"cpu best {min(both_cpu):.3f} s (target < 2 s wall) -> {verdict}")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+          "(shared with other processes: wall times are noisy under load)")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory of the process: {peak:.0f} MiB")
 

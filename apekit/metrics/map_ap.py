@@ -52,6 +52,86 @@ def _segment_starts(keys: np.ndarray) -> NDArrayBool:
     return start
 
 
+def _segment_positions(keys: np.ndarray) -> Tuple[NDArrayInt, NDArrayInt, NDArrayInt]:
+    """For consecutive runs of equal ``keys``: (run index, position in run, run length), each [T]."""
+    start = _segment_starts(keys)
+    first = np.flatnonzero(start)
+    idx = np.cumsum(start) - 1
+    length = np.diff(np.append(first, keys.shape[0]))
+    return idx, np.arange(keys.shape[0]) - first[idx], length[idx]
+
+
+def blocked_average_precision(
+    keep: NDArrayBool,
+    is_tp: NDArrayBool,
+    block_first: NDArrayInt,
+    block_group: NDArrayInt,
+    run_first: Optional[NDArrayInt],
+    n_gt: NDArrayFloat,
+) -> Tuple[NDArrayFloat, NDArrayInt]:
+    """AP of many (row, group) buckets at once; samples pre-sorted, work on true positives only.
+
+    The ``M`` sample columns are sorted by (group, confidence descending) once; each of the
+    ``S`` rows (measurement steps) keeps its own subset of them with its own labels.
+
+    Recall only moves at true positives, and the best precision at or after a true positive is
+    reached at a true positive, so AP = Σ_TP max_{TP j >= i} precision_j / n_gt: only the rank
+    of each true positive among the kept samples of its bucket is needed. Ties (equal
+    confidence) rank false positives first, i.e. a run's true positives take its last ranks.
+
+    Args:
+        keep: ``[S, M]`` True where a sample is part of row s.
+        is_tp: ``[S, M]`` labels (a subset of ``keep``).
+        block_first: ``[B]`` first column of each group's block (``block_first[0] == 0``).
+        block_group: ``[B]`` group id of each block (distinct, < G).
+        run_first: ``[R]`` first column of each run of equal (group, confidence), ascending;
+            None when every run has one column (no ties).
+        n_gt: ``[S, G]`` ground-truth counts (>= the true positives of each bucket).
+
+    Returns:
+        (``[S, G]`` AP, 0 where a bucket has no sample; ``[S, G]`` samples per bucket).
+    """
+    S, M = keep.shape
+    G = n_gt.shape[1]
+    ap = np.zeros((S, G))
+    n_samples = np.zeros((S, G), dtype=np.int64)
+    if M == 0 or S == 0:
+        return ap, n_samples
+    kcum = np.cumsum(keep, axis=1, dtype=np.int64)  # kept samples up to and including column i
+    kpad = np.concatenate([np.zeros((S, 1), np.int64), kcum], axis=1)
+    block_end = np.append(block_first[1:], M)
+    before = kpad[:, block_first]  # [S, B] kept samples before each block
+    n_samples[:, block_group] = kpad[:, block_end] - before
+    s_t, i_t = np.nonzero(is_tp)  # row-major: by row, then column (= bucket, confidence)
+    if s_t.size == 0:
+        return ap, n_samples
+    b_t = np.searchsorted(block_first, i_t, side="right") - 1
+    if run_first is None:
+        rank = kcum[s_t, i_t] - before[s_t, b_t]
+    else:
+        r_t = np.searchsorted(run_first, i_t, side="right") - 1
+        run_last = np.append(run_first[1:], M)[r_t] - 1
+        _, pos, length = _segment_positions(s_t * run_first.shape[0] + r_t)
+        rank = kcum[s_t, run_last] - before[s_t, b_t] - (length - 1 - pos)
+    seg, pos, _ = _segment_positions(s_t * block_first.shape[0] + b_t)
+    ctp = pos + 1
+    g_t = block_group[b_t]
+    ngt = n_gt[s_t, g_t]
+    if (ctp > ngt).any():
+        raise InvalidValueError(
+            "ground-truth count is smaller than the number of true positives", field="n_gt"
+        )
+    precision = ctp / rank
+    # max over later true positives of the same bucket: one running max over the reversed list,
+    # each bucket offset above everything after it (precision is in [0, 1]).
+    offset = 2.0 * (seg[-1] - seg)[::-1]
+    smax = (np.maximum.accumulate(precision[::-1] + offset) - offset)[::-1]
+    seg_first = np.flatnonzero(_segment_starts(seg))
+    area = np.add.reduceat(smax / ngt, seg_first)
+    ap[s_t[seg_first], g_t[seg_first]] = area
+    return ap, n_samples
+
+
 def sorted_average_precision(
     group: NDArrayInt, tie_run: NDArrayInt, is_tp: NDArrayBool, n_gt: NDArrayFloat
 ) -> Tuple[NDArrayFloat, NDArrayInt]:
@@ -68,49 +148,17 @@ def sorted_average_precision(
     Returns:
         (``[G]`` AP, 0 for a group without samples; ``[G]`` number of samples per group).
     """
-    G = n_gt.shape[0]
-    ap = np.zeros(G, dtype=np.float64)
-    n_samples = np.zeros(G, dtype=np.int64)
+    group = np.asarray(group)
     M = group.shape[0]
     if M == 0:
-        return ap, n_samples
-    tp = is_tp.astype(np.int64)
-    # Ties: inside each run of equal confidence put the FPs first (relabel by position).
-    rstart = _segment_starts(tie_run)
-    rfirst = np.flatnonzero(rstart)
-    ridx = np.cumsum(rstart) - 1
-    rlen = np.diff(np.append(rfirst, M))
-    rtp = np.add.reduceat(tp, rfirst)
-    pos = np.arange(M) - rfirst[ridx]
-    tp = (pos >= (rlen - rtp)[ridx]).astype(np.int64)
-    # Precision / recall within each group.
-    gstart = _segment_starts(group)
-    gfirst = np.flatnonzero(gstart)
-    gidx = np.cumsum(gstart) - 1
-    gid = group[gfirst]
-    ctp = np.cumsum(tp)
-    ctp = ctp - (ctp[gfirst] - tp[gfirst])[gidx]
-    rank = np.arange(M) - gfirst[gidx] + 1
-    ngt = n_gt[group].astype(np.float64)
-    if (ngt <= 0).any() or (ctp > ngt).any():
-        raise InvalidValueError(
-            "ground-truth count is smaller than the number of true positives", field="n_gt"
-        )
-    precision = ctp / rank
-    recall = ctp / ngt
-    # max_{j >= i} precision_j inside each group: one running max over the reversed array,
-    # offset so that every group starts above everything before it (precision is in [0, 1]).
-    nblocks = gfirst.shape[0]
-    offset = 2.0 * (nblocks - 1 - gidx)[::-1]
-    smax = (np.maximum.accumulate(precision[::-1] + offset) - offset)[::-1]
-    prev = np.empty(M)
-    prev[0] = 0.0
-    prev[1:] = recall[:-1]
-    prev[gfirst] = 0.0
-    area = np.add.reduceat((recall - prev) * smax, gfirst)
-    ap[gid] = area
-    n_samples[gid] = np.diff(np.append(gfirst, M))
-    return ap, n_samples
+        return np.zeros(n_gt.shape[0]), np.zeros(n_gt.shape[0], dtype=np.int64)
+    block_first = np.flatnonzero(_segment_starts(group))
+    run_first = np.flatnonzero(_segment_starts(np.asarray(tie_run)) | _segment_starts(group))
+    ap, n = blocked_average_precision(
+        np.ones((1, M), bool), np.asarray(is_tp, bool)[None], block_first, group[block_first],
+        run_first if run_first.size < M else None, np.asarray(n_gt, np.float64)[None],
+    )
+    return ap[0], n[0]
 
 
 def average_precision(confidences: Any, is_tp: Any, n_gt: int) -> float:
@@ -189,26 +237,26 @@ def waymo_map_from_hits(
     elig = np.flatnonzero(flat_group >= 0)
     conf = confidences.reshape(-1)[elig]
     o1 = np.argsort(-conf)
-    o2 = np.argsort(flat_group[elig][o1].astype(np.int16), kind="stable")
-    order = elig[o1[o2]]
+    o12 = o1[np.argsort(flat_group[elig][o1].astype(np.int16), kind="stable")]
+    order = elig[o12]
     grp = flat_group[order]
-    conf = conf[o1[o2]]
-    run = np.cumsum(_segment_starts(grp) | _segment_starts(conf)) - 1  # tie runs
-    n_runs = int(run[-1]) + 1 if run.size else 0
+    conf = conf[o12]
+    gstart = _segment_starts(grp)
+    block_first = np.flatnonzero(gstart)
+    run_first = np.flatnonzero(gstart | _segment_starts(conf))
+    if run_first.size == order.size:
+        run_first = None  # no ties
 
-    # Step-major layout [S, M]: group and run ids offset per step so one pass does all steps.
-    s_off = np.arange(S)[:, None]
-    grp_s = (s_off * G0 + grp[None, :]).ravel()
-    run_s = (s_off * max(n_runs, 1) + run[None, :]).ravel()
-    meas_s = np.take(measured, order // K, axis=0).T.ravel()
-    hit_s = np.take(hits.reshape(N * K, S), order, axis=0).T.ravel()
-    first_s = np.take(first_hit.reshape(N * K, S), order, axis=0).T.ravel()
+    # Rows = measurement steps, columns = the sorted (sample, mode) pairs.
+    meas_s = np.ascontiguousarray(np.take(measured, order // K, axis=0).T)
+    hit_s = np.ascontiguousarray(np.take(hits.reshape(N * K, S), order, axis=0).T)
+    first_s = np.ascontiguousarray(np.take(first_hit.reshape(N * K, S), order, axis=0).T)
 
-    n_gt_flat = np.zeros(S * G0)
+    n_gt = np.zeros((S, G0))
     m_obj = measured & eligible[:, None]
     if m_obj.any():
         key = (np.arange(S)[None, :] * G0 + obj_group[:, None])[m_obj]
-        n_gt_flat = np.bincount(key, minlength=S * G0).astype(np.float64)
+        n_gt = np.bincount(key, minlength=S * G0).astype(np.float64).reshape(S, G0)
 
     present = np.zeros(T, dtype=bool)
     present[np.unique(type_idx[type_idx >= 0])] = True
@@ -217,7 +265,9 @@ def waymo_map_from_hits(
     results = []
     for soft in (False, True):  # two variants, not a loop over samples or steps
         keep = meas_s & ~(hit_s & ~first_s) if soft else meas_s
-        ap, n_samp = sorted_average_precision(grp_s[keep], run_s[keep], first_s[keep], n_gt_flat)
+        ap, n_samp = blocked_average_precision(
+            keep, first_s, block_first, grp[block_first], run_first, n_gt
+        )
         ap = ap.reshape(S, T, B)
         has = n_samp.reshape(S, T, B) > 0
         nb = has.sum(axis=2)
@@ -238,7 +288,7 @@ def waymo_map_from_hits(
                 convention="waymo",
                 value=value,
                 per_sample=np.zeros(0),
-                count=int(n_gt_flat.sum()),
+                count=int(n_gt.sum()),
                 measurement_times_s=steps.measurement_times_s,
                 breakdown=breakdown,
                 notes=notes,

@@ -150,24 +150,40 @@ def _choose(succ: NDArrayInt, cdf: NDArrayFloat, lane: NDArrayInt, u: NDArrayFlo
     return np.where(valid, out, -1)
 
 
+def _spacing(p: TrafficParams) -> Tuple[float, float]:
+    """Centre-to-centre mean spacing and the smallest bumper gap vehicles are placed at.
+
+    The smallest gap is a standstill gap plus about half a second at the mean desired speed, so
+    no one starts in an emergency; the rest of the spacing is exponential.
+    """
+    return 1000.0 / max(p.density_veh_per_km, 1e-3), 3.0 + 0.6 * p.speed_mean_mps
+
+
+def _draw_sizes(p: TrafficParams, rng: np.random.Generator, shape):
+    truck = rng.random(shape) < p.truck_fraction
+    length = np.where(truck, rng.uniform(8.0, 16.0, shape),
+                      np.clip(rng.normal(4.6, 0.35, shape), 3.6, 5.6))
+    return length, truck
+
+
+def _draw_gaps(p: TrafficParams, rng: np.random.Generator, shape) -> NDArrayFloat:
+    """Bumper-to-bumper gaps between consecutive vehicles placed on a lane."""
+    mean_gap, min_bumper = _spacing(p)
+    return (min_bumper * rng.uniform(1.0, 1.3, shape)
+            + rng.exponential(max(mean_gap - 4.6 - min_bumper, 1.0), shape))
+
+
 def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator):
     """Initial vehicles on the non-junction lanes: lanes, arc positions, sizes, trucks."""
     road = np.flatnonzero(~net.is_junction & (net.turn != TurnKind.RAMP_OFF))
     lengths = net.lanes.length_m[road]
-    mean_gap = 1000.0 / max(p.density_veh_per_km, 1e-3)  # centre to centre
-    # Smallest bumper gap at spawn: a standstill gap plus about half a second at the mean
-    # desired speed, so no one starts in an emergency; the rest of the spacing is exponential.
-    min_bumper = 3.0 + 0.6 * p.speed_mean_mps
-    min_gap = 4.6 + min_bumper
-    kmax = int(np.ceil(lengths.max() / min_gap)) + 1
+    mean_gap, min_bumper = _spacing(p)
+    kmax = int(np.ceil(lengths.max() / (4.6 + min_bumper))) + 1
     shape = (road.shape[0], kmax)
-    truck = rng.random(shape) < p.truck_fraction
-    length = np.where(truck, rng.uniform(8.0, 16.0, shape),
-                      np.clip(rng.normal(4.6, 0.35, shape), 3.6, 5.6))
+    length, truck = _draw_sizes(p, rng, shape)
     prev = np.concatenate([np.zeros((shape[0], 1)), length[:, :-1]], axis=1)
-    clearance = 0.5 * (length + prev) + min_bumper * rng.uniform(1.0, 1.3, shape)
-    extra = rng.exponential(max(mean_gap - min_gap, 1.0), shape)
-    pos = np.cumsum(clearance + extra, axis=1) - rng.uniform(0.0, mean_gap, (shape[0], 1))
+    pos = (np.cumsum(0.5 * (length + prev) + _draw_gaps(p, rng, shape), axis=1)
+           - rng.uniform(0.0, mean_gap, (shape[0], 1)))
     # Keep half the minimum gap free at both lane ends so vehicles on consecutive lanes do
     # not start on top of each other.
     margin = 0.5 * length + 0.5 * min_bumper
@@ -184,6 +200,7 @@ class _Leaders:
     order: NDArrayInt  # [n] vehicles sorted by key
     lane_sorted: NDArrayInt  # [n] lane of each sorted vehicle (L for inactive ones)
     lead: NDArrayInt  # [n] next vehicle on the same lane, -1 if none
+    first_on: NDArrayInt  # [L + 1] vehicle nearest the start of each lane, -1 if none
     last_on: NDArrayInt  # [L + 1] vehicle nearest the end of each lane, -1 if none
     ahead: NDArrayInt  # [n] leader on this lane or the next two lanes of the route, -1
     gap: NDArrayFloat  # [n] bumper-to-bumper gap to ``ahead`` (``big`` if none)
@@ -211,7 +228,7 @@ def _find_leaders(base, lane_len, lane, s, half, active, nxt, nxt2, num_lanes, b
                         np.where(f1 >= 0, remaining + s[ahead],
                                  remaining + lane_len[np.maximum(nxt, 0)] + s[ahead]))
     gap = np.where(ahead >= 0, lead_pos - half - half[ahead], big)
-    return _Leaders(key, order, ls, lead, last_on, ahead, gap)
+    return _Leaders(key, order, ls, lead, first_on, last_on, ahead, gap)
 
 
 def _merge_siblings(succ: NDArrayInt, num_lanes: int) -> NDArrayInt:
@@ -256,7 +273,23 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     L = net.num_lanes
     lane_len = lanes.length_m
     lane, s, length, truck = _spawn(net, p, rng)
+    n_init = lane.shape[0]
+    # Inflow: a pool of vehicles entering at the start of the source lanes (no predecessor),
+    # each when the gap behind the last vehicle in has grown to a freshly drawn spacing.
+    src = np.flatnonzero((net.predecessor_count() == 0) & ~net.is_junction)
+    mean_gap, min_bumper = _spacing(p)
+    expected = src.size * num_steps * dt_s * p.speed_mean_mps / mean_gap
+    n_pool = int(np.ceil(1.5 * expected)) + 8 if src.size else 0
+    pool_len, pool_truck = _draw_sizes(p, rng, n_pool)
+    lane = np.concatenate([lane, np.full(n_pool, src[0] if src.size else 0)])
+    s = np.concatenate([s, np.zeros(n_pool)])
+    length = np.concatenate([length, pool_len])
+    truck = np.concatenate([truck, pool_truck])
     n = lane.shape[0]
+    next_gap = _draw_gaps(p, rng, src.size)
+    is_src = np.zeros(L, bool)
+    is_src[src] = True
+    pool_next = n_init
     half = 0.5 * length
     width = np.where(truck, rng.uniform(2.4, 2.6, n), np.clip(rng.normal(1.85, 0.08, n), 1.6, 2.1))
     height = np.where(truck, rng.uniform(3.0, 4.0, n), np.clip(rng.normal(1.55, 0.12, n), 1.3, 2.0))
@@ -310,7 +343,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         signal_green[:, net.signals.lane] = st == SignalState.GO
 
     big = 1e9
-    active = np.ones(n, bool)
+    active = np.arange(n) < n_init
     # Initial speeds: desired speed, capped by curvature, by the equilibrium speed for the gap
     # ahead and (a few passes along each queue) by what lets a vehicle stop behind its leader.
     ld = _find_leaders(base, lane_len, lane, s, half, active, nxt, nxt2, L, big)
@@ -495,6 +528,30 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             lane[oi] = nxt[oi]
             nxt[oi] = nxt2[oi]
             nxt2[oi] = _choose(succ, cdf, nxt[oi], rng.random(oi.size))
+
+        # --- inflow at the source lanes ------------------------------------------------------
+        if pool_next < n:
+            on_src = active & is_src[lane]
+            rear = np.full(L, np.inf)
+            np.minimum.at(rear, lane[on_src], (s - half)[on_src])
+            room = rear[src]
+            due = np.flatnonzero(room >= next_gap + 5.0)[: n - pool_next]
+            if due.size:
+                new = pool_next + np.arange(due.size)
+                pool_next += due.size
+                sl = src[due]
+                lane[new] = sl
+                s[new] = half[new] + 0.1
+                first = ld.first_on[sl]
+                v_first = np.where(first >= 0, v[np.maximum(first, 0)], big)
+                free_gap = np.maximum(room[due] - length[new] - 0.1 - s0[new], 0.0)
+                v[new] = np.minimum(np.minimum(v0[new], v_curve[sl]),
+                                    np.minimum(np.sqrt(v_first**2 + 2.0 * b_c[new] * free_gap),
+                                               free_gap / T_h[new]))
+                active[new] = True
+                nxt[new] = _choose(succ, cdf, sl, rng.random(due.size))
+                nxt2[new] = _choose(succ, cdf, nxt[new], rng.random(due.size))
+                next_gap[due] = _draw_gaps(p, rng, due.size)
 
     size = np.stack([length, width, height], axis=1)
     return VehicleTrace(out_lane.T.copy(), out_s.T.copy(), out_d.T.copy(), out_dr.T.copy(),
