@@ -50,6 +50,7 @@ class TrafficParams:
         speed_mean_mps, speed_std_mps: normal distribution of desired speeds (cars).
         speed_range_mps: desired speeds are clipped to this range.
         density_veh_per_km: initial vehicles per km of (non-junction) lane.
+        inflow_veh_per_h: vehicles entering per hour at each lane where the network begins.
         turn_probability: chance of taking a turning successor at a fork.
         lane_change_rate_per_min: discretionary lane changes per vehicle-minute.
         lane_change_duration_s: duration of the lateral move.
@@ -66,7 +67,8 @@ class TrafficParams:
     speed_mean_mps: float = 11.0
     speed_std_mps: float = 2.0
     speed_range_mps: Tuple[float, float] = (4.0, 20.0)
-    density_veh_per_km: float = 40.0
+    density_veh_per_km: float = 30.0
+    inflow_veh_per_h: float = 500.0
     turn_probability: float = 0.35
     lane_change_rate_per_min: float = 0.3
     lane_change_duration_s: Tuple[float, float] = (3.0, 4.0)
@@ -274,19 +276,24 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     lane_len = lanes.length_m
     lane, s, length, truck = _spawn(net, p, rng)
     n_init = lane.shape[0]
-    # Inflow: a pool of vehicles entering at the start of the source lanes (no predecessor),
-    # each when the gap behind the last vehicle in has grown to a freshly drawn spacing.
+    # Inflow: a pool of vehicles entering at the start of the source lanes (no predecessor)
+    # as a Poisson stream of ``inflow_veh_per_h`` per lane with a 1 s minimum headway, each
+    # waiting until there is room behind the last vehicle in.
     src = np.flatnonzero((net.predecessor_count() == 0) & ~net.is_junction)
     mean_gap, min_bumper = _spacing(p)
-    expected = src.size * num_steps * dt_s * p.speed_mean_mps / mean_gap
-    n_pool = int(np.ceil(1.5 * expected)) + 8 if src.size else 0
+    mean_headway = 3600.0 / max(p.inflow_veh_per_h, 1e-6)
+    expected = src.size * num_steps * dt_s / mean_headway
+    n_pool = int(np.ceil(1.5 * expected)) + 8 if src.size and p.inflow_veh_per_h > 0 else 0
     pool_len, pool_truck = _draw_sizes(p, rng, n_pool)
     lane = np.concatenate([lane, np.full(n_pool, src[0] if src.size else 0)])
     s = np.concatenate([s, np.zeros(n_pool)])
     length = np.concatenate([length, pool_len])
     truck = np.concatenate([truck, pool_truck])
     n = lane.shape[0]
-    next_gap = _draw_gaps(p, rng, src.size)
+    def headways(m: int) -> NDArrayFloat:
+        return 1.0 + rng.exponential(max(mean_headway - 1.0, 0.1), m)
+
+    next_spawn = t0_s + rng.uniform(0.0, 1.0, src.size) * headways(src.size)
     is_src = np.zeros(L, bool)
     is_src[src] = True
     pool_next = n_init
@@ -535,7 +542,8 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             rear = np.full(L, np.inf)
             np.minimum.at(rear, lane[on_src], (s - half)[on_src])
             room = rear[src]
-            due = np.flatnonzero(room >= next_gap + 5.0)[: n - pool_next]
+            t_now = t0_s + (k + 1) * dt_s
+            due = np.flatnonzero((t_now >= next_spawn) & (room >= 5.6 + min_bumper))[: n - pool_next]
             if due.size:
                 new = pool_next + np.arange(due.size)
                 pool_next += due.size
@@ -551,7 +559,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
                 active[new] = True
                 nxt[new] = _choose(succ, cdf, sl, rng.random(due.size))
                 nxt2[new] = _choose(succ, cdf, nxt[new], rng.random(due.size))
-                next_gap[due] = _draw_gaps(p, rng, due.size)
+                next_spawn[due] = np.maximum(next_spawn[due], t_now - 1.0) + headways(due.size)
 
     size = np.stack([length, width, height], axis=1)
     return VehicleTrace(out_lane.T.copy(), out_s.T.copy(), out_d.T.copy(), out_dr.T.copy(),

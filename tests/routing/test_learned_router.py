@@ -1,0 +1,128 @@
+"""Learned router, footprint buffer, ranking and the APE ensemble (Algorithm 1)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import apekit
+from apekit.ensemble import APE, ConcurrentTrainer
+from apekit.interfaces import Prediction
+from apekit.routing import FootprintBuffer, candidate_min_ade, oracle_choice, preference_pairs, stack_candidates
+from apekit.testing import random_batch
+from apekit_plugins.learned_router import bradley_terry_loss
+
+torch.set_num_threads(1)
+
+
+def test_ranking_pairs_and_ties_to_the_rule_expert():
+    ade = torch.tensor([[1.0, 2.0], [3.0, 1.0], [2.0, 2.0]])
+    assert oracle_choice(ade).tolist() == [0, 1, 1]
+    b, c, r = preference_pairs(ade)
+    assert b.tolist() == [0, 1, 2] and c.tolist() == [0, 1, 1] and r.tolist() == [1, 0, 0]
+    b3, c3, r3 = preference_pairs(torch.tensor([[3.0, 1.0, 2.0]]))
+    assert sorted(zip(c3.tolist(), r3.tolist())) == [(1, 0), (1, 2), (2, 0)]
+
+
+def test_candidate_min_ade_masks_and_pads():
+    gt = torch.zeros(1, 4, 2)
+    valid = torch.tensor([[True, True, False, False]])
+    a = Prediction(torch.tensor([[[[1.0, 0], [1, 0], [50, 0], [50, 0]], [[0.0, 0], [0, 0], [0, 0], [0, 0]]]]),
+                   torch.tensor([[0.5, 0.5]]), "a")
+    b = Prediction(torch.full((1, 1, 4, 2), 2.0), torch.ones(1, 1), "b")
+    c = stack_candidates([a, b])
+    assert c.trajectories.shape == (1, 2, 2, 4, 2) and c.probabilities[0, 1].tolist() == [1.0, 0.0]
+    ade = candidate_min_ade(c, gt, valid)
+    assert torch.allclose(ade, torch.tensor([[0.0, 2 * 2**0.5]]))
+
+
+def test_bradley_terry_uses_sigmoid_not_relu():
+    ade = torch.tensor([[1.0, 2.0]])
+    wrong = torch.tensor([[-3.0, 3.0]], requires_grad=True)  # rejected scored higher
+    loss = bradley_terry_loss(wrong, ade)
+    loss.backward()
+    assert loss.item() == pytest.approx(torch.nn.functional.softplus(torch.tensor(6.0)).item(), rel=1e-5)
+    assert wrong.grad[0, 0] < 0 < wrong.grad[0, 1]  # a ReLU would give zero gradient here
+
+
+def test_reservoir_buffer_keeps_early_and_late_footprints():
+    buf = FootprintBuffer(capacity=100, policy="reservoir")
+    g = torch.Generator().manual_seed(0)
+    for step in range(50):
+        buf.add(g, step=torch.full((20, 1), float(step)))
+    assert len(buf) == 100 and buf.seen == 1000
+    steps = buf._data["step"].flatten()
+    assert (steps < 10).any() and (steps >= 40).any()
+    assert 15 < steps.mean() < 35  # uniform over all footprints
+    fifo = FootprintBuffer(capacity=100, policy="fifo")
+    for step in range(50):
+        fifo.add(g, step=torch.full((20, 1), float(step)))
+    assert fifo._data["step"].min() >= 45
+    state = buf.state_dict()
+    other = FootprintBuffer()
+    other.load_state_dict(state)
+    assert torch.equal(other._data["step"], buf._data["step"]) and other.seen == 1000
+    with pytest.raises(ValueError):
+        FootprintBuffer(policy="lifo")
+
+
+
+
+def test_learned_router_learns_which_expert_is_better():
+    """Scene embedding encodes which expert wins; the router must learn to read it."""
+    torch.manual_seed(0)
+    F, B, D = 10, 64, 8
+    router = apekit.create_router("learned", embedding_dim=D, future_len=F, num_modes=1, num_experts=2, width=64)
+    opt = torch.optim.AdamW(router.parameters(), lr=3e-3)
+    buf = FootprintBuffer(capacity=2000)
+    g = torch.Generator().manual_seed(0)
+    for step in range(150):
+        flag = torch.randint(0, 2, (B,))
+        center = torch.randn(B, D)
+        center[:, 0] = flag.float() * 2 - 1
+        traj = torch.randn(B, 2, 1, F, 2)
+        ade = torch.stack([flag.float(), 1 - flag.float()], dim=1)  # flag=1 → candidate 1 better
+        buf.add(g, features=center, trajectories=traj, probabilities=torch.ones(B, 2, 1), min_ade=ade)
+        mb = buf.sample(B, g)
+        loss = router.loss(mb["features"], mb["trajectories"], mb["probabilities"], mb["min_ade"])
+        opt.zero_grad(); loss.backward(); opt.step()
+    flag = torch.randint(0, 2, (256,))
+    center = torch.randn(256, D)
+    center[:, 0] = flag.float() * 2 - 1
+    scores = router.score_from_embedding(center, torch.randn(256, 2, 1, F, 2), torch.ones(256, 2, 1))
+    acc = (scores.argmax(1) == flag).float().mean().item()
+    assert acc > 0.9, acc
+
+
+def test_router_features_are_detached():
+    router = apekit.create_router("learned", embedding_dim=4, future_len=5, num_modes=1)
+    center = torch.randn(3, 4, requires_grad=True)
+    router.score_from_embedding(center, torch.randn(3, 2, 1, 5, 2), torch.ones(3, 2, 1)).sum().backward()
+    assert center.grad is None
+
+
+def test_ape_concurrent_step_updates_both_and_fills_buffer():
+    torch.manual_seed(0)
+    F = 12
+    mtr = apekit.create_expert("mtr", variant="small", future_len=F, num_input_attr_agent=29, d_model=32,
+                               num_encoder_layers=1, num_decoder_layers=1, num_intention_points=16)
+    cv = apekit.create_expert("constvel", future_len=F)
+    router = apekit.create_router("learned", embedding_dim=mtr.embedding_dim, future_len=F, num_modes=6, width=32)
+    ape = APE([cv, mtr], router)
+    assert ape.expert_names == ("mtr", "constvel")  # deep first, rules after
+    trainer = ConcurrentTrainer(ape, torch.optim.AdamW(mtr.parameters(), 1e-3),
+                                torch.optim.AdamW(router.parameters(), 1e-3), buffer=FootprintBuffer(64))
+    b = random_batch(8, past_len=11, future_len=F)
+    w_router = [p.detach().clone() for p in router.parameters()]
+    w_deep = [p.detach().clone() for p in mtr.parameters()]
+    logs = trainer.step(b)
+    assert len(trainer.buffer) == 8 and "router/loss" in logs and "deep/loss" in logs
+    assert any(not torch.equal(a, p) for a, p in zip(w_router, router.parameters()))
+    assert any(not torch.equal(a, p) for a, p in zip(w_deep, mtr.parameters()))
+    out = ape.predict(b)
+    assert out.prediction.trajectories.shape == (8, 6, F, 2)
+    assert set(out.share_routed()) == {"mtr", "constvel"}
+    chosen = out.candidates.trajectories[torch.arange(8), out.choice]
+    assert torch.equal(chosen, out.prediction.trajectories)
+    with pytest.raises(ValueError, match="at least 2"):
+        APE([cv], router)
