@@ -3,6 +3,7 @@
     apekit list                          experts and routers, with the plugin providing each
     apekit data inspect PATH [--json]    what a source holds, scenario by scenario
     apekit data build PATH [...]         build (or refresh) the sample cache of a source
+    apekit bench [--experts ..] [...]    the paper's cross-domain table (see apekit bench --help)
 
 Errors in the input print one line naming the file and exit with status 2; ``--debug`` shows
 the traceback.
@@ -156,8 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Functions ``register(subparsers)`` adding more commands (bench, ablate, viz, ...).
-_extra_commands: List = []
+def _bench(sub) -> None:
+    from apekit.bench.cli import add_bench_command
+
+    add_bench_command(sub)
+
+
+#: Functions ``register(subparsers)`` adding more commands.
+_extra_commands: List = [_bench]
 
 
 def main(argv: Optional[List[str]] = None) -> int:

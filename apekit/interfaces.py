@@ -160,6 +160,10 @@ class DeepExpert(nn.Module, Expert):
     def loss(self, batch: Batch, prediction: Prediction) -> Dict[str, torch.Tensor]:
         """Training losses; must contain ``"loss"`` (the total, a scalar tensor)."""
 
+    def fit_data_priors(self, batches) -> None:
+        """Fit data-dependent constants from training batches before training (MTR: k-means
+        intention points over the training set's endpoints). Default: nothing to fit."""
+
     @property
     def embedding_dim(self) -> int:
         """D of ``SceneFeatures.center``."""

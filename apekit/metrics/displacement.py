@@ -434,13 +434,13 @@ def waymo_ade_fde(prep: WaymoPrepared) -> Tuple[NDArrayFloat, NDArrayFloat]:
         nan = np.full((N, 0), np.nan)
         return nan, nan.copy()
     # np.where, not a product: ground truth may be NaN at invalid steps.
-    masked = np.where(prep.valid[:, None, :], prep.dist, 0.0).astype(np.float64)
-    upto = (np.arange(J)[:, None] <= pts[None, :]).astype(np.float64)  # [J', S]
+    masked = np.where(prep.valid[:, None, :], prep.dist, 0.0)  # float32 stays float32
+    upto = (np.arange(J)[:, None] <= pts[None, :]).astype(masked.dtype)  # [J', S]
     sums = (masked.reshape(N * K, J) @ upto).reshape(N, K, pts.size)  # error sums up to each step
     cnt = prep.valid.astype(np.float64) @ upto  # [N, S], shared by all modes
     min_sum = sums.min(axis=1)  # same count for every mode: min of sums = min of means
     with np.errstate(invalid="ignore", divide="ignore"):
-        ade = np.where(cnt > 0, min_sum / cnt, np.nan)
+        ade = np.where(cnt > 0, min_sum.astype(np.float64) / cnt, np.nan)
     fde = np.where(prep.valid[:, pts], prep.dist[:, :, pts].min(axis=1), np.nan)
     return ade, fde.astype(np.float64)
 
@@ -549,7 +549,7 @@ def select_av2(inputs: TrajectoryInputs, k: int = 6) -> Av2Selection:
     traj = np.take(pc.reshape(N * K, F), n_idx * K + best_mode, axis=0)  # [N, F], k* only
     err = np.abs(traj - gc)
     vcount = inputs.valid.sum(axis=1)
-    ade = np.where(inputs.valid, err, 0.0).sum(axis=1, dtype=np.float64) / np.maximum(vcount, 1)
+    ade = np.where(inputs.valid, err, 0.0).sum(axis=1).astype(np.float64) / np.maximum(vcount, 1)
     min_ade = np.where(final_valid, ade, np.nan)
     p_best = p[n_idx, best]
     return Av2Selection(order, p, fde, best, best_mode, final_valid, min_fde, min_ade, p_best)

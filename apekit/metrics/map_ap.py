@@ -19,6 +19,7 @@ type is unclassifiable (−1) or whose object type Waymo does not score are left
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Optional, Tuple
 
 import numpy as np
@@ -61,18 +62,49 @@ def _segment_positions(keys: np.ndarray) -> Tuple[NDArrayInt, NDArrayInt, NDArra
     return idx, np.arange(keys.shape[0]) - first[idx], length[idx]
 
 
+@dataclass(frozen=True)
+class SortedColumns:
+    """Structure of sample columns sorted by (group, confidence descending).
+
+    Attributes:
+        block_first: ``[B]`` first column of each group's block (``block_first[0] == 0``).
+        block_group: ``[B]`` group id of each block (distinct).
+        block_of: ``[M]`` block index of each column.
+        run_of: ``[M]`` index of each column's run of equal (group, confidence), or None when
+            there are no ties; run_last: ``[M]`` last column of that run (None without ties).
+    """
+
+    block_first: NDArrayInt
+    block_group: NDArrayInt
+    block_of: NDArrayInt
+    run_of: Optional[NDArrayInt]
+    run_last: Optional[NDArrayInt]
+
+    @property
+    def num_columns(self) -> int:
+        return int(self.block_of.shape[0])
+
+    @classmethod
+    def from_sorted(cls, group: np.ndarray, confidence: np.ndarray) -> "SortedColumns":
+        gstart = _segment_starts(group)
+        block_first = np.flatnonzero(gstart)
+        rstart = gstart | _segment_starts(confidence)
+        block_of = np.cumsum(gstart) - 1
+        if rstart.all():
+            return cls(block_first, group[block_first], block_of, None, None)
+        run_first = np.flatnonzero(rstart)
+        run_of = np.cumsum(rstart) - 1
+        run_last = (np.append(run_first[1:], group.shape[0]) - 1)[run_of]
+        return cls(block_first, group[block_first], block_of, run_of, run_last)
+
+
 def blocked_average_precision(
-    keep: NDArrayBool,
-    is_tp: NDArrayBool,
-    block_first: NDArrayInt,
-    block_group: NDArrayInt,
-    run_first: Optional[NDArrayInt],
-    n_gt: NDArrayFloat,
+    keep: NDArrayBool, is_tp: NDArrayBool, cols: SortedColumns, n_gt: NDArrayFloat
 ) -> Tuple[NDArrayFloat, NDArrayInt]:
     """AP of many (row, group) buckets at once; samples pre-sorted, work on true positives only.
 
-    The ``M`` sample columns are sorted by (group, confidence descending) once; each of the
-    ``S`` rows (measurement steps) keeps its own subset of them with its own labels.
+    The ``M`` sample columns are sorted by (group, confidence descending) once (``cols``);
+    each of the ``S`` rows (measurement steps) keeps its own subset with its own labels.
 
     Recall only moves at true positives, and the best precision at or after a true positive is
     reached at a true positive, so AP = Σ_TP max_{TP j >= i} precision_j / n_gt: only the rank
@@ -82,10 +114,7 @@ def blocked_average_precision(
     Args:
         keep: ``[S, M]`` True where a sample is part of row s.
         is_tp: ``[S, M]`` labels (a subset of ``keep``).
-        block_first: ``[B]`` first column of each group's block (``block_first[0] == 0``).
-        block_group: ``[B]`` group id of each block (distinct, < G).
-        run_first: ``[R]`` first column of each run of equal (group, confidence), ascending;
-            None when every run has one column (no ties).
+        cols: the column structure.
         n_gt: ``[S, G]`` ground-truth counts (>= the true positives of each bucket).
 
     Returns:
@@ -97,25 +126,23 @@ def blocked_average_precision(
     n_samples = np.zeros((S, G), dtype=np.int64)
     if M == 0 or S == 0:
         return ap, n_samples
-    kcum = np.cumsum(keep, axis=1, dtype=np.int64)  # kept samples up to and including column i
-    kpad = np.concatenate([np.zeros((S, 1), np.int64), kcum], axis=1)
-    block_end = np.append(block_first[1:], M)
-    before = kpad[:, block_first]  # [S, B] kept samples before each block
-    n_samples[:, block_group] = kpad[:, block_end] - before
+    kcum = np.cumsum(keep, axis=1, dtype=np.int32)  # kept samples up to and including column i
+    kpad = np.concatenate([np.zeros((S, 1), np.int32), kcum], axis=1)
+    block_end = np.append(cols.block_first[1:], M)
+    before = kpad[:, cols.block_first]  # [S, B] kept samples before each block
+    n_samples[:, cols.block_group] = kpad[:, block_end] - before
     s_t, i_t = np.nonzero(is_tp)  # row-major: by row, then column (= bucket, confidence)
     if s_t.size == 0:
         return ap, n_samples
-    b_t = np.searchsorted(block_first, i_t, side="right") - 1
-    if run_first is None:
+    b_t = cols.block_of[i_t]
+    if cols.run_of is None:
         rank = kcum[s_t, i_t] - before[s_t, b_t]
     else:
-        r_t = np.searchsorted(run_first, i_t, side="right") - 1
-        run_last = np.append(run_first[1:], M)[r_t] - 1
-        _, pos, length = _segment_positions(s_t * run_first.shape[0] + r_t)
-        rank = kcum[s_t, run_last] - before[s_t, b_t] - (length - 1 - pos)
-    seg, pos, _ = _segment_positions(s_t * block_first.shape[0] + b_t)
+        _, pos, length = _segment_positions(s_t * M + cols.run_of[i_t])
+        rank = kcum[s_t, cols.run_last[i_t]] - before[s_t, b_t] - (length - 1 - pos)
+    seg, pos, _ = _segment_positions(s_t * cols.block_first.shape[0] + b_t)
     ctp = pos + 1
-    g_t = block_group[b_t]
+    g_t = cols.block_group[b_t]
     ngt = n_gt[s_t, g_t]
     if (ctp > ngt).any():
         raise InvalidValueError(
@@ -152,11 +179,9 @@ def sorted_average_precision(
     M = group.shape[0]
     if M == 0:
         return np.zeros(n_gt.shape[0]), np.zeros(n_gt.shape[0], dtype=np.int64)
-    block_first = np.flatnonzero(_segment_starts(group))
-    run_first = np.flatnonzero(_segment_starts(np.asarray(tie_run)) | _segment_starts(group))
+    cols = SortedColumns.from_sorted(group, np.asarray(tie_run))
     ap, n = blocked_average_precision(
-        np.ones((1, M), bool), np.asarray(is_tp, bool)[None], block_first, group[block_first],
-        run_first if run_first.size < M else None, np.asarray(n_gt, np.float64)[None],
+        np.ones((1, M), bool), np.asarray(is_tp, bool)[None], cols, np.asarray(n_gt, np.float64)[None]
     )
     return ap[0], n[0]
 
@@ -224,9 +249,10 @@ def waymo_map_from_hits(
     T, B = len(WAYMO_OBJECT_TYPES), NUM_TRAJECTORY_TYPES
     G0 = T * B
     # Modes by descending confidence (stable), then the first hit of each sample and step.
-    rank = np.argsort(-confidences, axis=1, kind="stable")
-    confidences = np.take_along_axis(confidences, rank, axis=1)
-    hits = np.take_along_axis(hits, rank[:, :, None], axis=1)
+    if K > 1 and not (confidences[:, 1:] <= confidences[:, :-1]).all():
+        rank = np.argsort(-confidences, axis=1, kind="stable")
+        confidences = np.take_along_axis(confidences, rank, axis=1)
+        hits = np.take_along_axis(hits, rank[:, :, None], axis=1)
     first_hit = hits & (np.cumsum(hits, axis=1) == 1)
     eligible = (type_idx >= 0) & (bucket >= 0)
     obj_group = np.where(eligible, type_idx * B + bucket, -1)
@@ -241,11 +267,7 @@ def waymo_map_from_hits(
     order = elig[o12]
     grp = flat_group[order]
     conf = conf[o12]
-    gstart = _segment_starts(grp)
-    block_first = np.flatnonzero(gstart)
-    run_first = np.flatnonzero(gstart | _segment_starts(conf))
-    if run_first.size == order.size:
-        run_first = None  # no ties
+    cols = SortedColumns.from_sorted(grp, conf)
 
     # Rows = measurement steps, columns = the sorted (sample, mode) pairs.
     meas_s = np.ascontiguousarray(np.take(measured, order // K, axis=0).T)
@@ -265,9 +287,7 @@ def waymo_map_from_hits(
     results = []
     for soft in (False, True):  # two variants, not a loop over samples or steps
         keep = meas_s & ~(hit_s & ~first_s) if soft else meas_s
-        ap, n_samp = blocked_average_precision(
-            keep, first_s, block_first, grp[block_first], run_first, n_gt
-        )
+        ap, n_samp = blocked_average_precision(keep, first_s, cols, n_gt)
         ap = ap.reshape(S, T, B)
         has = n_samp.reshape(S, T, B) > 0
         nb = has.sum(axis=2)

@@ -189,7 +189,8 @@ def evaluate(
             times_map = ", ".join(f"{t:g}" for t in prep.steps.measurement_times_s) or "none"
             notes += (f"mAP, soft_mAP: Waymo's definition (AV2 defines none), at {times_map} s",)
     else:
-        missing = [n for n, v in (("gt_heading", gt_heading), ("current_velocity", current_velocity)) if v is None]
+        given = (("gt_heading", gt_heading), ("current_velocity", current_velocity))
+        missing = [n for n, v in given if v is None]
         what = "mAP, soft_mAP" if convention == "av2" else "miss_rate, mAP, soft_mAP"
         notes += (f"{what}: not computed, Waymo's miss box needs {' and '.join(missing)}",)
 

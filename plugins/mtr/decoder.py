@@ -114,7 +114,7 @@ class MTRDecoderLayer(nn.Module):
         self.agent_attn = MaskedAttention(dim, dim, dim, num_heads)
         self.map_attn = MaskedAttention(dim, map_dim, map_dim, num_heads, out_dim=dim)
         self.fusion = build_mlp(3 * dim, dim, dim, 2)
-        self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
+        self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.ReLU(), nn.Linear(4 * dim, dim))
         self.norm1 = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
         self.norm3 = nn.LayerNorm(dim)

@@ -89,7 +89,7 @@ class LocalEncoderLayer(nn.Module):
         self.out_proj = nn.Linear(d_model, d_model)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
-        self.ffn = nn.Sequential(nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Dropout(dropout), nn.Linear(4 * d_model, d_model))
+        self.ffn = nn.Sequential(nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Linear(4 * d_model, d_model))
         self.dropout = nn.Dropout(dropout)
 
     def forward(
@@ -97,13 +97,16 @@ class LocalEncoderLayer(nn.Module):
     ) -> torch.Tensor:
         """``x``, ``pos_embed`` [B, S, D]; ``valid`` [B, S]; ``index``/``neighbor_valid`` [B, S, K]
         from :func:`knn_neighbors` → [B, S, D] (invalid tokens zero)."""
+        if self.activation_checkpointing and torch.is_grad_enabled():
+            # Only the layer's input is kept; its activations ([B, S, 4D] FFN ones included) are
+            # recomputed in backward (dropout masks replayed from the saved RNG state).
+            return checkpoint(self._forward, x, pos_embed, valid, index, neighbor_valid, use_reentrant=False)
+        return self._forward(x, pos_embed, valid, index, neighbor_valid)
+
+    def _forward(self, x, pos_embed, valid, index, neighbor_valid):
         xp = x + pos_embed
         q, k, v = self.q_proj(xp), self.k_proj(xp), self.v_proj(x)
-        if self.activation_checkpointing and torch.is_grad_enabled():
-            # The gathered [B, S, K, D] keys/values are recomputed in backward instead of stored.
-            attn = checkpoint(local_attention, q, k, v, index, neighbor_valid, self.num_heads, use_reentrant=False)
-        else:
-            attn = local_attention(q, k, v, index, neighbor_valid, self.num_heads)
+        attn = local_attention(q, k, v, index, neighbor_valid, self.num_heads)
         x = self.norm1(x + self.dropout(self.out_proj(attn)))
         x = self.norm2(x + self.dropout(self.ffn(x)))
         return x * valid[..., None].to(x.dtype)
@@ -123,7 +126,8 @@ class MTREncoder(nn.Module):
         agent_mlp_channels / agent_mlp_layers: agent polyline encoder (1 layer before pooling).
         map_mlp_channels / map_mlp_layers / map_pre_mlp_layers: map polyline encoder.
         dropout: dropout rate.
-        activation_checkpointing: recompute local attention in backward (saves memory).
+        activation_checkpointing: recompute polyline-encoder and transformer-layer activations in
+            backward instead of storing them (MTR's paper size then trains in < 8 GiB).
     """
 
     def __init__(
@@ -148,8 +152,12 @@ class MTREncoder(nn.Module):
         self.d_model = d_model
         self.num_neighbors = num_neighbors
         self.future_len = future_len
-        self.agent_encoder = PolylineEncoder(num_input_attr_agent + 1, agent_mlp_channels, agent_mlp_layers, 1, d_model)
-        self.map_encoder = PolylineEncoder(num_input_attr_map, map_mlp_channels, map_mlp_layers, map_pre_mlp_layers, d_model)
+        self.agent_encoder = PolylineEncoder(
+            num_input_attr_agent + 1, agent_mlp_channels, agent_mlp_layers, 1, d_model, activation_checkpointing
+        )
+        self.map_encoder = PolylineEncoder(
+            num_input_attr_map, map_mlp_channels, map_mlp_layers, map_pre_mlp_layers, d_model, activation_checkpointing
+        )
         self.layers = nn.ModuleList(
             LocalEncoderLayer(d_model, num_heads, dropout, activation_checkpointing) for _ in range(num_layers)
         )

@@ -15,6 +15,7 @@ from typing import Optional, Tuple
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 __all__ = [
     "build_mlp",
@@ -56,11 +57,11 @@ def _point_mlp(in_dim: int, hidden_dim: int, num_layers: int) -> nn.Sequential:
 class PolylineEncoder(nn.Module):
     """PointNet-like encoder: a set of points → one token.
 
-    Per valid point: ``num_pre_layers`` point-MLP layers → max-pool over the polyline's valid
-    points → the pooled feature is concatenated to every point → the remaining
+    Per point: ``num_pre_layers`` point-MLP layers → max-pool over the polyline's valid points →
+    the pooled feature is concatenated to every point → the remaining
     ``num_layers - num_pre_layers`` layers → max-pool → a 2-layer output MLP to ``out_dim``.
-    Only valid points are computed; masked points never reach a max-pool, and a polyline with no
-    valid point gets the zero token.
+    Masked points never reach a max-pool (their features are computed but excluded), and a
+    polyline with no valid point gets the zero token.
 
     Args:
         in_dim: C, channels per point.
@@ -68,9 +69,19 @@ class PolylineEncoder(nn.Module):
         num_layers: total point-MLP layers (``NUM_LAYER_IN_MLP_*`` in UniTraj).
         num_pre_layers: layers before the first pooling (``NUM_LAYER_IN_PRE_MLP_MAP``).
         out_dim: D, width of the token.
+        activation_checkpointing: recompute the point MLPs in backward instead of storing their
+            [B, R, P, hidden] activations (the largest tensors of MTR's map encoder).
     """
 
-    def __init__(self, in_dim: int, hidden_dim: int, num_layers: int, num_pre_layers: int, out_dim: int) -> None:
+    def __init__(
+        self,
+        in_dim: int,
+        hidden_dim: int,
+        num_layers: int,
+        num_pre_layers: int,
+        out_dim: int,
+        activation_checkpointing: bool = False,
+    ) -> None:
         super().__init__()
         if not 1 <= num_pre_layers < num_layers:
             raise ValueError(
@@ -79,32 +90,31 @@ class PolylineEncoder(nn.Module):
         self.pre = _point_mlp(in_dim, hidden_dim, num_pre_layers)
         self.post = _point_mlp(2 * hidden_dim, hidden_dim, num_layers - num_pre_layers)
         self.out = build_mlp(hidden_dim, hidden_dim, out_dim, 2)
+        self.activation_checkpointing = activation_checkpointing
 
     @staticmethod
-    def _max_pool(h: torch.Tensor, index: torch.Tensor, num_points: int, num_sets: int) -> torch.Tensor:
-        """Max over the valid points of each set: ``h`` [M, C] at flat point ``index`` [M] →
-        [num_sets, C]; sets with no point give -inf (replaced by the caller)."""
-        dense = h.new_full((num_sets * num_points, h.shape[1]), float("-inf"))
-        dense = dense.index_copy(0, index, h)
-        return dense.view(num_sets, num_points, -1).amax(dim=1)
+    def _max_pool(h: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Max of ``h`` [B, R, P, C] over valid points (``mask`` [B, R, P]) → [B, R, C]; zero
+        where ``valid`` [B, R] is False."""
+        pooled = h.masked_fill(~mask[..., None], float("-inf")).amax(dim=2)
+        return torch.where(valid[..., None], pooled, torch.zeros_like(pooled))
+
+    def _points(self, points: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        h = self.pre(points)
+        pooled = self._max_pool(h, mask, valid)
+        h = self.post(torch.cat([h, pooled[:, :, None, :].expand_as(h)], dim=-1))
+        return self._max_pool(h, mask, valid)
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Encode ``points`` [B, R, P, C] with ``mask`` [B, R, P] (bool, True = valid) into
         tokens [B, R, D] and their validity [B, R] (True where any point is valid)."""
-        B, R, P, C = points.shape
-        flat_index = mask.reshape(-1).nonzero().squeeze(1)  # [M] flat point ids
-        set_index = torch.div(flat_index, P, rounding_mode="floor")  # [M] polyline id in [0, B*R)
-        valid = mask.any(dim=-1).reshape(B * R)
-
-        x = points.reshape(B * R * P, C).index_select(0, flat_index)
-        h = self.pre(x)
-        pooled = self._max_pool(h, flat_index, P, B * R)
-        pooled = torch.where(valid[:, None], pooled, torch.zeros_like(pooled))
-        h = self.post(torch.cat([h, pooled.index_select(0, set_index)], dim=-1))
-        pooled = self._max_pool(h, flat_index, P, B * R)
-        pooled = torch.where(valid[:, None], pooled, torch.zeros_like(pooled))
-        tokens = self.out(pooled) * valid[:, None].to(pooled.dtype)
-        return tokens.view(B, R, -1), valid.view(B, R)
+        valid = mask.any(dim=-1)
+        points = torch.where(mask[..., None], points, torch.zeros_like(points))  # padding may be non-finite
+        if self.activation_checkpointing and torch.is_grad_enabled():
+            pooled = checkpoint(self._points, points, mask, valid, use_reentrant=False)
+        else:
+            pooled = self._points(points, mask, valid)
+        return self.out(pooled) * valid[..., None].to(pooled.dtype), valid
 
 
 def sine_position_embedding(
@@ -150,23 +160,61 @@ def knn_neighbors(positions: torch.Tensor, valid: torch.Tensor, k: int) -> Tuple
     return index, neighbor_valid
 
 
-class _RowGather(torch.autograd.Function):
-    """``src.index_select(0, index)`` whose backward is a ``scatter_add`` (faster on CPU than the
-    default ``index_add`` for millions of short rows; deterministic on CPU)."""
+class _LocalAttention(torch.autograd.Function):
+    """Local attention with a hand-written backward that saves only the per-head q, k, v
+    ([B·H·S, dh] each), the gather rows and the attention weights [B·H·S, K]; the gathered
+    [B·H·S, K, dh] neighbour keys/values are fetched again in backward instead of being stored.
+    Gradients of the gathers are ``scatter_add`` (deterministic on CPU)."""
 
     @staticmethod
-    def forward(ctx, src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        ctx.save_for_backward(index)
-        ctx.num_rows = src.shape[0]
-        return src.index_select(0, index)
+    def forward(ctx, q, k, v, index, neighbor_valid, num_heads):  # type: ignore[override]
+        B, S, D = q.shape
+        K = index.shape[-1]
+        H = num_heads
+        dh = D // H
+        scale = dh**-0.5
+
+        def per_head(t: torch.Tensor) -> torch.Tensor:
+            return t.reshape(B, S, H, dh).transpose(1, 2).reshape(B * H * S, dh)
+
+        qh, kh, vh = per_head(q), per_head(k), per_head(v)
+        offsets = (torch.arange(B * H, device=q.device) * S).view(B, H, 1, 1)
+        rows = (index[:, None] + offsets).reshape(-1)  # [B*H*S*K] rows of kh / vh
+        keep = neighbor_valid[:, None].expand(B, H, S, K).reshape(B * H * S, K)
+        k_nb = kh.index_select(0, rows).view(B * H * S, K, dh)
+        scores = torch.bmm(k_nb, qh.unsqueeze(-1)).squeeze(-1) * scale  # [BHS, K]
+        del k_nb
+        scores = scores.masked_fill(~keep, torch.finfo(scores.dtype).min)
+        attn = scores.softmax(dim=-1) * keep.any(dim=-1, keepdim=True).to(scores.dtype)
+        v_nb = vh.index_select(0, rows).view(B * H * S, K, dh)
+        out = torch.bmm(attn.unsqueeze(1), v_nb).squeeze(1)  # [BHS, dh]
+        ctx.save_for_backward(qh, kh, vh, rows, attn)
+        ctx.dims = (B, S, H, dh, K, scale)
+        return out.view(B, H, S, dh).transpose(1, 2).reshape(B, S, D)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
-        (index,) = ctx.saved_tensors
-        grad = grad.contiguous()
-        out = grad.new_zeros(ctx.num_rows, grad.shape[1])
-        out.scatter_add_(0, index[:, None].expand(-1, grad.shape[1]), grad)
-        return out, None
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):  # type: ignore[override]
+        qh, kh, vh, rows, attn = ctx.saved_tensors
+        B, S, H, dh, K, scale = ctx.dims
+        N = B * H * S
+        g = grad_out.reshape(B, S, H, dh).transpose(1, 2).reshape(N, dh)
+        expanded_rows = rows[:, None].expand(-1, dh)
+
+        v_nb = vh.index_select(0, rows).view(N, K, dh)
+        d_attn = torch.bmm(v_nb, g.unsqueeze(-1)).squeeze(-1)  # [N, K]
+        del v_nb
+        d_v = torch.zeros_like(vh).scatter_add_(0, expanded_rows, (attn.unsqueeze(-1) * g.unsqueeze(1)).view(-1, dh))
+        d_scores = attn * (d_attn - (attn * d_attn).sum(dim=-1, keepdim=True)) * scale
+        k_nb = kh.index_select(0, rows).view(N, K, dh)
+        d_q = torch.bmm(d_scores.unsqueeze(1), k_nb).squeeze(1)
+        del k_nb
+        d_k = torch.zeros_like(kh).scatter_add_(0, expanded_rows, (d_scores.unsqueeze(-1) * qh.unsqueeze(1)).view(-1, dh))
+
+        def back(t: torch.Tensor) -> torch.Tensor:
+            return t.view(B, H, S, dh).transpose(1, 2).reshape(B, S, H * dh)
+
+        return back(d_q), back(d_k), back(d_v), None, None, None
 
 
 def local_attention(
@@ -182,25 +230,10 @@ def local_attention(
 
     Returns:
         [B, S, D] attended values; rows with no valid neighbour are zero (never NaN).
-        Memory O(B·S·K·D): the neighbours' keys and values are gathered, no S × S tensor.
+        Memory O(B·S·K·D): the neighbours' keys and values are gathered (no S × S tensor), and
+        only O(B·S·(D + H·K)) is kept for backward.
     """
-    B, S, D = q.shape
-    K = index.shape[-1]
-    H = num_heads
-    dh = D // H
-    # Per-head rows [B*H*S, 2*dh] so one gather fetches a neighbour's key and value together.
-    kv = torch.cat([k.view(B, S, H, dh), v.view(B, S, H, dh)], dim=-1).transpose(1, 2).reshape(B * H * S, 2 * dh)
-    offsets = (torch.arange(B * H, device=q.device) * S).view(B, H, 1, 1)
-    rows = (index[:, None] + offsets).reshape(-1)  # [B*H*S*K]
-    kv_nb = _RowGather.apply(kv, rows).view(B, H, S, K, 2 * dh)
-    k_nb, v_nb = kv_nb[..., :dh], kv_nb[..., dh:]
-    qh = q.view(B, S, H, dh).transpose(1, 2).unsqueeze(-2)  # [B, H, S, 1, dh]
-    scores = (qh @ k_nb.transpose(-1, -2)).squeeze(-2) * (dh**-0.5)  # [B, H, S, K]
-    keep = neighbor_valid[:, None]  # [B, 1, S, K]
-    scores = scores.masked_fill(~keep, torch.finfo(scores.dtype).min)
-    attn = scores.softmax(dim=-1) * keep.any(dim=-1, keepdim=True).to(scores.dtype)
-    out = (attn.unsqueeze(-2) @ v_nb).squeeze(-2)  # [B, H, S, dh]
-    return out.transpose(1, 2).reshape(B, S, D)
+    return _LocalAttention.apply(q, k, v, index, neighbor_valid, num_heads)
 
 
 class MaskedAttention(nn.Module):

@@ -272,7 +272,8 @@ def test_torch_inputs_match_numpy():
     tv = torch.tensor(valid.astype(np.float32))  # UniTraj's float mask
     for conv in ("waymo", "av2"):
         a = minade(tp, tpr, tg, tv, convention=conv)
-        b = minade(pred.astype(np.float32), probs.astype(np.float32), gt.astype(np.float32), valid, convention=conv)
+        f32 = [a.astype(np.float32) for a in (pred, probs, gt)]
+        b = minade(*f32, valid, convention=conv)
         np.testing.assert_allclose(a.per_sample, b.per_sample, rtol=1e-6)
     np.testing.assert_allclose(min_ade(tp, tg, tv), min_ade(pred, gt, valid), rtol=1e-5)
 
@@ -323,7 +324,9 @@ def test_shape_errors_name_field_and_shapes(shapes, field, shown):
     assert e.value.field == field and shown in str(e.value)
 
 
-@pytest.mark.parametrize("kwargs, field", [({"k": 0}, "k"), ({"k": 2.5}, "k"), ({"convention": "nuscenes"}, "convention")])
+@pytest.mark.parametrize(
+    "kwargs, field", [({"k": 0}, "k"), ({"k": 2.5}, "k"), ({"convention": "nuscenes"}, "convention")]
+)
 def test_bad_options(kwargs, field):
     pred, probs, gt = _random(n=2, f=30)
     with pytest.raises(InvalidValueError) as e:

@@ -332,6 +332,18 @@ class SignalPlan:
         out[rel < green] = SignalState.GO
         return out
 
+    def _phase(self, time_s: float) -> Tuple[NDArrayFloat, NDArrayFloat]:
+        g = self.green_s[self.junction]
+        cycle = g.sum(axis=1) + 2 * (self.yellow_s + self.all_red_s)
+        start = np.where(self.group == 0, 0.0, g[:, 0] + self.yellow_s + self.all_red_s)
+        rel = (time_s + self.offset_s[self.junction] - start) % cycle
+        return rel, g[np.arange(len(self.group)), self.group]
+
+    def red_elapsed_s(self, time_s: float) -> NDArrayFloat:
+        """``[C]`` seconds since each controlled lane's green ended (0 while green)."""
+        rel, green = self._phase(time_s)
+        return np.maximum(rel - green, 0.0)
+
 
 @dataclass(frozen=True)
 class RoadNetwork:
@@ -468,14 +480,14 @@ def _concat_sets(parts: Sequence[Tuple[NDArrayFloat, NDArrayInt]]) -> PolylineSe
 class UrbanGridParams:
     """What :func:`build_urban_grid` draws (ranges are sampled uniformly per network)."""
 
-    nodes_per_side: Tuple[int, int] = (4, 5)
+    nodes_per_side: Tuple[int, int] = (3, 4)
     block_length_m: Tuple[float, float] = (60.0, 120.0)
     two_lane_street_probability: float = 0.4  # a street has 2 lanes per direction, else 1
     lane_width_m: Tuple[float, float] = (3.1, 3.6)
     node_jitter_m: float = 3.0
     bowed_street_probability: float = 0.25
     bow_m: Tuple[float, float] = (2.0, 7.0)
-    stub_length_m: float = 120.0
+    stub_length_m: float = 100.0
     junction_margin_m: Tuple[float, float] = (3.0, 5.0)
     bike_lanes: bool = True
     bike_lane_width_m: float = 1.5
@@ -760,7 +772,7 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
 class HighwayParams:
     """What :func:`build_highway` draws (ranges are sampled uniformly per network)."""
 
-    length_m: Tuple[float, float] = (1400.0, 1700.0)
+    length_m: Tuple[float, float] = (1000.0, 1200.0)
     lanes_per_direction: Tuple[int, int] = (2, 4)
     lane_width_m: Tuple[float, float] = (3.5, 3.8)
     median_width_m: Tuple[float, float] = (2.0, 12.0)
@@ -791,7 +803,7 @@ def _highway_reference(p: HighwayParams, rng: np.random.Generator) -> Tuple[np.n
         [[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * np.diff(s))])
     step = np.diff(s)[:, None] * _unit(0.5 * (heading[1:] + heading[:-1]))
     pts = np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
-    pts -= pts[int(0.45 * n)]  # the ego focus sits near the origin
+    pts -= pts[n // 2]  # the ego focus (the middle of the road) sits at the origin
     return pts, length
 
 

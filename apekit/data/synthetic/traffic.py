@@ -50,7 +50,9 @@ class TrafficParams:
         speed_mean_mps, speed_std_mps: normal distribution of desired speeds (cars).
         speed_range_mps: desired speeds are clipped to this range.
         density_veh_per_km: initial vehicles per km of (non-junction) lane.
-        inflow_veh_per_h: vehicles entering per hour at each lane where the network begins.
+        inflow_veh_per_h: vehicles entering per hour at each lane where the network begins
+            (red lights also start with the queue this flow builds up over their red time).
+        ramp_inflow_fraction: an on-ramp's inflow relative to a main lane's.
         turn_probability: chance of taking a turning successor at a fork.
         lane_change_rate_per_min: discretionary lane changes per vehicle-minute.
         lane_change_duration_s: duration of the lateral move.
@@ -69,6 +71,7 @@ class TrafficParams:
     speed_range_mps: Tuple[float, float] = (4.0, 20.0)
     density_veh_per_km: float = 30.0
     inflow_veh_per_h: float = 500.0
+    ramp_inflow_fraction: float = 0.3
     turn_probability: float = 0.35
     lane_change_rate_per_min: float = 0.3
     lane_change_duration_s: Tuple[float, float] = (3.0, 4.0)
@@ -175,7 +178,7 @@ def _draw_gaps(p: TrafficParams, rng: np.random.Generator, shape) -> NDArrayFloa
             + rng.exponential(max(mean_gap - 4.6 - min_bumper, 1.0), shape))
 
 
-def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator):
+def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator, t0_s: float):
     """Initial vehicles on the non-junction lanes: lanes, arc positions, sizes, trucks."""
     road = np.flatnonzero(~net.is_junction & (net.turn != TurnKind.RAMP_OFF))
     lengths = net.lanes.length_m[road]
@@ -190,6 +193,25 @@ def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator):
     # not start on top of each other.
     margin = 0.5 * length + 0.5 * min_bumper
     keep = (pos > margin) & (pos < lengths[:, None] - margin)
+    # Lanes held at a red light start with the queue that built up since their green ended:
+    # Poisson(arrivals per second x red time) vehicles standing nose to tail at the stop
+    # line, replacing the free-flow draws over that stretch.
+    if net.signals is not None and net.signals.lane.size:
+        at = np.full(net.num_lanes, -1, np.int64)
+        at[road] = np.arange(road.shape[0])
+        row = at[net.signals.lane]
+        ok = row >= 0
+        row = row[ok]
+        arrivals = p.inflow_veh_per_h / 3600.0
+        q = np.minimum(rng.poisson(arrivals * net.signals.red_elapsed_s(t0_s)[ok]), kmax)
+        slot = np.arange(kmax)[None, :]
+        queued = slot < q[:, None]  # [C, kmax]
+        pitch = length[row] + rng.uniform(*p.min_gap_m, (row.size, kmax))
+        back = lengths[row][:, None] - 1.0 - np.cumsum(pitch, axis=1) + pitch - 0.5 * length[row]
+        pos[row] = np.where(queued, back, pos[row])
+        tail = np.where(q > 0, back[np.arange(row.size), np.maximum(q - 1, 0)], np.inf)
+        keep[row] = np.where(queued, back > margin[row],
+                             keep[row] & (pos[row] < tail[:, None] - 10.0 - margin[row]))
     lane = np.broadcast_to(road[:, None], shape)[keep]
     return lane, pos[keep], length[keep], truck[keep]
 
@@ -274,7 +296,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     lanes = net.lanes
     L = net.num_lanes
     lane_len = lanes.length_m
-    lane, s, length, truck = _spawn(net, p, rng)
+    lane, s, length, truck = _spawn(net, p, rng, t0_s)
     n_init = lane.shape[0]
     # Inflow: a pool of vehicles entering at the start of the source lanes (no predecessor)
     # as a Poisson stream of ``inflow_veh_per_h`` per lane with a 1 s minimum headway, each
@@ -284,16 +306,18 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     mean_headway = 3600.0 / max(p.inflow_veh_per_h, 1e-6)
     expected = src.size * num_steps * dt_s / mean_headway
     n_pool = int(np.ceil(1.5 * expected)) + 8 if src.size and p.inflow_veh_per_h > 0 else 0
+    # On-ramps carry a fraction of a main lane's flow.
+    src_headway = mean_headway / np.where(net.turn[src] == TurnKind.RAMP_ON, p.ramp_inflow_fraction, 1.0)
     pool_len, pool_truck = _draw_sizes(p, rng, n_pool)
     lane = np.concatenate([lane, np.full(n_pool, src[0] if src.size else 0)])
     s = np.concatenate([s, np.zeros(n_pool)])
     length = np.concatenate([length, pool_len])
     truck = np.concatenate([truck, pool_truck])
     n = lane.shape[0]
-    def headways(m: int) -> NDArrayFloat:
-        return 1.0 + rng.exponential(max(mean_headway - 1.0, 0.1), m)
+    def headways(which: NDArrayInt) -> NDArrayFloat:
+        return 1.0 + rng.exponential(1.0, which.size) * np.maximum(src_headway[which] - 1.0, 0.1)
 
-    next_spawn = t0_s + rng.uniform(0.0, 1.0, src.size) * headways(src.size)
+    next_spawn = t0_s + rng.uniform(0.0, 1.0, src.size) * headways(np.arange(src.size))
     is_src = np.zeros(L, bool)
     is_src[src] = True
     pool_next = n_init
@@ -559,7 +583,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
                 active[new] = True
                 nxt[new] = _choose(succ, cdf, sl, rng.random(due.size))
                 nxt2[new] = _choose(succ, cdf, nxt[new], rng.random(due.size))
-                next_spawn[due] = np.maximum(next_spawn[due], t_now - 1.0) + headways(due.size)
+                next_spawn[due] = np.maximum(next_spawn[due], t_now - 1.0) + headways(due)
 
     size = np.stack([length, width, height], axis=1)
     return VehicleTrace(out_lane.T.copy(), out_s.T.copy(), out_d.T.copy(), out_dr.T.copy(),

@@ -1,0 +1,71 @@
+"""Table I as text, Markdown, CSV and JSON."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from apekit.bench.runner import BenchResult
+
+COLUMNS = ("method", "test", "train", "mAP", "minADE", "minFDE", "miss_rate", "gap_closed_minADE")
+HEADERS = ("Method", "Test", "Train", "mAP", "minADE", "minFDE", "Miss Rate", "Gap closed")
+
+
+def _fmt(v: Any, key: str) -> str:
+    if v is None:
+        return "–"
+    if key == "gap_closed_minADE":
+        return f"{100 * v:.0f}%"
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    return str(v)
+
+
+def table_lines(rows: List[Dict[str, Any]], markdown: bool = False) -> List[str]:
+    cells = [[_fmt(r.get(k), k) for k in COLUMNS] for r in rows]
+    if markdown:
+        out = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
+        return out + ["| " + " | ".join(c) + " |" for c in cells]
+    widths = [max(len(h), *(len(c[i]) for c in cells)) if cells else len(h) for i, h in enumerate(HEADERS)]
+    line = lambda vals: "  ".join(v.ljust(w) for v, w in zip(vals, widths))  # noqa: E731
+    return [line(HEADERS), line(["-" * w for w in widths])] + [line(c) for c in cells]
+
+
+def render(result: BenchResult) -> str:
+    conv = {r["convention"] for r in result.rows}
+    head = (f"APE cross-domain table (metrics: {', '.join(sorted(conv))} convention, K={result.config['k']}; "
+            f"'Gap closed' = share of the best-single-expert-to-oracle minADE gap the APE row closes)")
+    lines = [head] + table_lines(result.rows)
+    lines.append("")
+    for d in result.diagnostics:
+        share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["share_routed"].items())
+        oracle = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["oracle_share"].items())
+        auroc = d.get("auroc_rule_better")
+        lines.append(f"router {d['router']} ({d['deep_expert']}, train {d['train']} → test {d['test']}): "
+                     f"routing accuracy {100 * d['routing_accuracy']:.1f}%, AUROC {'–' if auroc is None else f'{auroc:.3f}'}; "
+                     f"routed: {share}; oracle: {oracle}")
+    m = result.meta
+    lines.append(f"samples (train/val/test): " + "; ".join(f"{k} {v['train']}/{v['val']}/{v['test']}" for k, v in m["samples"].items()))
+    lines.append(f"wall time {m['seconds']} s; versions {m['versions']}")
+    return "\n".join(lines)
+
+
+def write_outputs(result: BenchResult, out_dir: Optional[str]) -> List[Path]:
+    """``results.json`` (rows, diagnostics, config, seed, versions), ``results.csv``, ``results.md``."""
+    if not out_dir:
+        return []
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    payload = {"rows": result.rows, "diagnostics": result.diagnostics, "config": result.config, "meta": result.meta}
+    (out / "results.json").write_text(json.dumps(payload, indent=2))
+    with open(out / "results.csv", "w", newline="") as f:
+        keys = sorted({k for r in result.rows for k in r}, key=lambda k: (COLUMNS + (k,)).index(k))
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(result.rows)
+    md = ["# apekit bench", "", *table_lines(result.rows, markdown=True), "",
+          f"Config: `{json.dumps(result.config)}`", "", f"Meta: `{json.dumps(result.meta)}`"]
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    return [out / "results.json", out / "results.csv", out / "results.md"]

@@ -1,0 +1,147 @@
+"""Run experts and routers over a dataset and score them with the official metrics.
+
+:func:`collect` runs an :class:`~apekit.ensemble.APE` (its candidates) and any number of
+routers over a loader once, keeping per-sample arrays (numpy): candidates ``[N, E, K, F, 2]``,
+their probabilities ``[N, E, K]``, each router's choices ``[N]`` and scores ``[N, E]``, and the
+ground truth with what the Waymo metrics need (headings, current velocity, types).
+
+:func:`score` evaluates any ``[N, K, F, 2]`` prediction against a :class:`Collected` under a
+named convention (:func:`apekit.metrics.suite.evaluate`).
+
+Ground-truth headings for Waymo's miss box come from the raw world-frame track
+(``center_gt_trajs_src`` column 6) minus the centre agent's current heading.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Iterable, List, Optional, Tuple
+
+import numpy as np
+import torch
+
+from apekit.ensemble import APE
+from apekit.metrics.suite import MetricResult, evaluate
+from apekit.routing.base import Router
+from apekit.routing.ranking import candidate_min_ade, ground_truth
+from apekit.typing import Batch
+
+
+@dataclass
+class Collected:
+    """Per-sample arrays of one evaluation pass (N samples, E candidates)."""
+
+    names: Tuple[str, ...]
+    trajectories: np.ndarray  # [N, E, K, F, 2]
+    probabilities: np.ndarray  # [N, E, K]
+    min_ade: np.ndarray  # [N, E] minADE_K (UniTraj convention) per candidate
+    gt: np.ndarray  # [N, F, 2]
+    gt_valid: np.ndarray  # [N, F]
+    gt_heading: np.ndarray  # [N, F]
+    gt_velocity: np.ndarray  # [N, F, 2]
+    current_velocity: np.ndarray  # [N, 2]
+    object_type: np.ndarray  # [N]
+    trajectory_type: np.ndarray  # [N]
+    dataset: np.ndarray  # [N] str
+    dt_s: float
+    choices: Dict[str, np.ndarray] = field(default_factory=dict)  # router → [N]
+    scores: Dict[str, np.ndarray] = field(default_factory=dict)  # router → [N, E]
+
+    def __len__(self) -> int:
+        return int(self.gt.shape[0])
+
+    def candidate(self, name: str) -> Tuple[np.ndarray, np.ndarray]:
+        """``(trajectories [N, K, F, 2], probabilities [N, K])`` of one expert."""
+        e = self.names.index(name)
+        return self.trajectories[:, e], self.probabilities[:, e]
+
+    def routed(self, router: str) -> Tuple[np.ndarray, np.ndarray]:
+        """The routed prediction of a router: the chosen candidate per sample."""
+        c = self.choices[router]
+        ar = np.arange(len(self))
+        return self.trajectories[ar, c], self.probabilities[ar, c]
+
+    def subset(self, mask: np.ndarray) -> "Collected":
+        idx = np.flatnonzero(mask)
+        pick = lambda a: a[idx]  # noqa: E731
+        return Collected(
+            self.names, pick(self.trajectories), pick(self.probabilities), pick(self.min_ade), pick(self.gt),
+            pick(self.gt_valid), pick(self.gt_heading), pick(self.gt_velocity), pick(self.current_velocity),
+            pick(self.object_type), pick(self.trajectory_type), pick(self.dataset), self.dt_s,
+            {k: pick(v) for k, v in self.choices.items()}, {k: pick(v) for k, v in self.scores.items()},
+        )
+
+    @staticmethod
+    def concat(parts: List["Collected"]) -> "Collected":
+        first = parts[0]
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts], axis=0)  # noqa: E731
+        return Collected(
+            first.names, cat("trajectories"), cat("probabilities"), cat("min_ade"), cat("gt"), cat("gt_valid"),
+            cat("gt_heading"), cat("gt_velocity"), cat("current_velocity"), cat("object_type"),
+            cat("trajectory_type"), cat("dataset"), first.dt_s,
+            {k: np.concatenate([p.choices[k] for p in parts]) for k in first.choices},
+            {k: np.concatenate([p.scores[k] for p in parts]) for k in first.scores},
+        )
+
+
+def _truth(batch: Batch) -> Dict[str, np.ndarray]:
+    d = batch["input_dict"]
+    T = d["obj_trajs"].shape[2]
+    gt, valid = ground_truth(batch)
+    heading = d["center_gt_trajs_src"][:, T:, 6] - d["center_objects_world"][:, 6:7]
+    heading = torch.remainder(heading + torch.pi, 2 * torch.pi) - torch.pi
+    return {
+        "gt": gt.numpy().astype(np.float32),
+        "gt_valid": valid.numpy(),
+        "gt_heading": heading.numpy().astype(np.float32),
+        "gt_velocity": d["center_gt_trajs"][..., 2:4].numpy().astype(np.float32),
+        "current_velocity": d["obj_trajs"][torch.arange(gt.shape[0]), d["track_index_to_predict"], -1, 14 + T: 16 + T].numpy(),
+        "object_type": d["center_objects_type"].numpy(),
+        "trajectory_type": d["trajectory_type"].numpy(),
+        "dataset": np.asarray(d["dataset_name"]),
+    }
+
+
+@torch.no_grad()
+def collect(ape: APE, batches: Iterable[Batch], routers: Optional[Dict[str, Router]] = None) -> Collected:
+    """Run ``ape``'s experts once per batch and every router in ``routers`` (default: the
+    APE's own router under its name) on the same candidates."""
+    ape.eval()
+    routers = routers if routers is not None else {ape.router.name: ape.router}
+    parts: List[Collected] = []
+    dt = 0.1
+    for batch in batches:
+        features, _, cands = ape.propose(batch)
+        t = _truth(batch)
+        gt = torch.from_numpy(t["gt"])
+        ade = candidate_min_ade(cands, gt, torch.from_numpy(t["gt_valid"]))
+        choices, scores = {}, {}
+        for name, router in routers.items():
+            router.eval()
+            dec = router.select(features, batch, cands)
+            choices[name] = dec.choice.numpy()
+            scores[name] = dec.scores.float().numpy()
+        dt = float(batch["input_dict"]["dt_s"][0]) if "dt_s" in batch["input_dict"] else dt
+        parts.append(Collected(
+            cands.names, cands.trajectories.numpy(), cands.probabilities.numpy(), ade.numpy(),
+            t["gt"], t["gt_valid"], t["gt_heading"], t["gt_velocity"], t["current_velocity"], t["object_type"],
+            t["trajectory_type"], t["dataset"], dt, choices, scores,
+        ))
+    if not parts:
+        raise ValueError("collect got no batch")
+    return Collected.concat(parts)
+
+
+def score(pred: np.ndarray, probs: np.ndarray, data: Collected, *, convention: str = "waymo", k: int = 6) -> MetricResult:
+    """Official metrics of ``pred`` ``[N, K, F, 2]`` / ``probs`` ``[N, K]`` on ``data``."""
+    return evaluate(
+        pred, probs, data.gt, data.gt_valid, convention=convention, k=k, gt_heading=data.gt_heading,
+        current_velocity=data.current_velocity, object_type=data.object_type,
+        trajectory_type=data.trajectory_type, gt_velocity=data.gt_velocity, dt_s=data.dt_s,
+    )
+
+
+def oracle_choice_np(min_ade: np.ndarray) -> np.ndarray:
+    """Per sample the candidate with the lowest minADE (ties → the later candidate)."""
+    E = min_ade.shape[1]
+    return E - 1 - np.argmin(min_ade[:, ::-1], axis=1)
