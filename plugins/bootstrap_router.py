@@ -8,6 +8,7 @@ validation data, the sample is routed to the rule expert; elsewhere to the deep 
 The statistic (:func:`prediction_variance`), per sample, in m²::
 
     v = 1/F · Σ_t  tr Cov_n[ μ_n(t) ]  =  1/F · Σ_t  1/N · Σ_n ‖μ_n(t) − μ̄(t)‖²
+                                        =  1/F · Σ_t  1/(2N²) · Σ_n Σ_m ‖μ_n(t) − μ_m(t)‖²
 
 where ``μ_n(t)`` ``[2]`` is member n's summary position at future step t and ``μ̄(t)`` the mean
 over the N members (population covariance, 1/N, so N identical members give exactly 0). It
@@ -97,13 +98,18 @@ def member_summary(prediction: Prediction, statistic: str = "mixture_mean") -> t
 
 
 def prediction_variance(summaries: torch.Tensor) -> torch.Tensor:
-    """``[B]`` mean over steps of the trace of the members' covariance (m²).
+    """``[B]`` mean over steps of the trace of the members' (population) covariance, m².
+
+    Computed from pairwise differences, ``tr Cov = 1/(2N²) Σ_{n,m} ‖μ_n − μ_m‖²`` (equal to
+    ``1/N Σ_n ‖μ_n − μ̄‖²``), so identical members give exactly 0 (no rounding of the mean).
 
     Args:
-        summaries: ``[N, B, F, 2]`` the N members' summary positions.
+        summaries: ``[N, B, F, 2]`` the N members' summary positions (metres).
     """
-    dev = summaries - summaries.mean(dim=0, keepdim=True)
-    return dev.square().sum(dim=-1).mean(dim=0).mean(dim=-1)
+    N = summaries.shape[0]
+    diff = summaries[:, None] - summaries[None]  # [N, N, B, F, 2]
+    trace = diff.square().sum(dim=-1).sum(dim=(0, 1)) / (2.0 * N * N)  # [B, F]
+    return trace.mean(dim=-1)
 
 
 def _past_len(member: Expert) -> Optional[int]:

@@ -9,5 +9,5 @@ PYTHON="${PYTHON:-python3}"
 .venv/bin/python -m pip install --quiet "torch==2.13.0" -e ".[dev]"
 # The av2 package's metrics module (numpy only) is the cross-check of apekit's metrics in the
 # tests; its other dependencies (heavy, unused) are skipped on purpose.
-.venv/bin/python -m pip install --quiet --no-deps "av2==0.3.6" "universal-pathlib==0.3.11"
+.venv/bin/python -m pip install --quiet --no-deps "av2==0.3.6" "universal-pathlib==0.3.11" "pathlib-abc==0.5.2" "fsspec"
 echo "apekit installed in $(pwd)/.venv"

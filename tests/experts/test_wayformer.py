@@ -268,6 +268,7 @@ def test_overfits_one_batch():
         history.append(float(losses["loss"].detach()))
     assert all(math.isfinite(x) for x in history)
     assert history[-1] < 0.3 * history[0], history
+    assert history[-1] < 0.5 * history[5], history  # keeps fitting after the σ scale adapts
     assert min(history[-5:]) < min(history[:5])
 
 

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import importlib
-import pathlib
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -27,29 +24,9 @@ torch.set_num_threads(1)
 
 
 def _import_av2_metrics():
-    """``av2.datasets.motion_forecasting.eval.metrics`` (numpy only).
-
-    ``av2.utils.typing`` imports ``upath`` for a type alias; when that package is broken here
-    (``universal-pathlib`` without ``pathlib_abc``) a stand-in with ``UPath = pathlib.Path``
-    is put in ``sys.modules`` just for the import and removed afterwards.
-    """
-    name = "av2.datasets.motion_forecasting.eval.metrics"
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as e:
-        if e.name is not None and e.name.startswith("av2"):
-            pytest.skip("av2 is not installed")
-    saved = sys.modules.get("upath")
-    stub = types.ModuleType("upath")
-    stub.UPath = pathlib.Path
-    sys.modules["upath"] = stub
-    try:
-        return importlib.import_module(name)
-    finally:
-        if saved is None:
-            sys.modules.pop("upath", None)
-        else:
-            sys.modules["upath"] = saved
+    """``av2.datasets.motion_forecasting.eval.metrics`` (numpy only), installed by
+    ``scripts/install.sh`` with ``--no-deps``; its absence is an error, not a skip."""
+    return importlib.import_module("av2.datasets.motion_forecasting.eval.metrics")
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,141 @@
+"""Benchmark of the Wayformer expert on CPU against UniTraj's Wayformer.
+
+Every configuration runs in its own subprocess (so ``ru_maxrss`` is that configuration's own
+peak resident memory) with ``torch.set_num_threads(2)``, on a random UniTraj batch of
+UniTraj's Wayformer data sizes: B = 32, 32 agents × 21 past steps, 384 map polylines × 30
+points, F = 60 (``apekit.testing.random_batch``, 90 % of steps / points valid).
+
+- train step: forward + loss + backward + AdamW step; median of ``--steps`` steps after one
+  warm-up step (train mode, dropout on).
+- no-grad forward: eval mode under ``torch.no_grad``; median of ``--steps`` after one warm-up;
+  also reported per sample.
+
+The ``unitraj`` variant has UniTraj's Wayformer architecture size (15.2 M parameters); its
+times are printed beside UniTraj's own, measured on this kind of machine (2 CPU cores,
+torch 2.13, 2 threads, same batch sizes): 28.5 s per training step, 7.1 s per no-grad forward.
+
+    python benchmarks/bench_wayformer.py                         # unitraj, small, paper
+    python benchmarks/bench_wayformer.py --variants unitraj --steps 3
+    python benchmarks/bench_wayformer.py --variants unitraj+factorized
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+UNITRAJ_TRAIN_S = 28.5  # UniTraj Wayformer, B=32, forward+backward+AdamW, median (24.7-31.1)
+UNITRAJ_INFER_S = 7.1  # UniTraj Wayformer, B=32, no-grad forward
+SHAPES = dict(num_agents=32, past_len=21, future_len=60, num_roads=384, num_points=30)
+#: name -> (variant, overrides)
+CONFIGS = {
+    "unitraj": ("unitraj", {}),
+    "unitraj+factorized": ("unitraj", {"factorized_time_agent": True}),
+    "small": ("small", {}),
+    "paper": ("paper", {}),
+}
+
+
+def _peak_rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux: KiB
+
+
+def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
+    """Measure one configuration in this process; returns a JSON-able dict."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from apekit.testing import random_batch
+    from apekit_plugins.wayformer import count_parameters, create_wayformer
+
+    variant, overrides = CONFIGS[name]
+    torch.manual_seed(0)
+    model = create_wayformer(variant, **overrides)
+    batch = random_batch(batch_size, seed=0, **SHAPES)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+    def train_step() -> float:
+        t0 = time.perf_counter()
+        losses = model.loss(batch, model(batch))
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        opt.step()
+        return time.perf_counter() - t0
+
+    def infer() -> float:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            model(batch)
+        return time.perf_counter() - t0
+
+    model.train()
+    train_step()
+    train = [train_step() for _ in range(steps)]
+    model.eval()
+    infer()
+    inference = [infer() for _ in range(steps)]
+    return {
+        "name": name,
+        "params": count_parameters(model),
+        "train_s": statistics.median(train),
+        "train_all_s": train,
+        "infer_s": statistics.median(inference),
+        "infer_all_s": inference,
+        "infer_ms_per_sample": 1000 * statistics.median(inference) / batch_size,
+        "peak_rss_gib": _peak_rss_gib(),
+        "batch_size": batch_size,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variants", nargs="+", default=["unitraj", "small", "paper"], choices=sorted(CONFIGS))
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=3, help="timed steps after one warm-up (median)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        print(json.dumps(child(args.child, args.batch_size, args.steps, args.threads)))
+        return 0
+
+    print(
+        f"Wayformer CPU benchmark: torch threads={args.threads}, B={args.batch_size}, "
+        f"{SHAPES['num_agents']} agents x {SHAPES['past_len']} steps, {SHAPES['num_roads']} roads x "
+        f"{SHAPES['num_points']} points, F={SHAPES['future_len']}; median of {args.steps} after 1 "
+        "warm-up; one subprocess per configuration (peak RSS = its ru_maxrss)"
+    )
+    results = []
+    for name in args.variants:
+        cmd = [sys.executable, __file__, "--child", name, "--batch-size", str(args.batch_size),
+               "--steps", str(args.steps), "--threads", str(args.threads)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{name}: FAILED\n{proc.stderr}", file=sys.stderr)
+            return proc.returncode
+        res = json.loads(proc.stdout.strip().splitlines()[-1])
+        results.append(res)
+        print(
+            f"{name:>19}: {res['params'] / 1e6:6.2f} M params | train step {res['train_s']:6.2f} s "
+            f"(runs {', '.join(f'{t:.2f}' for t in res['train_all_s'])}) | no-grad forward "
+            f"{res['infer_s']:6.2f} s = {res['infer_ms_per_sample']:7.1f} ms/sample | "
+            f"peak RSS {res['peak_rss_gib']:.2f} GiB",
+            flush=True,
+        )
+        if name.startswith("unitraj") and args.batch_size == 32:
+            print(
+                f"{'':>19}  vs UniTraj's Wayformer (15.2 M): train step {UNITRAJ_TRAIN_S} s -> "
+                f"{UNITRAJ_TRAIN_S / res['train_s']:.2f}x faster (target >= 1.5x); no-grad forward "
+                f"{UNITRAJ_INFER_S} s -> {UNITRAJ_INFER_S / res['infer_s']:.2f}x faster",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
