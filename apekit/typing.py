@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any, Dict, Union
 
 import numpy as np
@@ -15,4 +16,4 @@ NDArrayObject = npt.NDArray[np.object_]
 
 #: A UniTraj-format batch: ``{"batch_size": int, "input_dict": {...}}`` (see ``apekit.data.batch``).
 Batch = Dict[str, Any]
-PathLike = Union[str, "os.PathLike[str]"]
+PathLike = Union[str, os.PathLike]

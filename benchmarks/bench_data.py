@@ -15,7 +15,6 @@ Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1]
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import tempfile
 import time

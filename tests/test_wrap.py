@@ -12,7 +12,7 @@ from torch import nn
 
 import apekit
 from apekit.testing import random_batch
-from apekit.wrap import default_feature_fn, unitraj_to_prediction
+from apekit.wrapping import default_feature_fn, unitraj_to_prediction
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wrap_custom_model.py"
 

@@ -47,7 +47,7 @@ def render(result: BenchResult) -> str:
                      f"routing accuracy {100 * d['routing_accuracy']:.1f}%, AUROC {'–' if auroc is None else f'{auroc:.3f}'}; "
                      f"routed: {share}; oracle: {oracle}")
     m = result.meta
-    lines.append(f"samples (train/val/test): " + "; ".join(f"{k} {v['train']}/{v['val']}/{v['test']}" for k, v in m["samples"].items()))
+    lines.append("samples (train/val/test): " + "; ".join(f"{k} {v['train']}/{v['val']}/{v['test']}" for k, v in m["samples"].items()))
     lines.append(f"wall time {m['seconds']} s; versions {m['versions']}")
     return "\n".join(lines)
 

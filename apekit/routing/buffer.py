@@ -18,7 +18,7 @@ resumed run can restore it (:meth:`state_dict`).
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict
 
 import torch
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,13 +13,13 @@ from apekit.data.batch import BATCH_SPEC, validate_batch
 from apekit.data.build import build_store, cache_key, load_or_build
 from apekit.data.builder import build_scene
 from apekit.data.collate import assemble_batch
-from apekit.data.config import BuilderConfig, builder_config
+from apekit.data.config import builder_config
 from apekit.data.dataset import SampleDataset, load_dataset
 from apekit.data.preprocess import pack_tracks, split_polylines
 from apekit.data.readers.av2 import load_av2_scenario
 from apekit.data.readers.scenarionet import load_scenarionet_scenario
 from apekit.data.readers.womd import WOMDSource
-from apekit.data.schema import MapFeatures, Scenario, Tracks
+from apekit.data.schema import MapFeatures, Scenario
 from apekit.data.sources import SkipReport
 from apekit.data.store import SampleStore
 from apekit.errors import CacheError, CorruptFileError, NoEligibleAgentError

@@ -127,32 +127,122 @@ class VehicleTrace:
                             self.changing_lane[sl], self.size_m, self.is_truck)
 
 
-def _successor_cdf(net: RoadNetwork, turn_probability: float) -> NDArrayFloat:
-    """``[L, S]`` cumulative choice probabilities over each lane's successors."""
+# --------------------------------------------------------------------------------------------
+# Lane tables (one sentinel row ``L`` meaning "no lane")
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Lanes:
+    """Per-lane arrays of ``L + 1`` rows; row ``L`` is a sentinel "no lane" (``-1`` in the
+    network's tables becomes ``L`` here), so look-ups need no masking."""
+
+    L: int
+    length: NDArrayFloat  # sentinel: 1e9 (nothing ever reaches its end)
+    base: NDArrayFloat
+    v_curve: NDArrayFloat  # curvature speed limit, m/s
+    succ: NDArrayInt  # [L + 1, S]
+    cdf: NDArrayFloat  # [L + 1, S] cumulative choice probabilities
+    left: NDArrayInt
+    right: NDArrayInt
+    width: NDArrayFloat
+    ends: NDArrayBool  # merge lane that ends (a standing obstacle at its end)
+    junction: NDArrayBool
+    into_junction: NDArrayBool  # some successor is a junction connector
+    crossing: NDArrayBool  # the turn that crosses oncoming traffic
+    siblings: NDArrayInt  # [L + 1, G] other lanes feeding this lane's only successor
+    has_sib: NDArrayBool
+    single_pred: NDArrayInt  # the only predecessor, L if none or several
+    opposing: NDArrayInt  # [L + 1, 2] lanes entering the junction from straight across
+    opp_conn: NDArrayInt  # [L + 1, K] their connectors other than crossing turns
+    source: NDArrayInt  # [n_src] lanes where vehicles enter the network
+    is_source: NDArrayBool
+
+
+def _pad(a: np.ndarray, value, L: int) -> np.ndarray:
+    out = np.full((L + 1,) + a.shape[1:], value, dtype=a.dtype)
+    out[:L] = a
+    return out
+
+
+def _lane_tables(net: RoadNetwork, p: TrafficParams) -> _Lanes:
+    L = net.num_lanes
     succ = net.successors
-    exists = succ >= 0
-    turning = exists & np.isin(net.turn[np.maximum(succ, 0)],
-                               [TurnKind.LEFT, TurnKind.RIGHT, TurnKind.RAMP_OFF])
-    straight = exists & ~turning
+    has = succ >= 0
+    n_succ = has.sum(axis=1)
+    # Successor choice: each turning successor with probability turn_probability shared out,
+    # the straight ones with the rest.
+    turning = has & np.isin(net.turn[np.maximum(succ, 0)],
+                            [TurnKind.LEFT, TurnKind.RIGHT, TurnKind.RAMP_OFF])
+    straight = has & ~turning
     n_turn = turning.sum(axis=1, keepdims=True)
     n_straight = straight.sum(axis=1, keepdims=True)
-    p_turn = np.where(n_straight > 0, turn_probability, 1.0)
-    p_turn = np.where(n_turn > 0, p_turn, 0.0)
-    w = np.where(turning, p_turn / np.maximum(n_turn, 1), 0.0)
-    w = w + np.where(straight, (1.0 - p_turn) / np.maximum(n_straight, 1), 0.0)
+    p_turn = np.where(n_straight > 0, p.turn_probability, 1.0) * (n_turn > 0)
+    w = (np.where(turning, p_turn / np.maximum(n_turn, 1), 0.0)
+         + np.where(straight, (1.0 - p_turn) / np.maximum(n_straight, 1), 0.0))
     cdf = np.cumsum(w, axis=1)
-    cdf[:, -1] = np.where(exists.any(axis=1), 1.0 + 1e-9, 0.0)
-    return cdf
+    cdf[:, -1] = np.where(n_succ > 0, 2.0, 0.0)
+    succ_s = np.where(has, succ, L)
+    # Predecessors: [L, G] table and the single predecessor of each lane.
+    rows, cols = np.nonzero(has)
+    to = succ[rows, cols]
+    n_pred = np.bincount(to, minlength=L)
+    order = np.argsort(to, kind="stable")
+    to_s, from_s = to[order], rows[order]
+    slot = np.arange(to_s.shape[0]) - np.concatenate([[0], np.cumsum(n_pred)[:-1]])[to_s]
+    preds = np.full((L, max(int(n_pred.max(initial=0)), 1)), L, np.int64)
+    preds[to_s, slot] = from_s
+    single_pred = np.full(L, L, np.int64)
+    single_pred[to] = rows
+    single_pred[n_pred != 1] = L
+    only = np.where(n_succ == 1, succ[:, 0], -1)
+    merging = (only >= 0) & (n_pred[np.maximum(only, 0)] >= 2)
+    sib = np.where(merging[:, None], preds[np.maximum(only, 0)], L)
+    sib = np.where(sib == np.arange(L)[:, None], L, sib)
+    crossing = net.turn == net.crossing_turn
+    opp = np.where(net.opposing >= 0, net.opposing, L)
+    opp_conn = np.where((net.opposing >= 0)[:, :, None], succ_s[np.maximum(net.opposing, 0)], L)
+    opp_conn = opp_conn.reshape(L, -1)
+    opp_conn = np.where(crossing[np.minimum(opp_conn, L - 1)] & (opp_conn < L), L, opp_conn)
+    kappa = net.lanes.max_curvature()
+    v_curve = np.maximum(np.sqrt(p.lateral_accel_mps2 / np.maximum(kappa, 1e-5)), 3.0)
+    source = np.flatnonzero((n_pred == 0) & ~net.is_junction)
+    is_source = np.zeros(L + 1, bool)
+    is_source[source] = True
+    into_j = (has & net.is_junction[np.maximum(succ, 0)]).any(axis=1)
+    return _Lanes(
+        L=L,
+        length=_pad(net.lanes.length_m, 1e9, L),
+        base=_pad(net.lanes.base_m, 0.0, L),
+        v_curve=_pad(v_curve, 1e3, L),
+        succ=_pad(succ_s, L, L),
+        cdf=_pad(cdf, 2.0, L),
+        left=_pad(np.where(net.left_neighbor >= 0, net.left_neighbor, L), L, L),
+        right=_pad(np.where(net.right_neighbor >= 0, net.right_neighbor, L), L, L),
+        width=_pad(net.lane_width_m, 3.5, L),
+        ends=_pad(net.lane_ends, False, L),
+        junction=_pad(net.is_junction, False, L),
+        into_junction=_pad(into_j, False, L),
+        crossing=_pad(crossing, False, L),
+        siblings=_pad(sib, L, L),
+        has_sib=_pad((sib < L).any(axis=1), False, L),
+        single_pred=_pad(single_pred, L, L),
+        opposing=_pad(opp, L, L),
+        opp_conn=_pad(opp_conn, L, L),
+        source=source,
+        is_source=is_source,
+    )
 
 
-def _choose(succ: NDArrayInt, cdf: NDArrayFloat, lane: NDArrayInt, u: NDArrayFloat) -> NDArrayInt:
-    """Successor of each ``lane`` (``-1`` at a dead end) for uniforms ``u``."""
-    valid = lane >= 0
-    ln = np.maximum(lane, 0)
-    slot = (u[:, None] >= cdf[ln]).sum(axis=1)
-    slot = np.minimum(slot, succ.shape[1] - 1)
-    out = succ[ln, slot]
-    return np.where(valid, out, -1)
+def _choose(lt: _Lanes, lane: NDArrayInt, u: NDArrayFloat) -> NDArrayInt:
+    """A successor of each lane (``L`` at a dead end) for uniforms ``u`` in [0, 1)."""
+    slot = (u[:, None] >= lt.cdf[lane]).sum(axis=1)
+    return lt.succ[lane, np.minimum(slot, lt.succ.shape[1] - 1)]
+
+
+# --------------------------------------------------------------------------------------------
+# Initial placement
+# --------------------------------------------------------------------------------------------
 
 
 def _spacing(p: TrafficParams) -> Tuple[float, float]:
@@ -171,15 +261,13 @@ def _draw_sizes(p: TrafficParams, rng: np.random.Generator, shape):
     return length, truck
 
 
-def _draw_gaps(p: TrafficParams, rng: np.random.Generator, shape) -> NDArrayFloat:
-    """Bumper-to-bumper gaps between consecutive vehicles placed on a lane."""
-    mean_gap, min_bumper = _spacing(p)
-    return (min_bumper * rng.uniform(1.0, 1.3, shape)
-            + rng.exponential(max(mean_gap - 4.6 - min_bumper, 1.0), shape))
-
-
 def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator, t0_s: float):
-    """Initial vehicles on the non-junction lanes: lanes, arc positions, sizes, trucks."""
+    """Initial vehicles on the non-junction lanes: lanes, arc positions, lengths, trucks.
+
+    Free flow at ``density_veh_per_km``; lanes held at a red light start with the queue that
+    built up since their green ended (Poisson(inflow x red time) vehicles nose to tail at the
+    stop line, replacing the free-flow draws over that stretch).
+    """
     road = np.flatnonzero(~net.is_junction & (net.turn != TurnKind.RAMP_OFF))
     lengths = net.lanes.length_m[road]
     mean_gap, min_bumper = _spacing(p)
@@ -187,25 +275,22 @@ def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator, t0_s: f
     shape = (road.shape[0], kmax)
     length, truck = _draw_sizes(p, rng, shape)
     prev = np.concatenate([np.zeros((shape[0], 1)), length[:, :-1]], axis=1)
-    pos = (np.cumsum(0.5 * (length + prev) + _draw_gaps(p, rng, shape), axis=1)
-           - rng.uniform(0.0, mean_gap, (shape[0], 1)))
+    gaps = (min_bumper * rng.uniform(1.0, 1.3, shape)
+            + rng.exponential(max(mean_gap - 4.6 - min_bumper, 1.0), shape))
+    pos = np.cumsum(0.5 * (length + prev) + gaps, axis=1) - rng.uniform(0.0, mean_gap, (shape[0], 1))
     # Keep half the minimum gap free at both lane ends so vehicles on consecutive lanes do
     # not start on top of each other.
     margin = 0.5 * length + 0.5 * min_bumper
     keep = (pos > margin) & (pos < lengths[:, None] - margin)
-    # Lanes held at a red light start with the queue that built up since their green ended:
-    # Poisson(arrivals per second x red time) vehicles standing nose to tail at the stop
-    # line, replacing the free-flow draws over that stretch.
     if net.signals is not None and net.signals.lane.size:
         at = np.full(net.num_lanes, -1, np.int64)
         at[road] = np.arange(road.shape[0])
         row = at[net.signals.lane]
-        ok = row >= 0
-        row = row[ok]
+        row = row[row >= 0]
         arrivals = p.inflow_veh_per_h / 3600.0
-        q = np.minimum(rng.poisson(arrivals * net.signals.red_elapsed_s(t0_s)[ok]), kmax)
-        slot = np.arange(kmax)[None, :]
-        queued = slot < q[:, None]  # [C, kmax]
+        red = net.signals.red_elapsed_s(t0_s)[at[net.signals.lane] >= 0]
+        q = np.minimum(rng.poisson(arrivals * red), kmax)
+        queued = np.arange(kmax)[None, :] < q[:, None]  # [C, kmax]
         pitch = length[row] + rng.uniform(*p.min_gap_m, (row.size, kmax))
         back = lengths[row][:, None] - 1.0 - np.cumsum(pitch, axis=1) + pitch - 0.5 * length[row]
         pos[row] = np.where(queued, back, pos[row])
@@ -216,378 +301,355 @@ def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator, t0_s: f
     return lane, pos[keep], length[keep], truck[keep]
 
 
-@dataclass
-class _Leaders:
-    """Who is ahead of whom, from one sort of all vehicles along the global lane axis."""
-
-    key: NDArrayFloat  # [n] position on the global axis (inf for inactive vehicles)
-    order: NDArrayInt  # [n] vehicles sorted by key
-    lane_sorted: NDArrayInt  # [n] lane of each sorted vehicle (L for inactive ones)
-    lead: NDArrayInt  # [n] next vehicle on the same lane, -1 if none
-    first_on: NDArrayInt  # [L + 1] vehicle nearest the start of each lane, -1 if none
-    last_on: NDArrayInt  # [L + 1] vehicle nearest the end of each lane, -1 if none
-    ahead: NDArrayInt  # [n] leader on this lane or the next two lanes of the route, -1
-    gap: NDArrayFloat  # [n] bumper-to-bumper gap to ``ahead`` (``big`` if none)
-
-
-def _find_leaders(base, lane_len, lane, s, half, active, nxt, nxt2, num_lanes, big) -> _Leaders:
-    n = lane.shape[0]
-    L = num_lanes
-    key = np.where(active, base[lane] + s, np.inf)
-    order = np.argsort(key, kind="stable")
-    ls = np.where(active, lane, L)[order]
-    brk = ls[1:] != ls[:-1]
-    first_on = np.full(L + 1, -1, np.int64)
-    last_on = np.full(L + 1, -1, np.int64)
-    first_on[ls[np.concatenate([[True], brk])]] = order[np.concatenate([[True], brk])]
-    last_on[ls[np.concatenate([brk, [True]])]] = order[np.concatenate([brk, [True]])]
-    first_on[L] = last_on[L] = -1
-    lead = np.full(n, -1, np.int64)
-    lead[order[:-1][~brk]] = order[1:][~brk]
-    remaining = lane_len[lane] - s
-    f1 = np.where((lead < 0) & (nxt >= 0), first_on[np.maximum(nxt, 0)], -1)
-    f2 = np.where((lead < 0) & (f1 < 0) & (nxt2 >= 0), first_on[np.maximum(nxt2, 0)], -1)
-    ahead = np.where(lead >= 0, lead, np.where(f1 >= 0, f1, f2))
-    lead_pos = np.where(lead >= 0, s[ahead] - s,
-                        np.where(f1 >= 0, remaining + s[ahead],
-                                 remaining + lane_len[np.maximum(nxt, 0)] + s[ahead]))
-    gap = np.where(ahead >= 0, lead_pos - half - half[ahead], big)
-    return _Leaders(key, order, ls, lead, first_on, last_on, ahead, gap)
-
-
-def _merge_siblings(succ: NDArrayInt, num_lanes: int) -> NDArrayInt:
-    """``[L, G]`` for a lane with a single successor: the other lanes feeding that successor
-    (``-1`` padded)."""
-    rows, cols = np.nonzero(succ >= 0)
-    pred_of = succ[rows, cols]
-    n_succ = (succ >= 0).sum(axis=1)
-    n_pred = np.bincount(pred_of, minlength=num_lanes)
-    # Predecessor table [L, G].
-    order = np.argsort(pred_of, kind="stable")
-    p_sorted, r_sorted = pred_of[order], rows[order]
-    width = max(int(n_pred.max(initial=0)), 1)
-    slot = np.arange(p_sorted.shape[0]) - np.concatenate([[0], np.cumsum(n_pred)[:-1]])[p_sorted]
-    preds = np.full((num_lanes, width), -1, np.int64)
-    preds[p_sorted, slot] = r_sorted
-    only = np.where(n_succ == 1, succ[:, 0], -1)
-    sib = np.where((only >= 0)[:, None], preds[np.maximum(only, 0)], -1)
-    sib = np.where(sib == np.arange(num_lanes)[:, None], -1, sib)
-    merging = (only >= 0) & (n_pred[np.maximum(only, 0)] >= 2)
-    return np.where(merging[:, None], sib, -1)
-
-
-def _oncoming_connectors(net: RoadNetwork) -> NDArrayInt:
-    """``[L, K]``: the junction connectors leaving each lane's opposing lanes, except the
-    oncoming crossing turns (what a crossing turn must not cut through), ``-1`` padded."""
-    opp = net.opposing  # [L, 2]
-    conn = net.successors[np.maximum(opp, 0)]  # [L, 2, S]
-    conn = np.where((opp >= 0)[:, :, None], conn, -1)
-    conn = conn.reshape(opp.shape[0], -1)
-    crossing = net.turn[np.maximum(conn, 0)] == net.crossing_turn
-    return np.where(crossing, -1, conn)
+# --------------------------------------------------------------------------------------------
+# The simulation
+# --------------------------------------------------------------------------------------------
 
 
 def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator,
-                      num_steps: int, dt_s: float = 0.1, t0_s: float = 0.0) -> VehicleTrace:
-    """Simulate ``num_steps`` steps of ``dt_s`` seconds; step ``k`` is at ``t0_s + k dt_s``.
+                      num_steps: int, dt_s: float = 0.1, t0_s: float = 0.0,
+                      substeps: int = 2) -> VehicleTrace:
+    """Simulate traffic and record ``num_steps`` states ``dt_s`` apart, the first at ``t0_s``.
 
-    Returns the :class:`VehicleTrace` (state *at* each step, the first being the spawn state).
+    The dynamics advance in steps of ``substeps * dt_s`` seconds (0.2 s by default, fine for
+    IDM with a ballistic update); the states in between are the exact interpolation of those
+    constant-acceleration steps along the lane (lateral offsets linearly).
+
+    Returns the :class:`VehicleTrace` of every vehicle that was on the network or could enter
+    it (the inflow pool); ``active`` says when each one is on it.
     """
-    lanes = net.lanes
-    L = net.num_lanes
-    lane_len = lanes.length_m
-    lane, s, length, truck = _spawn(net, p, rng, t0_s)
-    n_init = lane.shape[0]
-    # Inflow: a pool of vehicles entering at the start of the source lanes (no predecessor)
-    # as a Poisson stream of ``inflow_veh_per_h`` per lane with a 1 s minimum headway, each
-    # waiting until there is room behind the last vehicle in.
-    src = np.flatnonzero((net.predecessor_count() == 0) & ~net.is_junction)
-    mean_gap, min_bumper = _spacing(p)
+    lt = _lane_tables(net, p)
+    L = lt.L
+    h = dt_s * substeps
+    n_sim = (num_steps - 1 + substeps - 1) // substeps + 1  # sim steps (states) needed
+    times = t0_s + h * np.arange(n_sim)
+
+    lane0, s_init, len0, truck0 = _spawn(net, p, rng, t0_s)
+    n_init = lane0.shape[0]
+    # Inflow pool: vehicles enter at the source lanes as a Poisson stream of
+    # inflow_veh_per_h per lane (a fraction of it on on-ramps) with a 1 s minimum headway,
+    # each waiting until there is room behind the last vehicle in.
+    src = lt.source
     mean_headway = 3600.0 / max(p.inflow_veh_per_h, 1e-6)
-    expected = src.size * num_steps * dt_s / mean_headway
-    n_pool = int(np.ceil(1.5 * expected)) + 8 if src.size and p.inflow_veh_per_h > 0 else 0
-    # On-ramps carry a fraction of a main lane's flow.
     src_headway = mean_headway / np.where(net.turn[src] == TurnKind.RAMP_ON, p.ramp_inflow_fraction, 1.0)
+    expected = float((n_sim * h / src_headway).sum()) if src.size and p.inflow_veh_per_h > 0 else 0.0
+    n_pool = int(np.ceil(1.5 * expected)) + 8 if expected > 0 else 0
     pool_len, pool_truck = _draw_sizes(p, rng, n_pool)
-    lane = np.concatenate([lane, np.full(n_pool, src[0] if src.size else 0)])
-    s = np.concatenate([s, np.zeros(n_pool)])
-    length = np.concatenate([length, pool_len])
-    truck = np.concatenate([truck, pool_truck])
-    n = lane.shape[0]
-    def headways(which: NDArrayInt) -> NDArrayFloat:
-        return 1.0 + rng.exponential(1.0, which.size) * np.maximum(src_headway[which] - 1.0, 0.1)
-
-    next_spawn = t0_s + rng.uniform(0.0, 1.0, src.size) * headways(np.arange(src.size))
-    is_src = np.zeros(L, bool)
-    is_src[src] = True
-    pool_next = n_init
+    n = n_init + n_pool
+    N = n + 1  # row n is a sentinel "no vehicle", far ahead of everyone
+    lane = np.concatenate([lane0, np.full(n_pool + 1, L)])
+    s = np.concatenate([s_init, np.zeros(n_pool), [1e12]])
+    length = np.concatenate([len0, pool_len, [0.0]])
+    truck = np.concatenate([truck0, pool_truck, [False]])
     half = 0.5 * length
-    width = np.where(truck, rng.uniform(2.4, 2.6, n), np.clip(rng.normal(1.85, 0.08, n), 1.6, 2.1))
-    height = np.where(truck, rng.uniform(3.0, 4.0, n), np.clip(rng.normal(1.55, 0.12, n), 1.3, 2.0))
-    v0 = np.clip(rng.normal(p.speed_mean_mps, p.speed_std_mps, n), *p.speed_range_mps)
+    width = np.where(truck, rng.uniform(2.4, 2.6, N), np.clip(rng.normal(1.85, 0.08, N), 1.6, 2.1))
+    height = np.where(truck, rng.uniform(3.0, 4.0, N), np.clip(rng.normal(1.55, 0.12, N), 1.3, 2.0))
+    v0 = np.clip(rng.normal(p.speed_mean_mps, p.speed_std_mps, N), *p.speed_range_mps)
     v0 = np.where(truck, v0 * p.truck_speed_factor, v0)
-    T_h = rng.uniform(*p.time_headway_s, n)
-    s0 = rng.uniform(*p.min_gap_m, n)
-    a_max = rng.uniform(*p.max_accel_mps2, n) * np.where(truck, 0.6, 1.0)
-    b_c = rng.uniform(*p.comfort_decel_mps2, n)
+    T_h = rng.uniform(*p.time_headway_s, N)
+    s0 = rng.uniform(*p.min_gap_m, N)
+    a_max = rng.uniform(*p.max_accel_mps2, N) * np.where(truck, 0.6, 1.0)
+    b_c = rng.uniform(*p.comfort_decel_mps2, N)
     sqrt_ab = 2.0 * np.sqrt(a_max * b_c)
-    lc_dur = rng.uniform(*p.lane_change_duration_s, n)
-    b_stop = 1.5 * b_c
+    lc_dur = rng.uniform(*p.lane_change_duration_s, N)
+    two_b_stop = 3.0 * b_c  # stopping is possible at 1.5 x the comfortable deceleration
+    active = np.arange(N) < n_init
+    pool_next = n_init
+    next_spawn = t0_s + rng.uniform(0.0, 1.0, src.size) * (
+        1.0 + rng.exponential(1.0, src.size) * np.maximum(src_headway - 1.0, 0.1))
 
-    kappa = lanes.max_curvature()
-    v_curve = np.sqrt(p.lateral_accel_mps2 / np.maximum(kappa, 1e-5))
-    v_curve = np.maximum(v_curve, 3.0)
-    cdf = _successor_cdf(net, p.turn_probability)
-    succ = net.successors
-    turn = net.turn
-    left_nb, right_nb = net.left_neighbor, net.right_neighbor
-    lane_w = net.lane_width_m
-    lane_ends = net.lane_ends
-    crossing = int(net.crossing_turn)
-    # Lanes whose end leads into a junction: no lane change may finish on a connector.
-    into_junction = np.zeros(L, bool)
-    has = succ >= 0
-    into_junction[np.flatnonzero((has & net.is_junction[np.maximum(succ, 0)]).any(axis=1))] = True
-    no_target = lane_ends.copy()  # never change *into* a merge lane
-    siblings = _merge_siblings(succ, L)
-    has_sib = (siblings >= 0).any(axis=1)
-    has_sib_any = bool(has_sib.any())
-    # The single predecessor of each lane (a connector's incoming lane), -1 if not one.
-    rows_, cols_ = np.nonzero(succ >= 0)
-    sib_pred = np.full(L, -1, np.int64)
-    sib_pred[succ[rows_, cols_]] = rows_
-    sib_pred[net.predecessor_count() != 1] = -1
-    opp_conn = _oncoming_connectors(net)
-    is_conn = net.is_junction
-    base = lanes.base_m
-
-    nxt = _choose(succ, cdf, lane, rng.random(n))
-    nxt2 = _choose(succ, cdf, nxt, rng.random(n))
-
-    # Signals, for every step at once: [K, L] "lane end is red or yellow".
-    times = t0_s + dt_s * np.arange(num_steps)
-    signal_block = np.zeros((num_steps, L), bool)
-    signal_green = np.ones((num_steps, L), bool)
+    # Signals at every sim step: [K, L + 1] "lane end is not green" (and merge lane ends).
+    block = np.zeros((n_sim, L + 1), bool)
+    green = np.ones((n_sim, L + 1), bool)
     if net.signals is not None and net.signals.lane.size:
         st = net.signals.states(times).T  # [K, C]
-        signal_block[:, net.signals.lane] = st != SignalState.GO
-        signal_green[:, net.signals.lane] = st == SignalState.GO
+        block[:, net.signals.lane] = st != SignalState.GO
+        green[:, net.signals.lane] = st == SignalState.GO
+    block |= lt.ends[None, :]
+
+    nxt = _choose(lt, lane, rng.random(N))
+    nxt2 = _choose(lt, nxt, rng.random(N))
 
     big = 1e9
-    active = np.arange(n) < n_init
+    ld = _find_leaders(lt, lane, s, half, active, nxt, nxt2)
     # Initial speeds: desired speed, capped by curvature, by the equilibrium speed for the gap
-    # ahead and (a few passes along each queue) by what lets a vehicle stop behind its leader.
-    ld = _find_leaders(base, lane_len, lane, s, half, active, nxt, nxt2, L, big)
+    # ahead, by a stop at a red light and (a few passes along each queue) by what lets a
+    # vehicle stop behind its leader.
     room = np.maximum(ld.gap - s0, 0.0)
-    v = np.minimum(np.minimum(v0, v_curve[lane]), room / T_h)
-    held = signal_block[0][lane] | lane_ends[lane]  # queue up at red lights from the start
-    v = np.where(held, np.minimum(v, np.sqrt(2.0 * b_c * np.maximum(lane_len[lane] - s - half - 1.0, 0.0))), v)
+    v = np.minimum(np.minimum(v0, lt.v_curve[lane]), room / T_h)
+    to_line = np.maximum(lt.length[lane] - s - half - 1.0, 0.0)
+    v = np.where(block[0][lane], np.minimum(v, np.sqrt(2.0 * b_c * to_line)), v)
     for _ in range(4):
-        v_ahead = np.where(ld.ahead >= 0, v[ld.ahead], big)
-        v = np.minimum(v, np.sqrt(v_ahead**2 + 2.0 * b_c * room))
-    d = np.zeros(n)
-    d_rate = np.zeros(n)
-    d0 = np.zeros(n)
-    progress = np.ones(n)
+        v = np.minimum(v, np.sqrt(v[ld.ahead] ** 2 + 2.0 * b_c * room))
+    v[n] = 0.0
+    d = np.zeros(N)
+    d_rate = np.zeros(N)
+    d0 = np.zeros(N)
+    progress = np.ones(N)
 
-    out_lane = np.zeros((num_steps, n), np.int64)
-    out_s = np.zeros((num_steps, n))
-    out_d = np.zeros((num_steps, n))
-    out_dr = np.zeros((num_steps, n))
-    out_v = np.zeros((num_steps, n))
-    out_active = np.zeros((num_steps, n), bool)
-    out_lc = np.zeros((num_steps, n), bool)
-    rate_step = p.lane_change_rate_per_min / 60.0 * dt_s
+    rows = n_sim * substeps
+    out_lane = np.zeros((rows, N), np.int64)
+    out_s = np.zeros((rows, N))
+    out_d = np.zeros((rows, N))
+    out_dr = np.zeros((rows, N))
+    out_v = np.zeros((rows, N))
+    out_active = np.zeros((rows, N), bool)
+    out_lc = np.zeros((rows, N), bool)
+    p_lc = p.lane_change_rate_per_min / 60.0 * h * 2.0  # each direction every other step
+    fracs = np.arange(1, substeps) / substeps
 
-    for k in range(num_steps):
-        out_lane[k], out_s[k], out_d[k], out_dr[k], out_v[k] = lane, s, d, d_rate, v
-        out_active[k] = active
-        changing = progress < 1.0
-        out_lc[k] = changing & active
-        if k == num_steps - 1:
+    for k in range(n_sim):
+        r = k * substeps
+        out_lane[r], out_s[r], out_d[r], out_dr[r], out_v[r] = lane, s, d, d_rate, v
+        out_active[r] = active
+        out_lc[r] = progress < 1.0
+        if k == n_sim - 1:
             break
-
-        # --- who is ahead of whom (same lane, else the next two lanes of the route) --------
-        ld = _find_leaders(base, lane_len, lane, s, half, active, nxt, nxt2, L, big)
-        key, order, ls, lead, last_on, ahead = ld.key, ld.order, ld.lane_sorted, ld.lead, ld.last_on, ld.ahead
-        gap = ld.gap
-        remaining = lane_len[lane] - s
-        v_lead = np.where(ahead >= 0, v[ahead], v)
-
-        # --- standing obstacle at the lane end -----------------------------------------------
+        if k > 0:
+            ld = _find_leaders(lt, lane, s, half, active, nxt, nxt2)
+        lead, ahead, gap = ld.lead, ld.ahead, ld.gap
+        v_lead = v[ahead]
+        remaining = lt.length[lane] - s
         stop_gap = remaining - half
-        must_stop = signal_block[k][lane] | lane_ends[lane]
-        # Permissive crossing turn: yield to oncoming traffic that is about to arrive.
-        turning = (nxt >= 0) & (turn[np.maximum(nxt, 0)] == crossing) & (remaining < 40.0) & active
-        if turning.any():
-            ti = np.flatnonzero(turning)
-            opp = net.opposing[lane[ti]]  # [m, 2]
-            fv = np.where(opp >= 0, last_on[np.maximum(opp, 0)], -1)
-            okv = fv >= 0
-            fvs = np.maximum(fv, 0)
-            d_o = lane_len[np.maximum(opp, 0)] - s[fvs]
-            v_o = v[fvs]
-            t_o = d_o / np.maximum(v_o, 1.0)
-            o_turn = (nxt[fvs] >= 0) & (turn[np.maximum(nxt[fvs], 0)] == crossing)
-            will_go = signal_green[k][np.maximum(opp, 0)] | (d_o < v_o**2 / (2.0 * b_stop[fvs]))
-            conflict = okv & ~o_turn & will_go & (t_o < p.left_turn_gap_s)
-            # ... and to oncoming vehicles already inside the junction.
-            oc = opp_conn[lane[ti]]  # [m, K]
-            cv = np.where(oc >= 0, last_on[np.maximum(oc, 0)], -1)
-            in_junction = (cv >= 0) & (s[np.maximum(cv, 0)] < lane_len[np.maximum(oc, 0)] - 3.0)
-            must_stop[ti] |= conflict.any(axis=1) | in_junction.any(axis=1)
-        # Do not enter a junction whose exit has no room for this vehicle.
-        into = (nxt >= 0) & is_conn[np.maximum(nxt, 0)] & (lead < 0) & (ahead >= 0)
-        room_after = gap - remaining - lane_len[np.maximum(nxt, 0)]
-        must_stop |= into & (room_after < length + 3.0) & (v_lead < 3.0)
-        can_stop = lane_ends[lane] | (stop_gap > v * v / (2.0 * b_stop))
-        obstacle = must_stop & can_stop & active
 
-        # Merging into a lane that other lanes also feed: yield to whoever on a sibling lane,
-        # or about to enter one and not held at its end, is nearer the merge point (as if it
-        # were a leader on the merged lane).
-        if has_sib_any:
-            here = has_sib[lane] & active
-            soon = ~here & active & (nxt >= 0) & has_sib[np.maximum(nxt, 0)] & (remaining < 40.0)
-            mi = np.flatnonzero(here | soon)
-            if mi.size:
-                ml = np.where(here[mi], lane[mi], nxt[mi])
-                r_i = np.where(here[mi], remaining[mi], remaining[mi] + lane_len[ml])
-                sib = siblings[ml]  # [m, G]
-                sj = np.maximum(sib, 0)
-                j_on = np.where(sib >= 0, last_on[sj], -1)
-                pq = np.where(sib >= 0, sib_pred[sj], -1)
-                j_ap = np.where(pq >= 0, last_on[np.maximum(pq, 0)], -1)
-                ja = np.maximum(j_ap, 0)
-                j_ap = np.where((j_ap >= 0) & (nxt[ja] == sib) & ~obstacle[ja], j_ap, -1)
-                r_on = lane_len[sj] - s[np.maximum(j_on, 0)]
-                r_ap = lane_len[np.maximum(pq, 0)] - s[ja] + lane_len[sj]
-                j = np.concatenate([j_on, j_ap], axis=1)
-                r_j = np.concatenate([r_on, r_ap], axis=1)
-                jj = np.maximum(j, 0)
-                g = r_i[:, None] - r_j - half[mi][:, None] - half[jj]
-                g = np.where((j >= 0) & (r_j < r_i[:, None]) & (jj != mi[:, None]), g, big)
-                best = np.argmin(g, axis=1)
-                gm = g[np.arange(mi.size), best]
-                closer = gm < gap[mi]
-                mc = mi[closer]
-                gap[mc] = gm[closer]
-                v_lead[mc] = v[jj[np.arange(mi.size), best][closer]]
+        # --- standing obstacles at the lane end ----------------------------------------------
+        must_stop = block[k][lane]
+        # A permissive crossing turn yields to oncoming vehicles about to arrive or already in
+        # the junction.
+        ti = np.flatnonzero(lt.crossing[nxt] & (remaining < 40.0) & active)
+        if ti.size:
+            opp = lt.opposing[lane[ti]]  # [m, 2]
+            fv = ld.last_on[opp]
+            d_o = lt.length[opp] - s[fv]
+            v_o = v[fv]
+            will_go = green[k][opp] | (d_o * two_b_stop[fv] < v_o * v_o)
+            conflict = ((fv < n) & ~lt.crossing[nxt[fv]] & will_go
+                        & (d_o < p.left_turn_gap_s * np.maximum(v_o, 1.0)))
+            oc = lt.opp_conn[lane[ti]]  # [m, K]
+            cv = ld.last_on[oc]
+            inside = (cv < n) & (s[cv] < lt.length[oc] - 3.0)
+            must_stop[ti] |= conflict.any(axis=1) | inside.any(axis=1)
+        # Do not enter a junction whose exit has no room for this vehicle.
+        beyond = gap - remaining - lt.length[nxt]
+        must_stop |= (lt.junction[nxt] & (lead == n) & (beyond < length + 3.0) & (v_lead < 3.0))
+        obstacle = must_stop & active & (lt.ends[lane] | (stop_gap * two_b_stop > v * v))
+
+        # --- merging: yield to whoever is nearer the merge point on a sibling lane (or about
+        # to enter one and not held at its end), as if it were a leader on the merged lane ---
+        here = lt.has_sib[lane]
+        mi = np.flatnonzero((here | (lt.has_sib[nxt] & (remaining < 40.0))) & active)
+        if mi.size:
+            on_it = here[mi]
+            ml = np.where(on_it, lane[mi], nxt[mi])
+            r_i = np.where(on_it, remaining[mi], remaining[mi] + lt.length[ml])
+            sib = lt.siblings[ml]  # [m, G]
+            j_on = ld.last_on[sib]
+            pq = lt.single_pred[sib]
+            j_ap = ld.last_on[pq]
+            j_ap = np.where((nxt[j_ap] == sib) & ~obstacle[j_ap], j_ap, n)
+            r_on = lt.length[sib] - s[j_on]
+            r_ap = lt.length[pq] - s[j_ap] + lt.length[sib]
+            j = np.concatenate([j_on, j_ap], axis=1)
+            r_j = np.concatenate([r_on, r_ap], axis=1)
+            g = r_i[:, None] - r_j - half[mi][:, None] - half[j]
+            g = np.where((j < n) & (r_j < r_i[:, None]) & (j != mi[:, None]), g, big)
+            best = np.argmin(g, axis=1)
+            pick = np.arange(mi.size)
+            gm = g[pick, best]
+            closer = gm < gap[mi]
+            mc = mi[closer]
+            gap[mc] = gm[closer]
+            v_lead[mc] = v[j[pick, best][closer]]
 
         # --- desired speed: curvature limits here and on the next lane ----------------------
-        v_des = np.minimum(v0, v_curve[lane])
-        v_next = np.where(nxt >= 0, v_curve[np.maximum(nxt, 0)], big)
-        v_des = np.minimum(v_des, np.sqrt(v_next**2 + 2.0 * b_c * np.maximum(remaining, 0.0)))
+        v_des = np.minimum(np.minimum(v0, lt.v_curve[lane]),
+                           np.sqrt(lt.v_curve[nxt] ** 2 + 2.0 * b_c * np.maximum(remaining, 0.0)))
         v_des = np.maximum(v_des, 0.5)
 
         # --- IDM behind the leading vehicle; a standing obstacle brakes at the deceleration
-        # that stops just before it (IDM would over-react to an obstacle that appears at
-        # a short distance, such as a signal turning yellow) -------------------------------
+        # that stops just before it (IDM over-reacts to an obstacle that appears at a short
+        # distance, such as a signal turning yellow) ---------------------------------------
         free = 1.0 - (v / v_des) ** 4
         s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / sqrt_ab)
         acc = a_max * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
-        if obstacle.any():
-            room = np.maximum(stop_gap - 1.0, 0.05)
-            b_req = v * v / (2.0 * room)
-            s_star_o = s0 + v * T_h + v * v / sqrt_ab
-            a_idm_o = a_max * (free - (s_star_o / np.maximum(stop_gap, 0.1)) ** 2)
-            a_obs = np.where(b_req > 0.3 * b_c, -1.05 * b_req, a_idm_o)
-            acc = np.where(obstacle, np.minimum(acc, a_obs), acc)
+        oi = np.flatnonzero(obstacle)
+        if oi.size:
+            vo, sg = v[oi], stop_gap[oi]
+            b_req = vo * vo / (2.0 * np.maximum(sg - 1.0, 0.05))
+            s_star_o = s0[oi] + vo * T_h[oi] + vo * vo / sqrt_ab[oi]
+            a_idm_o = a_max[oi] * (free[oi] - (s_star_o / np.maximum(sg, 0.1)) ** 2)
+            a_obs = np.where(b_req > 0.3 * b_c[oi], -1.05 * b_req, a_idm_o)
+            acc[oi] = np.minimum(acc[oi], a_obs)
         acc = np.clip(acc, -p.max_decel_mps2, a_max)
-        v_new = np.maximum(v + acc * dt_s, 0.0)
-        ds = np.where(active, 0.5 * (v + v_new) * dt_s, 0.0)
+        v_new = np.maximum(v + acc * h, 0.0)
+        v_new[n] = 0.0
+        # Exact constant-acceleration step (the acceleration a stopping vehicle actually had).
+        ds = 0.5 * (v + v_new) * h
+
+        # --- lateral motion of lane changes in progress --------------------------------------
+        d_old = d
+        if (progress < 1.0).any():
+            progress = np.minimum(progress + h / lc_dur * np.clip(v / 3.0, 0.2, 1.0), 1.0)
+            u = progress
+            d = d0 * (1.0 - u * u * (3.0 - 2.0 * u))
+            d_rate = np.where(u < 1.0, -d0 * 6.0 * u * (1.0 - u) / lc_dur, 0.0)
+
+        # --- the states between this step and the next, on the current lane ------------------
+        for j, f in enumerate(fracs, start=1):
+            s_f = s + h * f * (v + 0.5 * f * (v_new - v))
+            over = s_f >= lt.length[lane]
+            ln_f = np.where(over, nxt, lane)
+            s_f = np.where(over, s_f - lt.length[lane], s_f)
+            out_lane[r + j], out_s[r + j] = ln_f, s_f
+            out_d[r + j] = d_old + f * (d - d_old)
+            out_dr[r + j] = d_rate
+            out_v[r + j] = v + f * (v_new - v)
+            out_active[r + j] = active & (ln_f < L)
+            out_lc[r + j] = progress < 1.0
         s_prev = s
         s = s + ds
         v = v_new
 
-        # --- lateral motion of lane changes in progress --------------------------------------
-        if changing.any():
-            progress = np.minimum(progress + dt_s / lc_dur * np.clip(v / 3.0, 0.2, 1.0), 1.0)
-            u = progress
-            shape = 1.0 - (3.0 * u**2 - 2.0 * u**3)
-            d = d0 * shape
-            d_rate = np.where(u < 1.0, -d0 * 6.0 * u * (1.0 - u) / lc_dur, 0.0)
-
         # --- new lane changes: left on even steps, right on odd steps ------------------------
         go_left = k % 2 == 0
-        nb = left_nb if go_left else right_nb
-        tgt = nb[lane]
-        n_avail = (left_nb[lane] >= 0).astype(float) + (right_nb[lane] >= 0)
-        slow_leader = (lead >= 0) & (gap < 50.0) & (v_lead < v0 - 3.0)
-        p_lc = rate_step * 2.0 / np.maximum(n_avail, 1.0) * np.where(slow_leader, 5.0, 1.0)
-        mandatory = lane_ends[lane] & go_left
-        want = active & (progress >= 1.0) & (tgt >= 0) & (
-            mandatory | ((rng.random(n) < p_lc) & (v > 3.0)))
-        if want.any():
-            ci = np.flatnonzero(want)
+        tgt = (lt.left if go_left else lt.right)[lane]
+        n_avail = (lt.left[lane] < L).astype(float) + (lt.right[lane] < L)
+        slow_leader = (lead < n) & (gap < 50.0) & (v_lead < v0 - 3.0)
+        p_try = p_lc / np.maximum(n_avail, 1.0) * np.where(slow_leader, 5.0, 1.0)
+        mandatory = lt.ends[lane] & go_left
+        want = active & (progress >= 1.0) & (tgt < L) & (
+            mandatory | ((rng.random(N) < p_try) & (v > 3.0)))
+        ci = np.flatnonzero(want)
+        if ci.size:
             tg = tgt[ci]
-            st_ = lanes.transfer(s_prev[ci], lane[ci], tg)
-            ok = ~no_target[tg]
-            ok &= mandatory[ci] | ~into_junction[tg] | (lane_len[tg] - st_ > v[ci] * lc_dur[ci] + 10.0)
-            key_t = base[tg] + st_
-            skey = key[order]
-            pos = np.searchsorted(skey, key_t)
-            la = order[np.minimum(pos, n - 1)]
-            la_ok = (pos < n) & (ls[np.minimum(pos, n - 1)] == tg)
-            fo = order[np.maximum(pos - 1, 0)]
-            fo_ok = (pos > 0) & (ls[np.maximum(pos - 1, 0)] == tg)
+            st_ = net.lanes.transfer(s_prev[ci], lane[ci], tg)
+            ok = ~lt.ends[tg] & (mandatory[ci] | ~lt.into_junction[tg]
+                                 | (lt.length[tg] - st_ > v[ci] * lc_dur[ci] + 10.0))
+            key_t = lt.base[tg] + st_
+            pos = np.searchsorted(ld.key_sorted, key_t)
+            la = ld.order[np.minimum(pos, n)]
+            la = np.where(lane[la] == tg, la, n)
+            fo = ld.order[np.maximum(pos - 1, 0)]
+            fo = np.where((pos > 0) & (lane[fo] == tg) & active[fo], fo, n)
+            vc = v[ci]
             g_lead = s[la] - st_ - half[la] - half[ci]
-            g_foll = st_ - s[fo] - half[fo] - half[ci]
-            ok &= ~la_ok | (g_lead > s0[ci] + 0.5 * v[ci] + np.maximum(v[ci] - v[la], 0.0) * 1.5)
-            ok &= ~fo_ok | (g_foll > s0[fo] + 0.8 * v[fo] + np.maximum(v[fo] - v[ci], 0.0) * 2.0)
+            ok &= g_lead > s0[ci] + 0.5 * vc + np.maximum(vc - v[la], 0.0) * 1.5
+            vf = v[fo]
+            g_foll = np.where(fo < n, st_ - s[fo] - half[fo] - half[ci], big)
+            ok &= g_foll > s0[fo] + 0.8 * vf + np.maximum(vf - vc, 0.0) * 2.0
             ci, tg, st_ = ci[ok], tg[ok], st_[ok]
             if ci.size:
-                wsum = 0.5 * (lane_w[lane[ci]] + lane_w[tg])
-                d0[ci] = np.where(go_left, -wsum, wsum) + d[ci]
+                wsum = 0.5 * (lt.width[lane[ci]] + lt.width[tg])
+                d0[ci] = -wsum if go_left else wsum
                 d[ci] = d0[ci]
                 progress[ci] = 0.0
                 lane[ci] = tg
                 s[ci] = st_ + ds[ci]
-                nxt[ci] = _choose(succ, cdf, tg, rng.random(ci.size))
-                nxt2[ci] = _choose(succ, cdf, nxt[ci], rng.random(ci.size))
+                nxt[ci] = _choose(lt, tg, rng.random(ci.size))
+                nxt2[ci] = _choose(lt, nxt[ci], rng.random(ci.size))
 
         # --- move on to the successor lane at a lane end ------------------------------------
         for _ in range(4):
-            over = active & (s >= lane_len[lane])
-            if not over.any():
+            oi = np.flatnonzero(active & (s >= lt.length[lane]))
+            if not oi.size:
                 break
-            oi = np.flatnonzero(over)
-            gone = nxt[oi] < 0
+            gone = nxt[oi] == L
             active[oi[gone]] = False
             oi = oi[~gone]
-            s[oi] -= lane_len[lane[oi]]
+            s[oi] -= lt.length[lane[oi]]
             lane[oi] = nxt[oi]
             nxt[oi] = nxt2[oi]
-            nxt2[oi] = _choose(succ, cdf, nxt[oi], rng.random(oi.size))
+            nxt2[oi] = _choose(lt, nxt[oi], rng.random(oi.size))
+        s[n] = 1e12
 
         # --- inflow at the source lanes ------------------------------------------------------
         if pool_next < n:
-            on_src = active & is_src[lane]
-            rear = np.full(L, np.inf)
-            np.minimum.at(rear, lane[on_src], (s - half)[on_src])
-            room = rear[src]
-            t_now = t0_s + (k + 1) * dt_s
-            due = np.flatnonzero((t_now >= next_spawn) & (room >= 5.6 + min_bumper))[: n - pool_next]
+            t_next = times[k + 1]
+            on_src = np.flatnonzero(active & lt.is_source[lane])
+            rear = np.full(L + 1, np.inf)
+            np.minimum.at(rear, lane[on_src], s[on_src] - half[on_src])
+            room_in = rear[src]
+            due = np.flatnonzero((t_next >= next_spawn) & (room_in >= 5.6 + p.min_gap_m[1]))
+            due = due[: n - pool_next]
             if due.size:
                 new = pool_next + np.arange(due.size)
                 pool_next += due.size
                 sl = src[due]
                 lane[new] = sl
                 s[new] = half[new] + 0.1
-                first = ld.first_on[sl]
-                v_first = np.where(first >= 0, v[np.maximum(first, 0)], big)
-                free_gap = np.maximum(room[due] - length[new] - 0.1 - s0[new], 0.0)
-                v[new] = np.minimum(np.minimum(v0[new], v_curve[sl]),
-                                    np.minimum(np.sqrt(v_first**2 + 2.0 * b_c[new] * free_gap),
+                v_first = v[ld.first_on[sl]]
+                free_gap = np.maximum(room_in[due] - length[new] - 0.1 - s0[new], 0.0)
+                v[new] = np.minimum(np.minimum(v0[new], lt.v_curve[sl]),
+                                    np.minimum(np.sqrt(np.minimum(v_first, big) ** 2
+                                                       + 2.0 * b_c[new] * free_gap),
                                                free_gap / T_h[new]))
                 active[new] = True
-                nxt[new] = _choose(succ, cdf, sl, rng.random(due.size))
-                nxt2[new] = _choose(succ, cdf, nxt[new], rng.random(due.size))
-                next_spawn[due] = np.maximum(next_spawn[due], t_now - 1.0) + headways(due)
+                nxt[new] = _choose(lt, sl, rng.random(due.size))
+                nxt2[new] = _choose(lt, nxt[new], rng.random(due.size))
+                next_spawn[due] = np.maximum(next_spawn[due], t_next - 1.0) + 1.0 + (
+                    rng.exponential(1.0, due.size) * np.maximum(src_headway[due] - 1.0, 0.1))
 
-    size = np.stack([length, width, height], axis=1)
-    return VehicleTrace(out_lane.T.copy(), out_s.T.copy(), out_d.T.copy(), out_dr.T.copy(),
-                        out_v.T.copy(), out_active.T.copy(), out_lc.T.copy(), size, truck)
+    keep = slice(0, num_steps)
+    size = np.stack([length, width, height], axis=1)[:n]
+    return VehicleTrace(
+        lane=np.ascontiguousarray(out_lane[keep, :n].T),
+        s_m=np.ascontiguousarray(out_s[keep, :n].T),
+        offset_m=np.ascontiguousarray(out_d[keep, :n].T),
+        offset_rate_mps=np.ascontiguousarray(out_dr[keep, :n].T),
+        speed_mps=np.ascontiguousarray(out_v[keep, :n].T),
+        active=np.ascontiguousarray(out_active[keep, :n].T),
+        changing_lane=np.ascontiguousarray(out_lc[keep, :n].T) & np.ascontiguousarray(out_active[keep, :n].T),
+        size_m=size,
+        is_truck=truck[:n],
+    )
+
+
+@dataclass
+class _Leaders:
+    """Who is ahead of whom, from one sort of all vehicles along the global lane axis.
+
+    Vehicle index ``n`` (the sentinel row) means "none"."""
+
+    key_sorted: NDArrayFloat  # [N] sorted positions on the global axis (inf: inactive)
+    order: NDArrayInt  # [N] vehicles in that order
+    lead: NDArrayInt  # [N] next vehicle on the same lane
+    first_on: NDArrayInt  # [L + 1] vehicle nearest the start of each lane
+    last_on: NDArrayInt  # [L + 1] vehicle nearest the end of each lane
+    ahead: NDArrayInt  # [N] leader on this lane or on the next two lanes of the route
+    gap: NDArrayFloat  # [N] bumper-to-bumper gap to ``ahead`` (huge if none)
+
+
+def _find_leaders(lt: _Lanes, lane, s, half, active, nxt, nxt2) -> _Leaders:
+    N = lane.shape[0]
+    n = N - 1
+    L = lt.L
+    key = np.where(active, lt.base[lane] + s, np.inf)
+    order = np.argsort(key)
+    ls = np.where(active, lane, L)[order]
+    brk = ls[1:] != ls[:-1]
+    start = np.empty(N, bool)
+    start[0] = True
+    start[1:] = brk
+    end = np.empty(N, bool)
+    end[-1] = True
+    end[:-1] = brk
+    first_on = np.full(L + 1, n, np.int64)
+    last_on = np.full(L + 1, n, np.int64)
+    first_on[ls[start]] = order[start]
+    last_on[ls[end]] = order[end]
+    first_on[L] = last_on[L] = n
+    lead = np.full(N, n, np.int64)
+    same = ~brk
+    lead[order[:-1][same]] = order[1:][same]
+    lead[n] = n
+    f1 = first_on[nxt]
+    f2 = first_on[nxt2]
+    none = lead == n
+    ahead = np.where(none, np.where(f1 < n, f1, f2), lead)
+    remaining = lt.length[lane] - s
+    offset = np.where(none, remaining + np.where(f1 < n, 0.0, lt.length[nxt]), -s)
+    gap = s[ahead] + offset - half - half[ahead]
+    return _Leaders(key[order], order, lead, first_on, last_on, ahead, gap)
 
 
 def vehicle_poses(net: RoadNetwork, trace: VehicleTrace, rows: NDArrayInt
