@@ -94,6 +94,10 @@ class CacheError(ApekitError):
     """A sample cache is missing, stale or of another format version."""
 
 
+class NotFittedError(ApekitError, ValueError):
+    """A fitted state (a calibrated threshold, intention points, ...) is used before fitting."""
+
+
 class PluginError(ApekitError):
     """A plugin failed to load or registered something invalid; the message names the plugin."""
 

@@ -49,7 +49,7 @@ from typing import Any, Iterable, List, Mapping, Optional, Sequence, Union
 import torch
 from torch import nn
 
-from apekit.errors import ApekitError, InvalidValueError, MissingFieldError
+from apekit.errors import InvalidValueError, MissingFieldError, NotFittedError
 from apekit.hookspecs import hookimpl
 from apekit.interfaces import Expert, Prediction, SceneFeatures
 from apekit.registry import create_expert
@@ -58,10 +58,6 @@ from apekit.typing import Batch
 
 #: The summary positions :func:`member_summary` knows.
 STATISTICS = ("mixture_mean", "top_mode")
-
-
-class NotFittedError(ApekitError, ValueError):
-    """A router's calibrated state is used before it was fitted."""
 
 
 def create_bootstrap_members(expert_name: str, n: int = 3, seeds: Optional[Sequence[int]] = None,
@@ -166,11 +162,27 @@ class BootstrapRouter(Router):
             "num_modes": getattr(first, "num_modes", None),
             "past_len": _past_len(first),
         }
+        member_config = getattr(first, "get_config", None)
+        if callable(member_config):  # lets from_config rebuild the architecture (weights: state dict)
+            self.config["member_config"] = dict(member_config())
         self.config = {k: v for k, v in self.config.items() if v is not None}
         self.register_buffer("calibrated_threshold", torch.tensor(float("nan"), dtype=torch.float64))
         self.register_buffer("calibrated_quantile", torch.tensor(float("nan"), dtype=torch.float64))
         self.register_buffer("calibration_size", torch.tensor(0, dtype=torch.int64))
         self._cache: Optional[tuple] = None
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "BootstrapRouter":
+        """An unfitted router of the same architecture as the one ``config`` (``get_config()``)
+        came from, members freshly initialised; ``load_state_dict`` then restores the trained
+        members and the threshold. Needs a registered member expert (``config["member"]``)."""
+        if "member_config" not in config or "member" not in config:
+            raise ValueError("this bootstrap router's config has no member_config: its members are not "
+                             "registry experts, so it cannot be rebuilt from its config")
+        members = create_bootstrap_members(config["member"], n=int(config["num_members"]),
+                                           **dict(config["member_config"]))
+        return cls(members, statistic=config.get("statistic", "mixture_mean"),
+                   quantile=config.get("quantile", 0.9), cache=config.get("cache", True))
 
     # ------------------------------------------------------------------ fitted state
     @property
@@ -255,6 +267,9 @@ class BootstrapRouter(Router):
         """``[B]`` float32 statistic (m², module docstring) of the members on ``batch``.
 
         Runs every member in eval mode without gradient (their training mode is restored).
+        With ``cache=True`` the last batch's result is reused while that batch's tensors and
+        the members' parameters and buffers are the same objects, unmodified (tracked by
+        their version counters, which in-place updates such as optimiser steps bump).
         """
         if not isinstance(batch, Mapping) or "input_dict" not in batch:
             raise MissingFieldError("the bootstrap router needs a UniTraj batch", field="input_dict")

@@ -74,6 +74,8 @@ class LearnedRouter(Router):
         self.scene_proj = _mlp(embedding_dim, width, width)
         self.mode_enc = _mlp(n_pts * 2 + 1, width, width)
         self.expert_embed = nn.Embedding(num_experts, width) if use_expert_embedding else None
+        #: With slot embeddings the router scores at most ``num_experts`` candidates.
+        self.max_experts = int(num_experts) if use_expert_embedding else None
         self.head = nn.Sequential(
             nn.Linear(3 * width + (width if use_expert_embedding else 0), width), nn.ReLU(),
             nn.Linear(width, width), nn.ReLU(),

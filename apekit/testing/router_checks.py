@@ -18,7 +18,6 @@ E = 2 and E = 3 are checked, E = 3 only if the router's ``max_experts`` (None = 
 
 from __future__ import annotations
 
-import copy
 import io
 import math
 from dataclasses import dataclass
@@ -236,11 +235,24 @@ def _scramble(module: torch.nn.Module) -> None:
                 t.add_(1)
 
 
+def rebuild_router(router: Router, config: dict) -> Router:
+    """A fresh router of ``router``'s class from ``config``: ``cls.from_config(config)`` if the
+    class defines it, else ``cls(**config)``."""
+    cls = type(router)
+    from_config = getattr(cls, "from_config", None)
+    return from_config(config) if callable(from_config) else cls(**config)
+
+
 def check_save_load_round_trip(router: Router, ctx: RouterCheckContext) -> None:
-    """``{name, config, state_dict}`` survives ``torch.save`` / ``torch.load(weights_only=True)``
-    and, loaded into a copy whose every state tensor was perturbed, reproduces the scores."""
+    """``{name, config, state_dict}`` survives ``torch.save`` / ``torch.load(weights_only=True)``;
+    a router rebuilt from the config (:func:`rebuild_router`), its every state tensor perturbed,
+    then loaded with the state dict, reproduces the scores (so no learned state lives outside
+    the state dict)."""
     buf = io.BytesIO()
-    torch.save({"name": router.name, "config": router.get_config(), "state_dict": router.state_dict()}, buf)
+    try:
+        torch.save({"name": router.name, "config": router.get_config(), "state_dict": router.state_dict()}, buf)
+    except Exception as err:  # noqa: BLE001
+        _fail(router, "save_load_round_trip", f"torch.save failed: {type(err).__name__}: {err}")
     buf.seek(0)
     try:
         payload = torch.load(buf, weights_only=True)
@@ -248,11 +260,21 @@ def check_save_load_round_trip(router: Router, ctx: RouterCheckContext) -> None:
         _fail(router, "save_load_round_trip", f"torch.load(weights_only=True) refused it: {err}")
     if payload["config"] != router.get_config():
         _fail(router, "save_load_round_trip", "config changed through save/load")
-    clone = copy.deepcopy(router)
+    try:
+        clone = rebuild_router(router, payload["config"])
+    except Exception as err:  # noqa: BLE001
+        _fail(router, "save_load_round_trip", f"cannot rebuild the router from its config: {type(err).__name__}: {err}")
     _scramble(clone)
-    clone.load_state_dict(payload["state_dict"], strict=True)
+    try:
+        clone.load_state_dict(payload["state_dict"], strict=True)
+    except Exception as err:  # noqa: BLE001
+        _fail(router, "save_load_round_trip", f"load_state_dict failed: {type(err).__name__}: {err}")
     f, b, c = _inputs(router, ctx, 3, 2, seed=60)
-    a, z = _score(router, f, b, c), _score(clone, f, b, c)
+    a = _score(router, f, b, c)
+    try:
+        z = _score(clone, f, b, c)
+    except Exception as err:  # noqa: BLE001
+        _fail(router, "save_load_round_trip", f"the reloaded router cannot score: {type(err).__name__}: {err}")
     if not torch.allclose(a, z, atol=1e-6, rtol=1e-6):
         _fail(router, "save_load_round_trip", "the reloaded router scores differently")
 

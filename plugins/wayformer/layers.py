@@ -28,14 +28,16 @@ class MLP(nn.Module):
     """``num_layers`` linear layers with GELU between them (none after the last).
 
     ``[..., in_dim] -> [..., out_dim]``; hidden layers have width ``out_dim``.
+    ``first_bias=False`` drops the first layer's bias (for inputs that carry a one-hot, whose
+    weight columns already act as a bias).
     """
 
-    def __init__(self, in_dim: int, out_dim: int, num_layers: int = 1) -> None:
+    def __init__(self, in_dim: int, out_dim: int, num_layers: int = 1, *, first_bias: bool = True) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         dim = in_dim
         for i in range(num_layers):
-            layers.append(nn.Linear(dim, out_dim))
+            layers.append(nn.Linear(dim, out_dim, bias=first_bias or i > 0))
             if i < num_layers - 1:
                 layers.append(nn.GELU())
             dim = out_dim
@@ -85,6 +87,10 @@ class MultiHeadAttention(nn.Module):
     makes autograd zero-fill and copy the whole ``[B, S, 2D]`` gradient, which costs more on a
     long key sequence than the second GEMM saves. Heads are split as strided views
     (``[B, S, D] -> [B, H, S, d]``), the layout SDPA's CPU kernel reads without a copy.
+
+    k and v have no bias: a key bias adds the same score to every key of a query (softmax
+    ignores it) and a value bias adds a constant the output projection's bias already
+    provides, while on ~10^4 tokens a bias costs a full-size copy and a reduction per step.
     """
 
     def __init__(self, dim: int, num_heads: int) -> None:
@@ -95,8 +101,8 @@ class MultiHeadAttention(nn.Module):
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.q = nn.Linear(dim, dim)
-        self.k = nn.Linear(dim, dim)
-        self.v = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim, bias=False)
+        self.v = nn.Linear(dim, dim, bias=False)
         self.out = nn.Linear(dim, dim)
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:

@@ -241,7 +241,10 @@ class WayformerExpert(DeepExpert):
         # layer's weight columns are the point-index embedding table (cheaper than gathering
         # and adding a [B, L, D] embedding on ~10^4 tokens per sample)
         self.map_proj = MLP(
-            cfg["num_map_feature"] + cfg["max_points_per_lane"], d, cfg["input_mlp_layers"]
+            cfg["num_map_feature"] + cfg["max_points_per_lane"],
+            d,
+            cfg["input_mlp_layers"],
+            first_bias=False,
         )
         self.time_embedding = nn.Parameter(torch.randn(cfg["past_len"], d) * 0.02)
         self.agent_embedding = nn.Parameter(torch.randn(cfg["max_num_agents"], d) * 0.02)

@@ -126,9 +126,8 @@ def generate_scenario(
     net = build_network(p.roads, rng)
     if p.left_hand_traffic:
         net = net.mirrored()
-    burn = int(round(p.traffic.burn_in_s / dt_s))
-    t0 = -(burn + current_index) * dt_s  # the current step is at t = 0 on the signal clock
-    trace = simulate_vehicles(net, p.traffic, rng, burn + num_steps, dt_s, t0).window(burn)
+    t0 = -current_index * dt_s  # the current step is at t = 0 on the signal clock
+    trace = simulate_vehicles(net, p.traffic, rng, num_steps, dt_s, t0)
     times = dt_s * np.arange(num_steps)
 
     # Ego: a car present throughout, nearest the focus point at the current step.
@@ -147,7 +146,7 @@ def generate_scenario(
     # Vehicles that may come within sensor range (checked every second, with a margin).
     stride = max(int(round(1.0 / dt_s)), 1)
     steps = np.arange(0, num_steps, stride)
-    cxy, _ = net.lanes.locate(trace.lane[:, steps], trace.s_m[:, steps])
+    cxy, _ = net.lanes.locate(np.maximum(trace.lane[:, steps], 0), trace.s_m[:, steps])
     reach = p.sensor.sensor_range_m + 40.0
     near = (np.linalg.norm(cxy - cxy[ego][None], axis=-1) <= reach) & trace.active[:, steps]
     rows = np.flatnonzero(near.any(axis=1))
@@ -211,7 +210,7 @@ def generate_scenario(
     cand = np.flatnonzero(ok)
     to_predict = cand[np.argsort(dist[cand], kind="stable")][: p.max_tracks_to_predict]
 
-    map_features, dyn = _map_near(net, ego_xy, p.sensor.map_radius_m, times + t0 + burn * dt_s)
+    map_features, dyn = _map_near(net, ego_xy, p.sensor.map_radius_m, times + t0)
     return Scenario(
         scenario_id=scenario_id(p.name, seed, index),
         dataset_name=f"synthetic-{p.name}",

@@ -101,7 +101,7 @@ URBAN = Preset(
         left_turn_gap_s=5.0,
         pedestrians_per_km=8.0,
         cyclists_per_km=3.0,
-        burn_in_s=2.0,
+        burn_in_s=8.0,
     ),
     sensor=SensorParams(
         position_std_m=0.1,

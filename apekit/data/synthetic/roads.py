@@ -827,8 +827,8 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
     succ: List[Tuple[int, int]] = []
     feat_parts: List[Tuple[np.ndarray, np.ndarray]] = []
     feat_types: List[int] = []
-    ramp_ctrl: List[np.ndarray] = []
-    ramp_info: List[Tuple[str, int]] = []  # ("on", aux lane row) / ("off", kerb lane row)
+    # ("on", aux lane row, carriageway, reference index, lateral offset) / ("off", kerb row, ...)
+    ramp_info: List[Tuple[str, int, int, int, float]] = []
     row = 0
 
     def idx_at(s_m: float) -> int:
@@ -859,9 +859,9 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
             if prev_rows is not None:
                 succ += list(zip(prev_rows.tolist(), main.tolist()))
             if aux:
-                ramp_info.append(("on", int(rows[0])))
+                ramp_info.append(("on", int(rows[0]), c, a, float(offs[0])))
             if has_off and b == i_off:
-                ramp_info.append(("off", int(main[0])))
+                ramp_info.append(("off", int(main[0]), c, b, float(offs[1 if aux else 0])))
             prev_rows = main
             row += len(ks)
             # Lines of this section.
@@ -883,29 +883,33 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
 
     lanes0 = PolylineSet.from_points(np.concatenate(lane_pts), np.concatenate(lane_counts))
     n_main = lanes0.num_polylines
-    # Ramps: Béziers meeting the aux lane start / leaving the kerb lane end tangentially.
+    # Ramps follow the road's curve at a growing lateral distance: the offset from the
+    # reference is the lane's plus D (1 - u)^2 before an aux lane (u from 0 to 1 along the
+    # ramp), plus D u^2 after a diverge, so they meet the lane tangentially and leave the road
+    # at about ``ramp_angle_rad``.
     ramp_rows = []
-    for kind, r in ramp_info:
-        rl = rng.uniform(*p.ramp_length_m)
+    r_parts = []
+    cos_h, sin_h = np.cos(ref.heading_rad), np.sin(ref.heading_rad)
+    for kind, r, c, i_ref, off in ramp_info:
+        m = int(rng.uniform(*p.ramp_length_m) / p.spacing_m)
         ang = rng.uniform(*p.ramp_angle_rad)
         if kind == "on":
-            q3 = lanes0.points_m[lanes0.offsets[r]]
-            h3 = lanes0.heading_rad[lanes0.offsets[r]]
-            h0 = h3 + ang  # arriving from the right, turning left onto the road
-            q0 = q3 - rl * np.array([np.cos(h3 + ang / 2), np.sin(h3 + ang / 2)])  # behind, right
-            ramp_ctrl.append(tangent_bezier(q0, h0, q3, h3)[0])
-            ramp_rows.append((kind, r))
+            idx = np.arange(max(i_ref - m, 0), i_ref + 1)
+            u = (idx - idx[0]) / max(idx[-1] - idx[0], 1)
+            bump = (1.0 - u) ** 2
         else:
-            q0 = lanes0.points_m[lanes0.offsets[r + 1] - 1]
-            h0 = lanes0.heading_rad[lanes0.offsets[r + 1] - 1]
-            h3 = h0 - ang
-            q3 = q0 + rl * np.array([np.cos(h0 - ang / 2), np.sin(h0 - ang / 2)])
-            ramp_ctrl.append(tangent_bezier(q0, h0, q3, h3)[0])
-            ramp_rows.append((kind, r))
-    if ramp_ctrl:
-        r_pts, r_cnt = sample_beziers(np.asarray(ramp_ctrl), p.spacing_m)
-    else:
-        r_pts, r_cnt = np.zeros((0, 2)), np.zeros(0, np.int64)
+            idx = np.arange(i_ref, min(i_ref + m, npts - 1) + 1)
+            u = (idx - idx[0]) / max(idx[-1] - idx[0], 1)
+            bump = u**2
+        if idx.size < 10:
+            continue
+        lateral = off + 0.5 * np.tan(ang) * (idx.size - 1) * p.spacing_m * bump
+        g = ref.offsets[c] + idx
+        r_parts.append(np.stack([ref.points_m[g, 0] + lateral * sin_h[g],
+                                 ref.points_m[g, 1] - lateral * cos_h[g]], axis=1))
+        ramp_rows.append((kind, r))
+    r_pts = np.concatenate(r_parts) if r_parts else np.zeros((0, 2))
+    r_cnt = np.array([len(x) for x in r_parts], np.int64)
     lanes = PolylineSet.from_points(np.concatenate([lanes0.points_m, r_pts]),
                                     np.concatenate([lanes0.counts, r_cnt]))
     L = lanes.num_polylines

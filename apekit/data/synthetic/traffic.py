@@ -94,7 +94,7 @@ class VehicleTrace:
     """True vehicle states over ``T`` steps for ``N`` vehicles.
 
     Attributes:
-        lane: ``[N, T]`` lane row (meaningless where not ``active``).
+        lane: ``[N, T]`` lane row, ``-1`` where not ``active``.
         s_m: ``[N, T]`` arc length along the lane, metres.
         offset_m: ``[N, T]`` lateral offset from the lane centre, metres, left positive.
         offset_rate_mps: ``[N, T]`` its time derivative.
@@ -236,8 +236,11 @@ def _lane_tables(net: RoadNetwork, p: TrafficParams) -> _Lanes:
 
 def _choose(lt: _Lanes, lane: NDArrayInt, u: NDArrayFloat) -> NDArrayInt:
     """A successor of each lane (``L`` at a dead end) for uniforms ``u`` in [0, 1)."""
-    slot = (u[:, None] >= lt.cdf[lane]).sum(axis=1)
-    return lt.succ[lane, np.minimum(slot, lt.succ.shape[1] - 1)]
+    cdf = lt.cdf[lane]
+    slot = np.zeros(lane.shape[0], np.int64)
+    for c in range(cdf.shape[1] - 1):  # a handful of successors at most
+        slot += u >= cdf[:, c]
+    return lt.succ[lane, slot]
 
 
 # --------------------------------------------------------------------------------------------
@@ -308,23 +311,31 @@ def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator, t0_s: f
 
 def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator,
                       num_steps: int, dt_s: float = 0.1, t0_s: float = 0.0,
-                      substeps: int = 2) -> VehicleTrace:
+                      substeps: int = 3, burn_in_step_s: float = 0.5) -> VehicleTrace:
     """Simulate traffic and record ``num_steps`` states ``dt_s`` apart, the first at ``t0_s``.
 
-    The dynamics advance in steps of ``substeps * dt_s`` seconds (0.2 s by default, fine for
-    IDM with a ballistic update); the states in between are the exact interpolation of those
-    constant-acceleration steps along the lane (lateral offsets linearly).
+    Vehicles are placed ``p.burn_in_s`` seconds before ``t0_s`` and simulated in steps of at
+    most ``burn_in_step_s`` until ``t0_s``, so the recorded traffic is settled. Over the recorded
+    window the dynamics advance in steps of ``substeps * dt_s`` (0.3 s by default; IDM with a
+    ballistic update is accurate at such steps) and the states in between are the exact
+    interpolation of those constant-acceleration steps along the lane (lateral offsets
+    linearly).
 
     Returns the :class:`VehicleTrace` of every vehicle that was on the network or could enter
     it (the inflow pool); ``active`` says when each one is on it.
     """
     lt = _lane_tables(net, p)
     L = lt.L
-    h = dt_s * substeps
-    n_sim = (num_steps - 1 + substeps - 1) // substeps + 1  # sim steps (states) needed
-    times = t0_s + h * np.arange(n_sim)
+    h_rec = dt_s * substeps
+    n_rec = (num_steps - 1 + substeps - 1) // substeps + 1  # recorded sim states
+    n_burn = int(np.ceil(max(p.burn_in_s, 0.0) / burn_in_step_s - 1e-9))
+    t_start = t0_s - max(p.burn_in_s, 0.0)
+    times = np.concatenate([t_start + (t0_s - t_start) * np.arange(n_burn) / max(n_burn, 1),
+                            t0_s + h_rec * np.arange(n_rec)])
+    steps = np.diff(times)
+    n_sim = times.shape[0]
 
-    lane0, s_init, len0, truck0 = _spawn(net, p, rng, t0_s)
+    lane0, s_init, len0, truck0 = _spawn(net, p, rng, t_start)
     n_init = lane0.shape[0]
     # Inflow pool: vehicles enter at the source lanes as a Poisson stream of
     # inflow_veh_per_h per lane (a fraction of it on on-ramps) with a 1 s minimum headway,
@@ -332,7 +343,8 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     src = lt.source
     mean_headway = 3600.0 / max(p.inflow_veh_per_h, 1e-6)
     src_headway = mean_headway / np.where(net.turn[src] == TurnKind.RAMP_ON, p.ramp_inflow_fraction, 1.0)
-    expected = float((n_sim * h / src_headway).sum()) if src.size and p.inflow_veh_per_h > 0 else 0.0
+    span = times[-1] - times[0]
+    expected = float((span / src_headway).sum()) if src.size and p.inflow_veh_per_h > 0 else 0.0
     n_pool = int(np.ceil(1.5 * expected)) + 8 if expected > 0 else 0
     pool_len, pool_truck = _draw_sizes(p, rng, n_pool)
     n = n_init + n_pool
@@ -355,7 +367,8 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     two_b_stop = 3.0 * b_c  # stopping is possible at 1.5 x the comfortable deceleration
     active = np.arange(N) < n_init
     pool_next = n_init
-    next_spawn = t0_s + rng.uniform(0.0, 1.0, src.size) * (
+    spawn_room = float(length[n_init:n].max(initial=0.0)) + p.min_gap_m[1] + 0.5  # any pool vehicle fits
+    next_spawn = t_start + rng.uniform(0.0, 1.0, src.size) * (
         1.0 + rng.exponential(1.0, src.size) * np.maximum(src_headway - 1.0, 0.1))
 
     # Signals at every sim step: [K, L + 1] "lane end is not green" (and merge lane ends).
@@ -387,7 +400,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     d0 = np.zeros(N)
     progress = np.ones(N)
 
-    rows = n_sim * substeps
+    rows = n_rec * substeps
     out_lane = np.zeros((rows, N), np.int64)
     out_s = np.zeros((rows, N))
     out_d = np.zeros((rows, N))
@@ -395,16 +408,19 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     out_v = np.zeros((rows, N))
     out_active = np.zeros((rows, N), bool)
     out_lc = np.zeros((rows, N), bool)
-    p_lc = p.lane_change_rate_per_min / 60.0 * h * 2.0  # each direction every other step
+    rate_lc = p.lane_change_rate_per_min / 60.0 * 2.0  # per s; each direction every other step
     fracs = np.arange(1, substeps) / substeps
 
     for k in range(n_sim):
-        r = k * substeps
-        out_lane[r], out_s[r], out_d[r], out_dr[r], out_v[r] = lane, s, d, d_rate, v
-        out_active[r] = active
-        out_lc[r] = progress < 1.0
+        recording = k >= n_burn
+        r = (k - n_burn) * substeps
+        if recording:
+            out_lane[r], out_s[r], out_d[r], out_dr[r], out_v[r] = lane, s, d, d_rate, v
+            out_active[r] = active
+            out_lc[r] = progress < 1.0
         if k == n_sim - 1:
             break
+        h = steps[k]
         if k > 0:
             ld = _find_leaders(lt, lane, s, half, active, nxt, nxt2)
         lead, ahead, gap = ld.lead, ld.ahead, ld.gap
@@ -416,7 +432,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         must_stop = block[k][lane]
         # A permissive crossing turn yields to oncoming vehicles about to arrive or already in
         # the junction.
-        ti = np.flatnonzero(lt.crossing[nxt] & (remaining < 40.0) & active)
+        ti = (lt.crossing[nxt] & (remaining < 40.0) & active).nonzero()[0]
         if ti.size:
             opp = lt.opposing[lane[ti]]  # [m, 2]
             fv = ld.last_on[opp]
@@ -437,7 +453,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         # --- merging: yield to whoever is nearer the merge point on a sibling lane (or about
         # to enter one and not held at its end), as if it were a leader on the merged lane ---
         here = lt.has_sib[lane]
-        mi = np.flatnonzero((here | (lt.has_sib[nxt] & (remaining < 40.0))) & active)
+        mi = ((here | (lt.has_sib[nxt] & (remaining < 40.0))) & active).nonzero()[0]
         if mi.size:
             on_it = here[mi]
             ml = np.where(on_it, lane[mi], nxt[mi])
@@ -472,7 +488,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         free = 1.0 - (v / v_des) ** 4
         s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / sqrt_ab)
         acc = a_max * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
-        oi = np.flatnonzero(obstacle)
+        oi = obstacle.nonzero()[0]
         if oi.size:
             vo, sg = v[oi], stop_gap[oi]
             b_req = vo * vo / (2.0 * np.maximum(sg - 1.0, 0.05))
@@ -495,7 +511,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             d_rate = np.where(u < 1.0, -d0 * 6.0 * u * (1.0 - u) / lc_dur, 0.0)
 
         # --- the states between this step and the next, on the current lane ------------------
-        for j, f in enumerate(fracs, start=1):
+        for j, f in enumerate(fracs if recording else (), start=1):
             s_f = s + h * f * (v + 0.5 * f * (v_new - v))
             over = s_f >= lt.length[lane]
             ln_f = np.where(over, nxt, lane)
@@ -515,11 +531,11 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         tgt = (lt.left if go_left else lt.right)[lane]
         n_avail = (lt.left[lane] < L).astype(float) + (lt.right[lane] < L)
         slow_leader = (lead < n) & (gap < 50.0) & (v_lead < v0 - 3.0)
-        p_try = p_lc / np.maximum(n_avail, 1.0) * np.where(slow_leader, 5.0, 1.0)
+        p_try = rate_lc * h / np.maximum(n_avail, 1.0) * np.where(slow_leader, 5.0, 1.0)
         mandatory = lt.ends[lane] & go_left
         want = active & (progress >= 1.0) & (tgt < L) & (
             mandatory | ((rng.random(N) < p_try) & (v > 3.0)))
-        ci = np.flatnonzero(want)
+        ci = want.nonzero()[0]
         if ci.size:
             tg = tgt[ci]
             st_ = net.lanes.transfer(s_prev[ci], lane[ci], tg)
@@ -527,15 +543,22 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
                                  | (lt.length[tg] - st_ > v[ci] * lc_dur[ci] + 10.0))
             key_t = lt.base[tg] + st_
             pos = np.searchsorted(ld.key_sorted, key_t)
+            # New leader and follower on the target lane, else on the lane after / before it.
             la = ld.order[np.minimum(pos, n)]
             la = np.where(lane[la] == tg, la, n)
             fo = ld.order[np.maximum(pos - 1, 0)]
             fo = np.where((pos > 0) & (lane[fo] == tg) & active[fo], fo, n)
+            la_next = ld.first_on[lt.succ[tg, 0]]
+            lead_pos = np.where(la < n, s[la], lt.length[tg] + s[la_next])
+            la = np.where(la < n, la, la_next)
+            fo_prev = ld.last_on[lt.single_pred[tg]]
+            foll_pos = np.where(fo < n, s[fo], s[fo_prev] - lt.length[lt.single_pred[tg]])
+            fo = np.where(fo < n, fo, fo_prev)
             vc = v[ci]
-            g_lead = s[la] - st_ - half[la] - half[ci]
+            g_lead = lead_pos - st_ - half[la] - half[ci]
             ok &= g_lead > s0[ci] + 0.5 * vc + np.maximum(vc - v[la], 0.0) * 1.5
             vf = v[fo]
-            g_foll = np.where(fo < n, st_ - s[fo] - half[fo] - half[ci], big)
+            g_foll = np.where(fo < n, st_ - foll_pos - half[fo] - half[ci], big)
             ok &= g_foll > s0[fo] + 0.8 * vf + np.maximum(vf - vc, 0.0) * 2.0
             ci, tg, st_ = ci[ok], tg[ok], st_[ok]
             if ci.size:
@@ -550,7 +573,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
 
         # --- move on to the successor lane at a lane end ------------------------------------
         for _ in range(4):
-            oi = np.flatnonzero(active & (s >= lt.length[lane]))
+            oi = (active & (s >= lt.length[lane])).nonzero()[0]
             if not oi.size:
                 break
             gone = nxt[oi] == L
@@ -565,11 +588,11 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         # --- inflow at the source lanes ------------------------------------------------------
         if pool_next < n:
             t_next = times[k + 1]
-            on_src = np.flatnonzero(active & lt.is_source[lane])
+            on_src = (active & lt.is_source[lane]).nonzero()[0]
             rear = np.full(L + 1, np.inf)
             np.minimum.at(rear, lane[on_src], s[on_src] - half[on_src])
             room_in = rear[src]
-            due = np.flatnonzero((t_next >= next_spawn) & (room_in >= 5.6 + p.min_gap_m[1]))
+            due = ((t_next >= next_spawn) & (room_in >= spawn_room)).nonzero()[0]
             due = due[: n - pool_next]
             if due.size:
                 new = pool_next + np.arange(due.size)
@@ -592,7 +615,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     keep = slice(0, num_steps)
     size = np.stack([length, width, height], axis=1)[:n]
     return VehicleTrace(
-        lane=np.ascontiguousarray(out_lane[keep, :n].T),
+        lane=np.where(out_active[keep, :n].T, out_lane[keep, :n].T, -1),
         s_m=np.ascontiguousarray(out_s[keep, :n].T),
         offset_m=np.ascontiguousarray(out_d[keep, :n].T),
         offset_rate_mps=np.ascontiguousarray(out_dr[keep, :n].T),
@@ -649,6 +672,16 @@ def _find_leaders(lt: _Lanes, lane, s, half, active, nxt, nxt2) -> _Leaders:
     remaining = lt.length[lane] - s
     offset = np.where(none, remaining + np.where(f1 < n, 0.0, lt.length[nxt]), -s)
     gap = s[ahead] + offset - half - half[ahead]
+    # At a fork, a vehicle that just took another branch still overlaps this lane's end.
+    if lt.succ.shape[1] > 1:
+        fk = first_on[lt.succ[lane]]  # [N, S]
+        near_split = (fk < n) & (s[fk] < 2.0 * half[fk] + 3.0)
+        g_fk = np.where(near_split, remaining[:, None] + s[fk] - half[:, None] - half[fk], np.inf)
+        best = np.argmin(g_fk, axis=1)
+        g_best = g_fk[np.arange(N), best]
+        use = none & (g_best < gap)
+        ahead = np.where(use, fk[np.arange(N), best], ahead)
+        gap = np.where(use, g_best, gap)
     return _Leaders(key[order], order, lead, first_on, last_on, ahead, gap)
 
 
@@ -660,7 +693,7 @@ def vehicle_poses(net: RoadNetwork, trace: VehicleTrace, rows: NDArrayInt
         position ``[n, T, 2]`` metres, heading ``[n, T]`` radians, velocity ``[n, T, 2]`` m/s.
         Values where the vehicle is not active are meaningless.
     """
-    lane = trace.lane[rows]
+    lane = np.maximum(trace.lane[rows], 0)
     s = trace.s_m[rows]
     d = trace.offset_m[rows]
     dr = trace.offset_rate_mps[rows]

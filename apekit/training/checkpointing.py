@@ -1,0 +1,203 @@
+"""Atomic checkpoints at every epoch end and on interruption.
+
+:class:`APECheckpoint` (a Lightning ``Checkpoint`` callback, so it runs *after* the module's
+``on_train_epoch_end``, where the schedulers are stepped) writes
+
+- ``last.ckpt`` and ``epoch=NNN.ckpt`` at the end of every training epoch;
+- ``last.ckpt`` when training is interrupted: Ctrl+C (SIGINT) and SIGTERM are turned into a
+  stop *at the next step boundary* (the current Algorithm-1 step finishes first, so the saved
+  state is consistent and a resumed run continues exactly); any other exception raised between
+  steps also triggers a save. A second Ctrl+C interrupts at once; an exception in the middle of
+  a step leaves the previous ``last.ckpt`` in place (a half-done step cannot be resumed exactly).
+
+Atomicity: ``trainer.save_checkpoint`` writes ``.<name>.tmp`` in the same directory (every rank
+takes part: the module gathers each rank's footprint buffer; Lightning writes on global rank 0
+and ends with a barrier), then global rank 0 fsyncs it and ``os.replace``s it over the target,
+and every rank waits at a barrier. A crash at any point leaves the previous checkpoint whole;
+a stale ``.tmp`` is overwritten by the next save and never read. ``epoch=NNN.ckpt`` is a hard
+link to the same bytes (a copy where links are unsupported).
+
+Under DDP a stop request is agreed on by all ranks (one tiny ``all_reduce`` per step) so they
+stop at the same step; an exception on one rank only is not saved (the other ranks cannot join
+the collective save).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import threading
+from pathlib import Path
+from typing import Any, Dict, Optional, Union
+
+import pytorch_lightning as pl
+import torch
+from pytorch_lightning.callbacks import Checkpoint
+from pytorch_lightning.utilities.exceptions import SIGTERMException
+
+log = logging.getLogger(__name__)
+
+LAST = "last.ckpt"
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+class APECheckpoint(Checkpoint):
+    """Writes ``last.ckpt`` / ``epoch=NNN.ckpt`` atomically (see the module docstring).
+
+    Args:
+        dirpath: output directory.
+        save_epoch_files: also keep ``epoch=NNN.ckpt`` for every epoch.
+        save_on_exception: write ``last.ckpt`` when fit stops with an exception between steps.
+        handle_sigint: turn the first Ctrl+C into a stop at the next step boundary.
+
+    Attributes:
+        last_path: ``dirpath / "last.ckpt"``.
+        saves: number of checkpoints written by this callback in this process.
+    """
+
+    def __init__(self, dirpath: Union[str, Path], *, save_epoch_files: bool = True, save_on_exception: bool = True,
+                 handle_sigint: bool = True) -> None:
+        self.dirpath = Path(dirpath)
+        self.save_epoch_files = bool(save_epoch_files)
+        self.save_on_exception = bool(save_on_exception)
+        self.handle_sigint = bool(handle_sigint)
+        self.saves = 0
+        self._stop_requested = False
+        self._stopping = False
+        self._old_sigint: Any = None
+        self._installed = False
+        self._last_saved_step: Optional[int] = None
+
+    @property
+    def last_path(self) -> Path:
+        return self.dirpath / LAST
+
+    def epoch_path(self, epoch: int) -> Path:
+        return self.dirpath / f"epoch={int(epoch):03d}.ckpt"
+
+    # ------------------------------------------------------------------ saving
+    def save(self, trainer: "pl.Trainer", path: Union[str, Path], *, also: Optional[Path] = None) -> Path:
+        """Atomically write the trainer's checkpoint to ``path`` (and ``also``); every rank must call."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp")
+        if trainer.is_global_zero:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            trainer.save_checkpoint(tmp, weights_only=False)  # False: the full training state
+        except BaseException:
+            if trainer.is_global_zero and tmp.exists():
+                tmp.unlink()
+            raise
+        if trainer.is_global_zero:
+            _fsync_file(tmp)
+            if also is not None:
+                extra = also.with_name(f".{also.name}.tmp")
+                if extra.exists():
+                    extra.unlink()
+                try:
+                    os.link(tmp, extra)
+                except OSError:
+                    shutil.copyfile(tmp, extra)
+                    _fsync_file(extra)
+                os.replace(extra, also)
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+        trainer.strategy.barrier("apekit-checkpoint")
+        self.saves += 1
+        self._last_saved_step = int(trainer.global_step)
+        return path
+
+    # ------------------------------------------------------------------ hooks
+    def setup(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", stage: str) -> None:
+        if stage == "fit" and self.handle_sigint and threading.current_thread() is threading.main_thread():
+            self._stop_requested = False
+            self._old_sigint = signal.getsignal(signal.SIGINT)
+            signal.signal(signal.SIGINT, self._on_sigint)
+            self._installed = True
+
+    def teardown(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", stage: str) -> None:
+        self._restore_sigint()
+
+    def _restore_sigint(self) -> None:
+        if self._installed and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self._old_sigint if self._old_sigint is not None else signal.default_int_handler)
+            self._installed = False
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        if self._stop_requested:
+            raise KeyboardInterrupt  # second Ctrl+C: stop now
+        self._stop_requested = True
+        log.warning("interrupt received: finishing the current step, then saving %s (Ctrl+C again to abort now)",
+                    self.last_path)
+
+    def _check_stop(self, trainer: "pl.Trainer") -> None:
+        sigterm = bool(getattr(trainer, "received_sigterm", False))
+        flag = int(self._stop_requested) | (int(sigterm) << 1)
+        if trainer.world_size > 1 and torch.distributed.is_initialized():
+            t = torch.tensor([flag & 1, flag >> 1], dtype=torch.int64, device=trainer.strategy.root_device)
+            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+            flag = int(t[0]) | (int(t[1]) << 1)
+        if flag:
+            self._stopping = True
+            if flag & 1:
+                raise KeyboardInterrupt("training interrupted; last.ckpt holds the state after the last full step")
+            raise SIGTERMException()
+
+    def on_train_batch_end(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        self._check_stop(trainer)
+
+    def on_train_epoch_end(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule") -> None:
+        if trainer.sanity_checking:
+            return
+        epoch = trainer.current_epoch
+        self.save(trainer, self.last_path, also=self.epoch_path(epoch) if self.save_epoch_files else None)
+        self._check_stop(trainer)
+
+    def on_exception(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", exception: BaseException) -> None:
+        self._restore_sigint()
+        if not self.save_on_exception or trainer.state.fn != "fit":
+            return
+        if getattr(pl_module, "in_training_step", False):
+            log.warning("training stopped inside a step (%s); %s keeps the state of the last saved step",
+                        type(exception).__name__, self.last_path)
+            return
+        if self._last_saved_step == int(trainer.global_step):
+            return  # stopped right after a save of this very state
+        if trainer.world_size > 1 and not self._stopping:
+            log.warning("%s on one rank only: not saving (the other ranks cannot join the save)",
+                        type(exception).__name__)
+            return
+        try:
+            self.save(trainer, self.last_path)
+            log.warning("training interrupted (%s): state saved to %s", type(exception).__name__, self.last_path)
+        except Exception as err:  # noqa: BLE001 - never mask the original exception
+            log.error("could not save %s after %s: %s", self.last_path, type(exception).__name__, err)
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"dirpath": str(self.dirpath)}
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        pass
+
+
+__all__ = ["APECheckpoint", "LAST"]

@@ -1,0 +1,513 @@
+"""APE training on PyTorch Lightning: Algorithm 1 with manual optimisation.
+
+:class:`APELightningModule` holds an :class:`~apekit.ensemble.APE` (deep expert(s), rule
+experts, router) and a :class:`~apekit.routing.buffer.FootprintBuffer`, and runs
+:class:`~apekit.ensemble.ConcurrentTrainer`'s step on every training batch: predictions, the
+deep update, ranking + buffer push, the router update on a replayed minibatch. Two AdamW
+optimisers (deep experts, router), each with a ``StepLR`` stepped once per epoch here (manual
+optimisation does not step schedulers).
+
+Determinism. Every training step first seeds the global RNG from ``(seed, step, rank)`` (the
+deep model's dropout); the buffer's own generator (reservoir slots, replay minibatches) is
+saved in the checkpoint with the buffer, the step counter, the epoch's running sums and the
+history. With :class:`~apekit.training.sampler.ResumableDataLoader`, ``deterministic=True``
+and the same thread count, a run interrupted and resumed from its checkpoint ends with
+bit-identical weights.
+
+DDP. Gradients are averaged over ranks explicitly, one ``all_reduce`` per optimiser step over
+a flat buffer of that optimiser's gradients (a ``has-gradient`` flag per parameter rides
+along, so a parameter no rank touched keeps ``grad=None`` exactly as in one process). DDP's
+own reducer is bypassed on purpose: Algorithm 1 runs two backward passes over disjoint
+parameter sets per batch, which the reducer (one backward per forward) cannot express. Each
+rank keeps its own footprint buffer (of its shard's footprints); checkpoints store every
+rank's buffer and generator. Validation metrics are sums and counts reduced over ranks, so
+2 processes give the 1-process numbers (the shards partition the data exactly).
+
+Checkpoint payload (``checkpoint["apekit"]``), plain containers and tensors only
+(``torch.load(..., weights_only=True)`` reads it): format, :class:`TrainingConfig` as a dict,
+the experts' and router's registry names and configurations (:func:`load_ape_module` rebuilds
+the ensemble from them), the step counter, the history, and per rank the buffer, the generator
+state (``uint8`` tensor) and the epoch's running sums.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+
+from apekit.ensemble import APE, APEOutput, ConcurrentTrainer
+from apekit.errors import CheckpointError
+from apekit.routing.base import Candidates
+from apekit.routing.buffer import FootprintBuffer
+from apekit.routing.ranking import candidate_min_ade, ground_truth, oracle_choice
+from apekit.training.sampler import mix_seed
+from apekit.typing import Batch
+
+CHECKPOINT_FORMAT = "apekit-lightning/1"
+_SEED_BUFFER, _SEED_STEP = 1, 2
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass
+class TrainingConfig:
+    """Hyper-parameters of APE training (the paper's defaults).
+
+    Attributes:
+        lr: AdamW learning rate of the deep experts (paper: 1e-4).
+        router_lr: AdamW learning rate of the router (None: ``lr``).
+        weight_decay: AdamW weight decay of both optimisers.
+        lr_step_epochs: ``StepLR`` step size in epochs (paper: halve every 2 epochs).
+        lr_gamma: ``StepLR`` factor (paper: 0.5).
+        router_batch_size: replayed samples per router update (None: the training batch size).
+        router_updates_per_step: router updates after each deep update.
+        buffer_capacity: footprint buffer size (samples).
+        buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
+        grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
+        seed: seeds the per-step RNG, the buffer's generator and (in :func:`fit_ape`) the
+            sampler.
+    """
+
+    lr: float = 1e-4
+    router_lr: Optional[float] = None
+    weight_decay: float = 0.01
+    lr_step_epochs: int = 2
+    lr_gamma: float = 0.5
+    router_batch_size: Optional[int] = None
+    router_updates_per_step: int = 1
+    buffer_capacity: int = 10000
+    buffer_policy: str = "reservoir"
+    grad_clip: Optional[float] = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "weight_decay", "lr_gamma"):
+            v = getattr(self, name)
+            if not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"TrainingConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.router_lr is not None and (not math.isfinite(self.router_lr) or self.router_lr < 0):
+            raise ValueError(f"TrainingConfig.router_lr must be >= 0 or None, got {self.router_lr!r}")
+        for name in ("lr_step_epochs", "router_updates_per_step", "buffer_capacity"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.router_batch_size is not None and int(self.router_batch_size) < 1:
+            raise ValueError(f"TrainingConfig.router_batch_size must be >= 1 or None, got {self.router_batch_size!r}")
+        if self.buffer_policy not in ("reservoir", "fifo"):
+            raise ValueError(f"TrainingConfig.buffer_policy must be 'reservoir' or 'fifo', not {self.buffer_policy!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"TrainingConfig.grad_clip must be > 0 or None, got {self.grad_clip!r}")
+
+    @property
+    def effective_router_lr(self) -> float:
+        return float(self.lr if self.router_lr is None else self.router_lr)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "TrainingConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown TrainingConfig field(s): {sorted(unknown)}")
+        return cls(**d)
+
+
+# --------------------------------------------------------------------------- metrics (torch)
+def candidate_min_fde(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:
+    """``[B, E]`` minFDE_K (metres): per candidate, the smallest over its K modes of the L2 error
+    at the sample's last valid ground-truth step. ``gt_xy`` ``[B, F, 2]``, ``gt_valid`` ``[B, F]``
+    bool; a sample with no valid step gets the error at step 0 (callers mask it out)."""
+    F = gt_valid.shape[1]
+    steps = torch.arange(F, device=gt_valid.device)
+    last = torch.where(gt_valid, steps, torch.zeros_like(steps)).amax(dim=1)  # [B]
+    ar = torch.arange(gt_xy.shape[0], device=gt_xy.device)
+    end_gt = gt_xy[ar, last]  # [B, 2]
+    end_pred = candidates.trajectories[ar, :, :, last]  # [B, E, K, 2]
+    return (end_pred - end_gt[:, None, None]).norm(dim=-1).min(dim=-1).values
+
+
+def sample_metrics(out: APEOutput, batch: Batch) -> Dict[str, torch.Tensor]:
+    """Per-sample metrics of one batch (all ``[B]`` unless noted).
+
+    ``valid`` (a future step exists), ``ade`` / ``fde`` ``[B, E]`` minADE_K / minFDE_K of each
+    candidate, ``routed_ade`` / ``routed_fde`` of the APE's choice, ``oracle_ade`` /
+    ``oracle_fde`` of the per-sample best candidate by minADE_K (ties to the later candidate),
+    ``correct``: the router chose a candidate as good as the oracle's (minADE_K equal).
+    """
+    gt, valid = ground_truth(batch)
+    gt = gt.float()
+    ade = candidate_min_ade(out.candidates, gt, valid)
+    fde = candidate_min_fde(out.candidates, gt, valid)
+    ar = torch.arange(ade.shape[0], device=ade.device)
+    best = oracle_choice(ade)
+    routed_ade = ade[ar, out.choice]
+    return {
+        "valid": valid.any(dim=1), "ade": ade, "fde": fde,
+        "routed_ade": routed_ade, "routed_fde": fde[ar, out.choice],
+        "oracle_ade": ade[ar, best], "oracle_fde": fde[ar, best],
+        "correct": (routed_ade <= ade[ar, best]).to(ade.dtype),
+        "choice": out.choice,
+    }
+
+
+# --------------------------------------------------------------------------- ensemble spec
+def _plain(x: Any, where: str = "config") -> Any:
+    """``x`` as plain Python containers/scalars (what ``weights_only=True`` unpickles)."""
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().tolist()
+    if isinstance(x, (list, tuple)):
+        return [_plain(v, where) for v in x]
+    if isinstance(x, dict):
+        return {str(k): _plain(v, f"{where}.{k}") for k, v in x.items()}
+    raise TypeError(f"{where}: {type(x).__name__} cannot be stored in a weights-only checkpoint")
+
+
+def ape_spec(ape: APE) -> Dict[str, Any]:
+    """Registry names and configurations of an ensemble's experts (in APE order) and router."""
+    experts = list(ape.deep_experts) + list(ape.rule_experts)
+    return {
+        "experts": [{"name": e.name, "config": _plain(dict(e.get_config()), f"expert {e.name}")} for e in experts],
+        "router": {"name": ape.router.name, "config": _plain(ape.router.get_config(), f"router {ape.router.name}")},
+    }
+
+
+def ape_from_spec(spec: Dict[str, Any], *, source: str = "<memory>") -> APE:
+    """Rebuild an ensemble from :func:`ape_spec` through the plugin registry."""
+    from apekit.registry import create_expert, create_router
+
+    try:
+        experts = [create_expert(e["name"], **e["config"]) for e in spec["experts"]]
+        router = create_router(spec["router"]["name"], **spec["router"]["config"])
+    except Exception as err:  # noqa: BLE001 - registry/plugins raise many kinds
+        raise CheckpointError(f"{source}: cannot rebuild the ensemble from its configuration: "
+                              f"{type(err).__name__}: {err}") from err
+    return APE(experts, router)
+
+
+# --------------------------------------------------------------------------- optimiser step
+class _SyncedStep:
+    """The optimiser interface ConcurrentTrainer uses (``zero_grad`` / ``step``) over a Lightning
+    optimiser: ``step`` averages gradients over DDP ranks, clips, then steps (which also
+    advances Lightning's ``global_step``)."""
+
+    def __init__(self, optimizer: Any, module: "APELightningModule", grad_clip: Optional[float]) -> None:
+        self.optimizer = optimizer
+        self.module = module
+        self.grad_clip = grad_clip
+        raw = getattr(optimizer, "optimizer", optimizer)
+        self.params = [p for g in raw.param_groups for p in g["params"]]
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.optimizer.zero_grad(set_to_none=set_to_none)
+
+    def step(self) -> None:
+        trainer = self.module._trainer
+        if trainer is not None and trainer.world_size > 1 and torch.distributed.is_initialized():
+            average_gradients(self.params, trainer.world_size)
+        if self.grad_clip is not None:
+            grads = [p for p in self.params if p.grad is not None]
+            if grads:
+                torch.nn.utils.clip_grad_norm_(grads, self.grad_clip)
+        self.optimizer.step()
+
+
+def average_gradients(params: Sequence[torch.nn.Parameter], world_size: int) -> None:
+    """Average ``params``' gradients over the default process group in one ``all_reduce``.
+
+    Parameters without a gradient contribute zeros; a parameter gets a gradient afterwards iff
+    some rank had one (a flag per parameter is reduced with the values).
+    """
+    if not params:
+        return
+    ref = params[0]
+    parts = [p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=p.dtype, device=p.device)
+             for p in params]
+    flags = torch.tensor([p.grad is not None for p in params], dtype=ref.dtype, device=ref.device)
+    flat = torch.cat(parts + [flags])
+    torch.distributed.all_reduce(flat, op=torch.distributed.ReduceOp.SUM)
+    flat[: flat.numel() - len(params)] /= world_size
+    offset = 0
+    has = flat[flat.numel() - len(params):] > 0
+    for p, h in zip(params, has.tolist()):
+        n = p.numel()
+        if h:
+            g = flat[offset : offset + n].view_as(p)
+            if p.grad is None:
+                p.grad = g.clone()
+            else:
+                p.grad.copy_(g)
+        offset += n
+
+
+# --------------------------------------------------------------------------- the module
+class APELightningModule(pl.LightningModule):
+    """Algorithm 1 as a LightningModule (see the module docstring).
+
+    Args:
+        ape: the ensemble; its primary deep expert is trained with its own ``loss``, the router
+            (if trainable) with the Bradley–Terry loss on replayed footprints.
+        config: training hyper-parameters.
+
+    Attributes:
+        buffer: the footprint buffer (this rank's).
+        history: one dict per finished training epoch: ``epoch``, ``deep_loss`` and
+            ``router_loss`` (epoch means over steps and ranks), ``lr``, ``router_lr`` (during
+            that epoch), ``buffer_size``, ``steps``, ``best_<expert>`` (share of training
+            samples where that candidate had the lowest minADE_K).
+        val_history: one dict of validation metrics per validation epoch run during fit.
+        validation_metrics: the last validation run's metrics (python floats, reduced over ranks).
+        last_step_logs: the last training step's logs (``deep/...``, ``router/loss``, ``rank/...``).
+    """
+
+    def __init__(self, ape: APE, config: Optional[TrainingConfig] = None) -> None:
+        super().__init__()
+        self.automatic_optimization = False
+        self.ape = ape
+        self.config = config or TrainingConfig()
+        self.buffer = FootprintBuffer(self.config.buffer_capacity, self.config.buffer_policy)
+        self.core = ConcurrentTrainer(
+            ape, None, None, buffer=self.buffer, router_batch_size=self.config.router_batch_size,
+            router_updates_per_step=self.config.router_updates_per_step,
+            seed=mix_seed(self.config.seed, _SEED_BUFFER, 0),
+        )
+        self.steps_done = 0
+        self.history: List[Dict[str, float]] = []
+        self.val_history: List[Dict[str, float]] = []
+        self.validation_metrics: Dict[str, float] = {}
+        self.last_step_logs: Dict[str, float] = {}
+        self.in_training_step = False
+        self._roles: List[str] = []
+        self._train_keys = ["deep_loss", "router_loss", "steps", "router_steps", "samples"] + [
+            f"best_{n}" for n in ape.expert_names]
+        self._train_sums = torch.zeros(len(self._train_keys), dtype=torch.float64)
+        self._val_sums: Optional[torch.Tensor] = None
+        self._val_k = 0
+
+    # ------------------------------------------------------------------ setup
+    def forward(self, batch: Batch) -> APEOutput:
+        return self.ape(batch)
+
+    def setup(self, stage: str) -> None:
+        if stage == "fit" and self.steps_done == 0:
+            # a fresh run: each rank draws its own buffer randomness (restoring overrides this)
+            self.core.generator.manual_seed(mix_seed(self.config.seed, _SEED_BUFFER, self.global_rank))
+
+    def configure_optimizers(self):
+        cfg = self.config
+        out, self._roles = [], []
+        deep = [p for p in self.ape.deep_experts.parameters() if p.requires_grad]
+        if deep:
+            out.append(("deep", torch.optim.AdamW(deep, lr=cfg.lr, weight_decay=cfg.weight_decay)))
+        router = [p for p in self.ape.router.parameters() if p.requires_grad]
+        if self.ape.router.trainable and router:
+            out.append(("router", torch.optim.AdamW(router, lr=cfg.effective_router_lr, weight_decay=cfg.weight_decay)))
+        if not out:
+            raise ValueError("nothing to train: the ensemble has no deep expert and no trainable router")
+        self._roles = [r for r, _ in out]
+        return [{"optimizer": o,
+                 "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.StepLR(o, cfg.lr_step_epochs, cfg.lr_gamma),
+                                  "interval": "epoch"}}
+                for _, o in out]
+
+    def _optimizers_by_role(self) -> Dict[str, Any]:
+        opts = self.optimizers()
+        opts = list(opts) if isinstance(opts, (list, tuple)) else [opts]
+        return dict(zip(self._roles, opts))
+
+    def _schedulers(self) -> list:
+        s = self.lr_schedulers()
+        if s is None:
+            return []
+        return list(s) if isinstance(s, (list, tuple)) else [s]
+
+    def current_lrs(self) -> Dict[str, float]:
+        """Learning rate of each optimiser (``lr``, ``router_lr``) right now."""
+        names = {"deep": "lr", "router": "router_lr"}
+        return {names[r]: float(getattr(o, "optimizer", o).param_groups[0]["lr"])
+                for r, o in self._optimizers_by_role().items()}
+
+    # ------------------------------------------------------------------ training
+    def on_train_epoch_start(self) -> None:
+        self._train_sums.zero_()
+
+    def training_step(self, batch: Batch, batch_idx: int) -> None:
+        self.in_training_step = True  # stays True if the step raises: its state is then unsafe to save
+        torch.manual_seed(mix_seed(self.config.seed, _SEED_STEP, self.steps_done, self.global_rank))
+        opts = self._optimizers_by_role()
+        clip = self.config.grad_clip
+        self.core.deep_optimizer = _SyncedStep(opts["deep"], self, clip) if "deep" in opts else None
+        self.core.router_optimizer = _SyncedStep(opts["router"], self, clip) if "router" in opts else None
+        logs = self.core.step(batch)
+        B = int(batch["batch_size"])
+        self.steps_done += 1
+        self.last_step_logs = logs
+        s = self._train_sums
+        if "deep/loss" in logs:
+            s[0] += logs["deep/loss"]
+        if "router/loss" in logs:
+            s[1] += logs["router/loss"]
+            s[3] += 1
+        s[2] += 1
+        s[4] += B
+        for i, name in enumerate(self.ape.expert_names):
+            s[5 + i] += logs.get(f"rank/best_{name}", 0.0) * B
+        shown = {f"train/{k.replace('/', '_')}": v for k, v in logs.items() if k in ("deep/loss", "router/loss")}
+        if shown:
+            self.log_dict(shown, on_step=True, on_epoch=False, batch_size=B, prog_bar=True)
+        self.in_training_step = False
+        return None
+
+    def on_train_epoch_end(self) -> None:
+        totals = self._reduce_sum(self._train_sums)
+        t = dict(zip(self._train_keys, totals.tolist()))
+        entry = {"epoch": int(self.current_epoch), "steps": int(t["steps"]),
+                 "deep_loss": t["deep_loss"] / t["steps"] if t["steps"] else float("nan"),
+                 "router_loss": t["router_loss"] / t["router_steps"] if t["router_steps"] else float("nan"),
+                 "buffer_size": len(self.buffer), **self.current_lrs()}
+        for name in self.ape.expert_names:
+            entry[f"best_{name}"] = t[f"best_{name}"] / t["samples"] if t["samples"] else float("nan")
+        self.history.append(entry)
+        logged = {f"epoch/{k}": float(v) for k, v in entry.items() if k != "epoch" and math.isfinite(float(v))}
+        self.log_dict(logged, on_step=False, on_epoch=True, sync_dist=True)
+        for sched in self._schedulers():
+            sched.step()
+
+    def _reduce_sum(self, t: torch.Tensor) -> torch.Tensor:
+        trainer = self._trainer
+        if trainer is None or trainer.world_size <= 1:
+            return t.clone()
+        dev = self.device
+        return trainer.strategy.reduce(t.to(dev), reduce_op="sum").to(t.device)
+
+    # ------------------------------------------------------------------ validation
+    def _val_keys(self) -> List[str]:
+        keys = ["count", "minADE", "minFDE", "oracle_minADE", "oracle_minFDE", "routing_accuracy"]
+        for n in self.ape.expert_names:
+            keys += [f"{n}_minADE", f"{n}_minFDE", f"share_{n}"]
+        return keys
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_sums = torch.zeros(len(self._val_keys()), dtype=torch.float64, device=self.device)
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        out = self.ape(batch)
+        m = sample_metrics(out, batch)
+        self._val_k = int(out.candidates.probabilities.shape[-1])
+        w = m["valid"].double()
+        E = len(self.ape.expert_names)
+        onehot = torch.nn.functional.one_hot(m["choice"], E).double()
+        per_sample = [m["routed_ade"], m["routed_fde"], m["oracle_ade"], m["oracle_fde"], m["correct"]]
+        cols = [w] + [v.double() * w for v in per_sample]
+        for e in range(E):
+            cols += [m["ade"][:, e].double() * w, m["fde"][:, e].double() * w, onehot[:, e] * w]
+        self._val_sums += torch.stack(cols, dim=1).sum(dim=0)
+
+    def on_validation_epoch_end(self) -> None:
+        assert self._val_sums is not None
+        totals = self._reduce_sum(self._val_sums).tolist()
+        sums = dict(zip(self._val_keys(), totals))
+        n, K = sums.pop("count"), self._val_k
+        metrics: Dict[str, float] = {"val/num_samples": n}
+        for key, v in sums.items():
+            name = key
+            if key.endswith("minADE") or key.endswith("minFDE"):
+                name = f"{key}{K}"
+            metrics[f"val/{name}"] = v / n if n else float("nan")
+        self.validation_metrics = metrics
+        if self._trainer is not None and not self.trainer.sanity_checking:
+            if self.trainer.state.fn == "fit":
+                self.val_history.append({"epoch": int(self.current_epoch), **metrics})
+            self.log_dict({k: float(v) for k, v in metrics.items() if math.isfinite(v)}, on_step=False,
+                          on_epoch=True, sync_dist=True)
+
+    def predict_step(self, batch: Batch, batch_idx: int) -> APEOutput:
+        return self.ape(batch)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _rank_state(self) -> Dict[str, Any]:
+        return {"buffer": self.buffer.state_dict(), "generator": self.core.generator.get_state(),
+                "train_sums": self._train_sums.clone()}
+
+    def _gather_objects(self, obj: Any) -> List[Any]:
+        trainer = self._trainer
+        if trainer is None or trainer.world_size <= 1 or not torch.distributed.is_initialized():
+            return [obj]
+        out: List[Any] = [None] * trainer.world_size
+        torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def apekit_state(self) -> Dict[str, Any]:
+        """The ``checkpoint["apekit"]`` payload (collective under DDP: call on every rank)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config.to_dict(),
+            "spec": ape_spec(self.ape),
+            "steps_done": int(self.steps_done),
+            "history": _plain(self.history, "history"),
+            "val_history": _plain(self.val_history, "val_history"),
+            "ranks": self._gather_objects(self._rank_state()),
+        }
+
+    def load_apekit_state(self, state: Dict[str, Any], *, source: str = "<checkpoint>") -> None:
+        """Restore :meth:`apekit_state` (this rank's buffer/generator; with another world size,
+        rank r takes saved rank ``r % saved_world_size``)."""
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"{source} has no apekit training state ({CHECKPOINT_FORMAT})")
+        ranks = state["ranks"]
+        mine = ranks[self.global_rank % len(ranks)]
+        self.buffer.load_state_dict(mine["buffer"])
+        self.core.generator.set_state(mine["generator"].to(torch.uint8).cpu())
+        sums = mine["train_sums"]
+        if sums.shape == self._train_sums.shape:
+            self._train_sums = sums.clone().to(torch.float64)
+        self.steps_done = int(state["steps_done"])
+        self.history = [dict(h) for h in state.get("history", [])]
+        self.val_history = [dict(h) for h in state.get("val_history", [])]
+
+    def on_save_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
+        checkpoint["apekit"] = self.apekit_state()
+
+    def on_load_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
+        if "apekit" in checkpoint:
+            self.load_apekit_state(checkpoint["apekit"])
+
+
+def load_ape_module(path: Union[str, "os.PathLike[str]"], *, config: Optional[TrainingConfig] = None,
+                    ape: Optional[APE] = None) -> APELightningModule:
+    """An :class:`APELightningModule` from a checkpoint written during :func:`fit_ape`, read with
+    ``weights_only=True``. The ensemble is rebuilt from the stored registry names and
+    configurations unless ``ape`` is given; the training config is the stored one unless
+    ``config`` is given. Buffer, generator, step counter and history are restored too."""
+    from apekit.checkpoint import safe_load
+
+    ckpt = safe_load(path)
+    state = ckpt.get("apekit") if isinstance(ckpt, dict) else None
+    if state is None or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not an apekit training checkpoint ({CHECKPOINT_FORMAT})")
+    ape = ape if ape is not None else ape_from_spec(state["spec"], source=str(path))
+    module = APELightningModule(ape, config or TrainingConfig.from_dict(state["config"]))
+    try:
+        module.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not match the ensemble: {err}") from err
+    module.load_apekit_state(state, source=str(path))
+    return module
+
+
+__all__ = ["TrainingConfig", "APELightningModule", "load_ape_module", "ape_spec", "ape_from_spec",
+           "candidate_min_fde", "sample_metrics", "average_gradients", "CHECKPOINT_FORMAT"]
