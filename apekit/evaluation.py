@@ -139,9 +139,3 @@ def score(pred: np.ndarray, probs: np.ndarray, data: Collected, *, convention: s
         current_velocity=data.current_velocity, object_type=data.object_type,
         trajectory_type=data.trajectory_type, gt_velocity=data.gt_velocity, dt_s=data.dt_s,
     )
-
-
-def oracle_choice_np(min_ade: np.ndarray) -> np.ndarray:
-    """Per sample the candidate with the lowest minADE (ties → the later candidate)."""
-    E = min_ade.shape[1]
-    return E - 1 - np.argmin(min_ade[:, ::-1], axis=1)

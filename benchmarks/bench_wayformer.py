@@ -9,6 +9,8 @@ points, F = 60 (``apekit.testing.random_batch``, 90 % of steps / points valid).
   warm-up step (train mode, dropout on).
 - no-grad forward: eval mode under ``torch.no_grad``; median of ``--steps`` after one warm-up;
   also reported per sample.
+- process CPU time of the same steps and the 1-minute load average are printed too: on a
+  shared 2-core machine a load above 2 means the wall times include waiting for the CPU.
 
 The ``unitraj`` variant has UniTraj's Wayformer architecture size (15.2 M parameters); its
 times are printed beside UniTraj's own, measured on this kind of machine (2 CPU cores,
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -59,33 +62,38 @@ def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
     batch = random_batch(batch_size, seed=0, **SHAPES)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
 
-    def train_step() -> float:
-        t0 = time.perf_counter()
+    def timed(fn):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    def train_step() -> None:
         losses = model.loss(batch, model(batch))
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         opt.step()
-        return time.perf_counter() - t0
 
-    def infer() -> float:
-        t0 = time.perf_counter()
+    def infer() -> None:
         with torch.no_grad():
             model(batch)
-        return time.perf_counter() - t0
 
+    load_before = os.getloadavg()[0]
     model.train()
     train_step()
-    train = [train_step() for _ in range(steps)]
+    train = [timed(train_step) for _ in range(steps)]
     model.eval()
     infer()
-    inference = [infer() for _ in range(steps)]
+    inference = [timed(infer) for _ in range(steps)]
     return {
         "name": name,
         "params": count_parameters(model),
-        "train_s": statistics.median(train),
-        "train_all_s": train,
-        "infer_s": statistics.median(inference),
-        "infer_all_s": inference,
+        "train_s": statistics.median(t for t, _ in train),
+        "train_all_s": [t for t, _ in train],
+        "train_cpu_s": statistics.median(c for _, c in train),
+        "infer_s": statistics.median(t for t, _ in inference),
+        "infer_all_s": [t for t, _ in inference],
+        "infer_cpu_s": statistics.median(c for _, c in inference),
+        "load_avg_1min": [load_before, os.getloadavg()[0]],
         "infer_ms_per_sample": 1000 * statistics.median(inference) / batch_size,
         "peak_rss_gib": _peak_rss_gib(),
         "batch_size": batch_size,
@@ -125,6 +133,13 @@ def main(argv=None) -> int:
             f"(runs {', '.join(f'{t:.2f}' for t in res['train_all_s'])}) | no-grad forward "
             f"{res['infer_s']:6.2f} s = {res['infer_ms_per_sample']:7.1f} ms/sample | "
             f"peak RSS {res['peak_rss_gib']:.2f} GiB",
+            flush=True,
+        )
+        print(
+            f"{'':>19}  process CPU time: train step {res['train_cpu_s']:.2f} s, no-grad forward "
+            f"{res['infer_cpu_s']:.2f} s; 1-min load average before/after "
+            f"{res['load_avg_1min'][0]:.2f}/{res['load_avg_1min'][1]:.2f} (2 cores: > 2 means "
+            "other processes shared them and wall times are inflated)",
             flush=True,
         )
         if name.startswith("unitraj") and args.batch_size == 32:

@@ -42,9 +42,10 @@ def render(result: BenchResult) -> str:
     for d in result.diagnostics:
         share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["share_routed"].items())
         oracle = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["oracle_share"].items())
-        auroc = d.get("auroc_rule_better")
+        auroc, acc = d.get("auroc"), d.get("accuracy")
         lines.append(f"router {d['router']} ({d['deep_expert']}, train {d['train']} → test {d['test']}): "
-                     f"routing accuracy {100 * d['routing_accuracy']:.1f}%, AUROC {'–' if auroc is None else f'{auroc:.3f}'}; "
+                     f"routing accuracy {'–' if acc is None else f'{100 * acc:.1f}%'}, "
+                     f"AUROC {'–' if auroc is None else f'{auroc:.3f}'}; "
                      f"routed: {share}; oracle: {oracle}")
     m = result.meta
     lines.append("samples (train/val/test): " + "; ".join(f"{k} {v['train']}/{v['val']}/{v['test']}" for k, v in m["samples"].items()))

@@ -25,10 +25,11 @@ from apekit.data.build import load_or_build
 from apekit.data.config import BuilderConfig, builder_config
 from apekit.data.dataset import SampleDataset
 from apekit.ensemble import APE, ConcurrentTrainer
-from apekit.evaluation import Collected, collect, oracle_choice_np, score
+from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
 from apekit.routing.buffer import FootprintBuffer
+from apekit.routing.diagnostics import gap_closed, routing_diagnostics
 
 
 @dataclass
@@ -146,12 +147,6 @@ def _metrics_row(method: str, test: str, train: str, pred, probs, data: Collecte
             "num_samples": r.num_samples}
 
 
-def _gap_closed(best: Optional[float], ape: Optional[float], oracle: Optional[float]) -> Optional[float]:
-    if best is None or ape is None or oracle is None or abs(best - oracle) < 1e-12:
-        return None
-    return (best - ape) / (best - oracle)
-
-
 def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderConfig, cfg: BenchConfig,
                   *, progress: bool = True) -> Tuple[List[Dict[str, Any]], List[Dict[str, Any]]]:
     """Train on ``source`` and evaluate on every domain's test split."""
@@ -194,7 +189,8 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
                 label = f"APE ({deep_name}-bs)" if rname == "bootstrap" else f"APE ({deep_name})"
                 row = _metrics_row(label, test.name, source.name, *data.routed(rname), data, cfg)
                 best = min((s["minADE"] for s in singles if s["minADE"] is not None), default=None)
-                row["gap_closed_minADE"] = _gap_closed(best, row["minADE"], oracle_row["minADE"])
+                row["gap_closed_minADE"] = (None if None in (best, row["minADE"], oracle_row["minADE"])
+                                            else gap_closed(best, row["minADE"], oracle_row["minADE"]))
                 rows.append(row)
                 diags.append(_diagnostics(rname, deep_name, test.name, source.name, data))
             rows.append(oracle_row)
@@ -202,22 +198,9 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
 
 
 def _diagnostics(router: str, deep: str, test: str, train: str, data: Collected) -> Dict[str, Any]:
-    oracle = oracle_choice_np(data.min_ade)
-    choice = data.choices[router]
-    share = {n: float((choice == i).mean()) for i, n in enumerate(data.names)}
-    out = {"router": router, "deep_expert": deep, "test": test, "train": train,
-           "routing_accuracy": float((choice == oracle).mean()), "share_routed": share,
-           "oracle_share": {n: float((oracle == i).mean()) for i, n in enumerate(data.names)}}
-    try:
-        from sklearn.metrics import roc_auc_score
-
-        s = data.scores[router]
-        label = (oracle != 0).astype(int)  # 1: a rule expert is better than the deep one
-        if 0 < label.sum() < len(label):
-            out["auroc_rule_better"] = float(roc_auc_score(label, s[:, 1:].max(axis=1) - s[:, 0]))
-    except ImportError:  # pragma: no cover - scikit-learn is a dependency
-        pass
-    return out
+    """Routing accuracy / AUROC against the oracle and the routed shares (one test domain)."""
+    rep = routing_diagnostics(data.min_ade, data.choices[router], data.scores[router], names=data.names)
+    return {"router": router, "deep_expert": deep, "test": test, "train": train, **rep.overall.as_dict()}
 
 
 def _bootstrap_router(deep, deep_name, rules, source: Domain, builder, cfg: BenchConfig, seed: int, progress: bool):

@@ -82,6 +82,7 @@ class APECheckpoint(Checkpoint):
         self.handle_sigint = bool(handle_sigint)
         self.saves = 0
         self._stop_requested = False
+        self._deferred_sigterm = False
         self._stopping = False
         self._old_sigint: Any = None
         self._installed = False
@@ -127,12 +128,16 @@ class APECheckpoint(Checkpoint):
         return path
 
     # ------------------------------------------------------------------ hooks
-    def setup(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", stage: str) -> None:
-        if stage == "fit" and self.handle_sigint and threading.current_thread() is threading.main_thread():
-            self._stop_requested = False
+    def on_train_start(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule") -> None:
+        # installed here, after Lightning's signal connector recorded the handlers it restores
+        if self.handle_sigint and not self._installed and threading.current_thread() is threading.main_thread():
+            self._stop_requested = self._deferred_sigterm = False
             self._old_sigint = signal.getsignal(signal.SIGINT)
             signal.signal(signal.SIGINT, self._on_sigint)
             self._installed = True
+
+    def on_train_end(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule") -> None:
+        self._restore_sigint()
 
     def teardown(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", stage: str) -> None:
         self._restore_sigint()
@@ -149,13 +154,21 @@ class APECheckpoint(Checkpoint):
         log.warning("interrupt received: finishing the current step, then saving %s (Ctrl+C again to abort now)",
                     self.last_path)
 
-    def _check_stop(self, trainer: "pl.Trainer") -> None:
+    def _check_stop(self, trainer: "pl.Trainer", *, defer: bool = False) -> None:
+        """Raise if a stop was requested on any rank (collective under DDP). ``defer``: only
+        remember it (the last batch of an epoch: stop after the epoch-end save instead, since
+        Lightning does not replay epoch-end hooks when resuming from the last batch)."""
         sigterm = bool(getattr(trainer, "received_sigterm", False))
         flag = int(self._stop_requested) | (int(sigterm) << 1)
         if trainer.world_size > 1 and torch.distributed.is_initialized():
             t = torch.tensor([flag & 1, flag >> 1], dtype=torch.int64, device=trainer.strategy.root_device)
             torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
             flag = int(t[0]) | (int(t[1]) << 1)
+        if flag and defer:
+            self._stop_requested = self._stop_requested or bool(flag & 1)
+            self._deferred_sigterm = bool(flag >> 1)
+            return
+        flag |= int(self._deferred_sigterm) << 1
         if flag:
             self._stopping = True
             if flag & 1:
@@ -164,7 +177,8 @@ class APECheckpoint(Checkpoint):
 
     def on_train_batch_end(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule", outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        self._check_stop(trainer)
+        last = bool(trainer.fit_loop.epoch_loop.batch_progress.is_last_batch)
+        self._check_stop(trainer, defer=last)
 
     def on_train_epoch_end(self, trainer: "pl.Trainer", pl_module: "pl.LightningModule") -> None:
         if trainer.sanity_checking:

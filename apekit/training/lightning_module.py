@@ -267,8 +267,9 @@ class APELightningModule(pl.LightningModule):
         buffer: the footprint buffer (this rank's).
         history: one dict per finished training epoch: ``epoch``, ``deep_loss`` and
             ``router_loss`` (epoch means over steps and ranks), ``lr``, ``router_lr`` (during
-            that epoch), ``buffer_size``, ``steps``, ``best_<expert>`` (share of training
-            samples where that candidate had the lowest minADE_K).
+            that epoch), ``buffer_size`` (this rank's), ``steps`` (per process),
+            ``best_<expert>`` (share of training samples where that candidate had the lowest
+            minADE_K).
         val_history: one dict of validation metrics per validation epoch run during fit.
         validation_metrics: the last validation run's metrics (python floats, reduced over ranks).
         last_step_logs: the last training step's logs (``deep/...``, ``router/loss``, ``rank/...``).
@@ -285,6 +286,9 @@ class APELightningModule(pl.LightningModule):
             router_updates_per_step=self.config.router_updates_per_step,
             seed=mix_seed(self.config.seed, _SEED_BUFFER, 0),
         )
+        # ConcurrentTrainer does `buffer or FootprintBuffer()`: an empty buffer is falsy (len 0),
+        # so hand it over explicitly.
+        self.core.buffer = self.buffer
         self.steps_done = 0
         self.history: List[Dict[str, float]] = []
         self.val_history: List[Dict[str, float]] = []
@@ -375,7 +379,8 @@ class APELightningModule(pl.LightningModule):
     def on_train_epoch_end(self) -> None:
         totals = self._reduce_sum(self._train_sums)
         t = dict(zip(self._train_keys, totals.tolist()))
-        entry = {"epoch": int(self.current_epoch), "steps": int(t["steps"]),
+        world = self._trainer.world_size if self._trainer is not None else 1
+        entry = {"epoch": int(self.current_epoch), "steps": int(t["steps"]) // max(world, 1),
                  "deep_loss": t["deep_loss"] / t["steps"] if t["steps"] else float("nan"),
                  "router_loss": t["router_loss"] / t["router_steps"] if t["router_steps"] else float("nan"),
                  "buffer_size": len(self.buffer), **self.current_lrs()}

@@ -39,10 +39,21 @@ defaults to :func:`~.intention.default_intention_points` (a documented fan) unti
 (:func:`~.intention.fit_intention_points`). They live in the ``intention_points`` buffer
 (saved in the state dict) and in ``config["intention_points"]``.
 
-Differences from UniTraj's MTR, on purpose: LayerNorm instead of BatchNorm (batch-size
-invariance); one intention set for all agent types (the paper predicts vehicles); no
-velocity regression head; map attention restricted to the polylines nearest each query's
-current endpoint rather than to the 256 nearest the agent plus 128 along the trajectory.
+Differences from UniTraj's MTR, on purpose:
+
+- LayerNorm instead of BatchNorm (batch-size invariance); one intention set for all agent types
+  (the paper predicts vehicles); no velocity regression head.
+- Map attention restricted to the ``num_map_neighbors`` polylines nearest each query's current
+  endpoint, rather than to the 256 nearest the agent plus 128 along the predicted trajectory.
+- Query contents start as centre-agent feature + intention embedding (MTR: zeros), and each
+  query's μ is an offset from the constant-speed line to its intention point (MTR: direct). With
+  MTR's choices, a tiny configuration's queries stayed near-identical over 30 AdamW steps on one
+  batch (all modes on one endpoint, classification loss flat at log Q).
+- The dense future is a residual on each agent's constant-velocity rollout (MTR: direct), so
+  the fused future features are meaningful from the first step.
+- Activation checkpointing (``activation_checkpointing``) of the polyline encoders and encoder
+  layers, and a hand-written backward for the kNN attention: the paper configuration's train
+  step at B = 32 fits in 8 GiB of CPU RAM.
 
 Output modes: ``decode`` always returns the ``num_motion_modes`` modes that endpoint NMS keeps
 from the last layer's Q queries (in training and eval mode alike, so K is constant for the

@@ -65,7 +65,7 @@ def masked_attention(
     """Fused scaled dot-product attention with a key-padding mask, safe on all-padding rows.
 
     Args:
-        q: ``[B, H, L, d]`` queries (``B`` may be 1 and broadcast against ``k``).
+        q: ``[B, H, L, d]`` queries.
         k, v: ``[B, H, S, d]``.
         key_mask: ``[B, S]`` bool, True where a key is real, or None (all real).
 

@@ -28,23 +28,27 @@ otherwise.
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 from typing import Union
 
 import numpy as np
 
-from apekit.data.schema import (
-    DynamicMapStates,
-    MapFeatures,
-    ObjectType,
-    Scenario,
-    Tracks,
-)
+from apekit.data.schema import DynamicMapStates, ObjectType, Scenario, Tracks
 from apekit.data.synthetic.presets import Preset, get_preset, list_presets
 from apekit.data.synthetic.roads import RoadNetwork, build_network
-from apekit.data.synthetic.traffic import observe, simulate_vehicles, simulate_walkers, vehicle_poses
+from apekit.data.synthetic.traffic import (
+    VehicleTrace,
+    observe,
+    simulate_vehicles,
+    simulate_walkers,
+    vehicle_poses,
+)
+from apekit.typing import NDArrayInt
 
 __all__ = [
+    "GeneratedScenario",
     "Preset",
+    "generate",
     "generate_scenario",
     "get_preset",
     "list_presets",
@@ -77,9 +81,14 @@ def scenario_id(preset_name: str, seed: int, index: int) -> str:
     return f"{preset_name}-s{int(seed)}-{int(index):06d}"
 
 
-def spec_string(preset_name: str, seed: int, index: int, num_steps: int) -> str:
-    """The reader item naming one scenario: ``synthetic:urban?seed=0&index=17&steps=91``."""
-    return f"synthetic:{preset_name}?seed={int(seed)}&index={int(index)}&steps={int(num_steps)}"
+def spec_string(preset_name: str, seed: int, index: int, num_steps: int,
+                current_index: int = DEFAULT_CURRENT_INDEX) -> str:
+    """The reader item naming one scenario: ``synthetic:urban?seed=0&index=17&steps=91``
+    (``&current=<i>`` appended when the current index is not the default)."""
+    out = f"synthetic:{preset_name}?seed={int(seed)}&index={int(index)}&steps={int(num_steps)}"
+    if int(current_index) != DEFAULT_CURRENT_INDEX:
+        out += f"&current={int(current_index)}"
+    return out
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -88,6 +97,24 @@ def _check_int(name: str, value, minimum: int) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, not {value}")
     return int(value)
+
+
+@dataclass(frozen=True)
+class GeneratedScenario:
+    """A scenario with the ground truth it was generated from.
+
+    Attributes:
+        scenario: the observed, validated :class:`Scenario`.
+        network: the whole road network (the scenario's map is cropped from it).
+        trace: the true states of every simulated vehicle.
+        vehicle_rows: ``[V]`` for the first ``V`` tracks of the scenario (its vehicles), their
+            row in ``trace``; pedestrians and cyclists follow them in the tracks.
+    """
+
+    scenario: Scenario
+    network: RoadNetwork
+    trace: VehicleTrace
+    vehicle_rows: NDArrayInt
 
 
 def generate_scenario(
@@ -113,6 +140,20 @@ def generate_scenario(
     Raises:
         ValueError: unknown preset or bad arguments.
     """
+    return generate(preset, seed, index, num_steps=num_steps, current_index=current_index,
+                    dt_s=dt_s).scenario
+
+
+def generate(
+    preset: Union[str, Preset],
+    seed: int = 0,
+    index: int = 0,
+    *,
+    num_steps: int = DEFAULT_NUM_STEPS,
+    current_index: int = DEFAULT_CURRENT_INDEX,
+    dt_s: float = DEFAULT_DT_S,
+) -> GeneratedScenario:
+    """:func:`generate_scenario`, also returning the network and the true vehicle states."""
     p = get_preset(preset)
     seed = _check_int("seed", seed, 0)
     index = _check_int("index", index, 0)
@@ -140,13 +181,13 @@ def generate_scenario(
         cand = np.flatnonzero(trace.active[:, ci])
     if cand.size == 0:
         raise RuntimeError(f"no vehicle on the network in {scenario_id(p.name, seed, index)}")
-    xy_c, _ = net.lanes.locate(trace.lane[cand, ci], trace.s_m[cand, ci])
+    xy_c = net.lanes.locate(trace.lane[cand, ci], trace.s_m[cand, ci], heading=False)
     ego = int(cand[np.argmin(np.linalg.norm(xy_c - net.focus_m, axis=1))])
 
     # Vehicles that may come within sensor range (checked every second, with a margin).
     stride = max(int(round(1.0 / dt_s)), 1)
     steps = np.arange(0, num_steps, stride)
-    cxy, _ = net.lanes.locate(np.maximum(trace.lane[:, steps], 0), trace.s_m[:, steps])
+    cxy = net.lanes.locate(np.maximum(trace.lane[:, steps], 0), trace.s_m[:, steps], heading=False)
     reach = p.sensor.sensor_range_m + 40.0
     near = (np.linalg.norm(cxy - cxy[ego][None], axis=-1) <= reach) & trace.active[:, steps]
     rows = np.flatnonzero(near.any(axis=1))
@@ -168,17 +209,13 @@ def generate_scenario(
     for paths, per_km, speed, sz, decel, standing, kind, id0 in walkers:
         if per_km <= 0 or paths.num_polylines == 0:
             continue
-        w = simulate_walkers(paths, per_km, speed, sz, decel, rng, times, standing)
-        if w.count == 0:
-            continue
-        close = (np.linalg.norm(w.position_m - pos[ego_row][None], axis=-1)
-                 <= p.sensor.sensor_range_m).any(axis=1)
-        keep = np.flatnonzero(close)
-        parts.append((w.position_m[keep], w.heading_rad[keep], w.velocity_mps[keep],
-                      np.ones((keep.size, num_steps), bool),
-                      np.repeat(w.size_m[keep][:, None, :], num_steps, axis=1),
-                      np.full(keep.size, kind, np.int8)))
-        ids += [str(id0 + int(i)) for i in keep]
+        w = simulate_walkers(paths, per_km, speed, sz, decel, rng, times, standing,
+                             near_m=pos[ego_row], radius_m=p.sensor.sensor_range_m)
+        parts.append((w.position_m, w.heading_rad, w.velocity_mps,
+                      np.ones((w.count, num_steps), bool),
+                      np.repeat(w.size_m[:, None, :], num_steps, axis=1),
+                      np.full(w.count, kind, np.int8)))
+        ids += [str(id0 + i) for i in range(w.count)]
     pos, heading, vel, present, size, otype = (np.concatenate(x, axis=0) for x in zip(*parts))
 
     obs = observe(pos, heading, vel, present, ego_row, p.sensor, dt_s, rng)
@@ -211,7 +248,7 @@ def generate_scenario(
     to_predict = cand[np.argsort(dist[cand], kind="stable")][: p.max_tracks_to_predict]
 
     map_features, dyn = _map_near(net, ego_xy, p.sensor.map_radius_m, times + t0)
-    return Scenario(
+    scenario = Scenario(
         scenario_id=scenario_id(p.name, seed, index),
         dataset_name=f"synthetic-{p.name}",
         timestamps_s=times,
@@ -222,31 +259,21 @@ def generate_scenario(
         tracks_to_predict=to_predict.astype(np.int64),
         sdc_index=ego_idx,
         map_center_m=np.zeros(3),
-        source=spec_string(p.name, seed, index, num_steps),
+        source=spec_string(p.name, seed, index, num_steps, current_index),
     ).validate()
+    n_veh = int((kept < rows.shape[0]).sum())
+    return GeneratedScenario(scenario, net, trace, rows[kept[:n_veh]])
 
 
 def _map_near(net: RoadNetwork, xy, radius_m: float, times_s):
     """Map features with a point within ``radius_m`` of ``xy``, and the signal states of the
     controlled lanes among them at ``times_s`` (``[T]`` seconds on the signal clock)."""
-    mf = net.map_features()
-    pts = mf.points_m
-    d2 = (pts[:, 0] - xy[0]) ** 2 + (pts[:, 1] - xy[1]) ** 2
-    counts = np.diff(mf.offsets)
-    near = np.logical_or.reduceat(d2 <= radius_m**2, mf.offsets[:-1])
-    keep = np.flatnonzero(near)
-    point_mask = np.repeat(near, counts)
-    cropped = MapFeatures(
-        feature_id=tuple(mf.feature_id[i] for i in keep),
-        feature_type=mf.feature_type[keep],
-        points_m=pts[point_mask],
-        offsets=np.concatenate([[0], np.cumsum(counts[keep])]).astype(np.int64),
-    )
+    cropped, kept = net.map_features(xy, radius_m)
     num_steps = len(times_s)
     plan = net.signals
     if plan is None or plan.lane.size == 0:
         return cropped, DynamicMapStates.empty(num_steps)
-    sel = np.flatnonzero(near[plan.lane])  # lane rows are the first map feature ids
+    sel = np.flatnonzero(kept[plan.lane])  # lane rows are the first map feature ids
     lanes = plan.lane[sel]
     states = plan.states(np.asarray(times_s))[sel]
     end = net.lanes.points_m[net.lanes.offsets[lanes + 1] - 1]

@@ -113,7 +113,7 @@ URBAN = Preset(
         dropout_at_range=0.05,
         map_radius_m=150.0,
     ),
-    predict_radius_m=40.0,
+    predict_radius_m=50.0,
 )
 
 HIGHWAY = Preset(

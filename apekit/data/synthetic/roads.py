@@ -86,6 +86,7 @@ class PolylineSet:
         length_m: ``[K]`` polyline lengths.
         base_m: ``[K]`` start of each polyline on the global axis.
         global_arc_m: ``[P]`` ``base_m[k] + arc_m``, strictly increasing.
+        cos_h, sin_h: ``[P]`` cosine and sine of ``heading_rad``.
     """
 
     points_m: NDArrayFloat
@@ -95,6 +96,8 @@ class PolylineSet:
     length_m: NDArrayFloat
     base_m: NDArrayFloat
     global_arc_m: NDArrayFloat
+    cos_h: NDArrayFloat
+    sin_h: NDArrayFloat
 
     @property
     def num_polylines(self) -> int:
@@ -114,7 +117,7 @@ class PolylineSet:
         if p == 0:
             z = np.zeros(0)
             return PolylineSet(np.zeros((0, 2)), offsets, z, z, np.zeros(len(counts)),
-                               np.zeros(len(counts)), z)
+                               np.zeros(len(counts)), z, z, z)
         dx = np.diff(points_m[:, 0])
         dy = np.diff(points_m[:, 1])
         joints = offsets[1:-1] - 1  # steps that cross from one polyline to the next
@@ -135,20 +138,23 @@ class PolylineSet:
         ty[1:] += dy
         heading = np.arctan2(ty, tx)
         return PolylineSet(points_m, offsets, arc, heading, length, base,
-                           np.repeat(base, counts) + arc)
+                           np.repeat(base, counts) + arc, np.cos(heading), np.sin(heading))
 
-    def locate(self, k: NDArrayInt, s_m: NDArrayFloat) -> Tuple[NDArrayFloat, NDArrayFloat]:
-        """Position ``[..., 2]`` and heading ``[...]`` at arc length ``s_m`` along polyline ``k``.
+    def locate(self, k: NDArrayInt, s_m: NDArrayFloat, heading: bool = True):
+        """Position ``[..., 2]`` and heading ``[...]`` at arc length ``s_m`` along polyline ``k``
+        (the position alone if ``heading`` is false).
 
         ``k`` and ``s_m`` broadcast; ``s_m`` is clipped to the polyline.
         """
         k = np.asarray(k)
         g = self.base_m[k] + np.clip(s_m, 0.0, self.length_m[k])
-        x = np.interp(g, self.global_arc_m, self.points_m[:, 0])
-        y = np.interp(g, self.global_arc_m, self.points_m[:, 1])
-        c = np.interp(g, self.global_arc_m, np.cos(self.heading_rad))
-        s = np.interp(g, self.global_arc_m, np.sin(self.heading_rad))
-        return np.stack([x, y], axis=-1), np.arctan2(s, c)
+        xy = np.stack([np.interp(g, self.global_arc_m, self.points_m[:, 0]),
+                       np.interp(g, self.global_arc_m, self.points_m[:, 1])], axis=-1)
+        if not heading:
+            return xy
+        c = np.interp(g, self.global_arc_m, self.cos_h)
+        s = np.interp(g, self.global_arc_m, self.sin_h)
+        return xy, np.arctan2(s, c)
 
     def transfer(self, s_m: NDArrayFloat, k_from: NDArrayInt, k_to: NDArrayInt) -> NDArrayFloat:
         """Arc length on ``k_to`` at the cross-section of ``s_m`` on ``k_from`` (``[n]``).
@@ -156,25 +162,28 @@ class PolylineSet:
         Exact for polylines sampled from one reference with the same point count (neighbouring
         lanes of one road section); otherwise proportional to the sample index.
         """
+        ga = self.global_arc_m
         n_from = self.counts[k_from]
         n_to = self.counts[k_to]
         g = self.base_m[k_from] + np.clip(s_m, 0.0, self.length_m[k_from])
-        frac = np.interp(g, self.global_arc_m, np.arange(self.global_arc_m.shape[0], dtype=float))
-        frac = (frac - self.offsets[k_from]) * (n_to - 1) / np.maximum(n_from - 1, 1)
-        g_to = np.interp(self.offsets[k_to] + frac, np.arange(self.global_arc_m.shape[0]),
-                         self.global_arc_m)
+        i = np.clip(np.searchsorted(ga, g, side="right") - 1, self.offsets[k_from],
+                    self.offsets[k_from + 1] - 2)
+        frac = i - self.offsets[k_from] + (g - ga[i]) / np.maximum(ga[i + 1] - ga[i], 1e-9)
+        frac = frac * (n_to - 1) / np.maximum(n_from - 1, 1)
+        j = np.clip(np.floor(frac).astype(np.int64), 0, n_to - 2)
+        jj = self.offsets[k_to] + j
+        g_to = ga[jj] + (frac - j) * (ga[jj + 1] - ga[jj])
         return g_to - self.base_m[k_to]
 
     def max_curvature(self) -> NDArrayFloat:
         """``[K]`` largest absolute curvature (1/m) along each polyline (discrete estimate)."""
         if self.points_m.shape[0] == 0:
             return np.zeros(self.num_polylines)
-        dh = np.angle(np.exp(1j * np.diff(self.heading_rad)))
+        dh = np.abs(_wrap(np.diff(self.heading_rad)))
         ds = np.maximum(np.diff(self.arc_m), 1e-3)
-        kappa = np.abs(dh) / ds
-        owner = np.repeat(np.arange(self.num_polylines), self.counts)
-        kappa = np.where(owner[1:] == owner[:-1], kappa, 0.0)
-        kappa = np.concatenate([kappa, [0.0]])
+        kappa = np.zeros(self.points_m.shape[0])
+        kappa[:-1] = dh / ds
+        kappa[self.offsets[1:] - 1] = 0.0  # the step from one polyline to the next
         return np.maximum.reduceat(kappa, self.offsets[:-1])
 
 
@@ -184,6 +193,17 @@ def _wrap(a: NDArrayFloat) -> NDArrayFloat:
 
 def _unit(h: NDArrayFloat) -> NDArrayFloat:
     return np.stack([np.cos(h), np.sin(h)], axis=-1)
+
+
+def decimate(points_m: NDArrayFloat, counts: NDArrayInt, every: int) -> Tuple[NDArrayFloat, NDArrayInt]:
+    """Keep every ``every``-th point of each flattened polyline, and always its last one."""
+    counts = np.asarray(counts, np.int64)
+    if every <= 1 or counts.size == 0:
+        return points_m, counts
+    owner = np.repeat(np.arange(counts.size), counts)
+    local = np.arange(owner.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
+    keep = (local % every == 0) | (local == counts[owner] - 1)
+    return points_m[keep], np.bincount(owner[keep], minlength=counts.size).astype(np.int64)
 
 
 def sample_beziers(ctrl: NDArrayFloat, spacing_m: float) -> Tuple[NDArrayFloat, NDArrayInt]:
@@ -274,16 +294,10 @@ def offset_polylines(ref: PolylineSet, which: NDArrayInt, offset_m: NDArrayFloat
     local = np.arange(owner.shape[0]) - np.concatenate([[0], np.cumsum(counts)[:-1]])[owner]
     idx_in = np.where(reverse[owner], stop[owner] - local, start[owner] + local)
     idx = ref.offsets[which][owner] + idx_in
-    used = np.zeros(ref.points_m.shape[0], bool)
-    used[idx] = True
-    cos_h = np.zeros(used.shape[0])
-    sin_h = np.zeros(used.shape[0])
-    cos_h[used] = np.cos(ref.heading_rad[used])
-    sin_h[used] = np.sin(ref.heading_rad[used])
     off = (np.where(reverse, -1.0, 1.0) * offset_m)[owner]
     pts = np.empty((idx.shape[0], 2))
-    pts[:, 0] = ref.points_m[:, 0][idx] + off * sin_h[idx]  # right normal = (sin h, -cos h)
-    pts[:, 1] = ref.points_m[:, 1][idx] - off * cos_h[idx]
+    pts[:, 0] = ref.points_m[:, 0][idx] + off * ref.sin_h[idx]  # right normal = (sin h, -cos h)
+    pts[:, 1] = ref.points_m[:, 1][idx] - off * ref.cos_h[idx]
     return pts, counts
 
 
@@ -408,9 +422,14 @@ class RoadNetwork:
         s = self.successors[self.successors >= 0]
         return np.bincount(s, minlength=self.num_lanes)
 
-    def map_features(self) -> MapFeatures:
-        """All map features: lanes (ids ``0..L-1``), bike lanes, then road lines / edges /
-        crosswalks; z is 0."""
+    def map_features(self, near_m: Optional[NDArrayFloat] = None,
+                     radius_m: float = np.inf) -> Tuple[MapFeatures, NDArrayBool]:
+        """Map features: lanes (ids ``0..L-1``), bike lanes, then road lines / edges /
+        crosswalks (ids continue), z = 0.
+
+        With ``near_m`` (``[2]``), only the features with a point within ``radius_m`` of it.
+        Returns the features and a mask over all feature ids (``True`` for the ones kept).
+        """
         sets = [self.lanes, self.bike_lanes, self.features]
         types = np.concatenate([
             self.lane_type.astype(np.int8),
@@ -419,10 +438,19 @@ class RoadNetwork:
         ])
         pts = np.concatenate([s.points_m for s in sets], axis=0)
         counts = np.concatenate([s.counts for s in sets])
+        if near_m is None:
+            keep = np.ones(types.shape[0], bool)
+        else:
+            d2 = (pts[:, 0] - near_m[0]) ** 2 + (pts[:, 1] - near_m[1]) ** 2
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            keep = np.logical_or.reduceat(d2 <= radius_m**2, starts)
+            pts = pts[np.repeat(keep, counts)]
+            counts = counts[keep]
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        pts3 = np.concatenate([pts, np.zeros((pts.shape[0], 1))], axis=1)
-        ids = tuple(str(i) for i in range(types.shape[0]))
-        return MapFeatures(ids, types, pts3, offsets)
+        pts3 = np.zeros((pts.shape[0], 3))
+        pts3[:, :2] = pts
+        ids = tuple(str(int(i)) for i in np.flatnonzero(keep))
+        return MapFeatures(ids, types[keep], pts3, offsets), keep
 
     def mirrored(self) -> "RoadNetwork":
         """The mirror image across the x axis: right-hand traffic becomes left-hand traffic
@@ -430,7 +458,8 @@ class RoadNetwork:
 
         def flip(ps: PolylineSet) -> PolylineSet:
             return PolylineSet(ps.points_m * np.array([1.0, -1.0]), ps.offsets, ps.arc_m,
-                               -ps.heading_rad, ps.length_m, ps.base_m, ps.global_arc_m)
+                               -ps.heading_rad, ps.length_m, ps.base_m, ps.global_arc_m,
+                               ps.cos_h, -ps.sin_h)
 
         turn = self.turn.copy()
         turn[self.turn == TurnKind.LEFT] = TurnKind.RIGHT
@@ -495,7 +524,8 @@ class UrbanGridParams:
     signal_green_s: Tuple[float, float] = (15.0, 30.0)
     yellow_s: float = 3.0
     all_red_s: float = 1.0
-    spacing_m: float = 0.5
+    spacing_m: float = 0.5  # lane centre lines
+    feature_spacing_m: float = 1.0  # road lines, edges, bike lanes, sidewalks
 
 
 def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadNetwork:
@@ -569,6 +599,7 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
     ctrl = np.stack([P0, P0 + (P3 - P0) / 3 + 0.75 * bow[:, None] * left,
                      P0 + 2 * (P3 - P0) / 3 + 0.75 * bow[:, None] * left, P3], axis=1)
     ref = PolylineSet.from_points(*sample_beziers(ctrl, p.spacing_m))
+    coarse = PolylineSet.from_points(*sample_beziers(ctrl, p.feature_spacing_m))  # for lines
 
     # Lanes: per segment, direction +1 (A->B) lanes k = 0 (kerb) .. n-1, then direction -1.
     lane_seg = np.repeat(np.arange(nseg), 2 * seg_n_arr)
@@ -578,7 +609,7 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
     lane_dir = np.where(within < n_l, 1, -1)
     lane_k = np.where(within < n_l, within, within - n_l)
     lane_off = (n_l - lane_k - 0.5) * w
-    lanes = PolylineSet.from_points(*offset_polylines(ref, lane_seg, lane_off, lane_dir < 0))
+    road_pts, road_counts = offset_polylines(ref, lane_seg, lane_off, lane_dir < 0)
     n_road_lanes = lane_seg.shape[0]
 
     def group(seg: int, direction: int) -> np.ndarray:
@@ -593,12 +624,14 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
     has_right = lane_k > 0
     road_right[has_right] = np.flatnonzero(has_right) - 1
 
-    end_idx = lanes.offsets[1:] - 1
-    start_idx = lanes.offsets[:-1]
-    lane_end_xy = lanes.points_m[end_idx]
-    lane_end_h = lanes.heading_rad[end_idx]
-    lane_start_xy = lanes.points_m[start_idx]
-    lane_start_h = lanes.heading_rad[start_idx]
+    end_idx = np.cumsum(road_counts) - 1
+    start_idx = end_idx - road_counts + 1
+    lane_end_xy = road_pts[end_idx]
+    lane_start_xy = road_pts[start_idx]
+    d_end = lane_end_xy - road_pts[end_idx - 1]
+    d_start = road_pts[start_idx + 1] - lane_start_xy
+    lane_end_h = np.arctan2(d_end[:, 1], d_end[:, 0])
+    lane_start_h = np.arctan2(d_start[:, 1], d_start[:, 0])
 
     # Junctions: connectors, opposing lanes, signal groups, corners and crosswalks.
     conn_in: List[int] = []
@@ -678,8 +711,8 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
                            lane_start_xy[conn_out_a], lane_start_h[conn_out_a])
     conn_pts, conn_counts = sample_beziers(cctrl, p.spacing_m)
     nconn = conn_in_a.shape[0]
-    all_lanes = PolylineSet.from_points(np.concatenate([lanes.points_m, conn_pts]),
-                                        np.concatenate([lanes.counts, conn_counts]))
+    all_lanes = PolylineSet.from_points(np.concatenate([road_pts, conn_pts]),
+                                        np.concatenate([road_counts, conn_counts]))
     L = n_road_lanes + nconn
     conn_rows = n_road_lanes + np.arange(nconn)
     succ_pairs = list(zip(conn_in_a.tolist(), conn_rows.tolist()))
@@ -703,10 +736,10 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
                 line_type.append(MapFeatureType.ROAD_LINE_SOLID_SINGLE_WHITE)
             line_seg.append(sgi), line_off.append(sgn * (n * w + bike_w))
             line_type.append(MapFeatureType.ROAD_EDGE_BOUNDARY)
-    line_pts, line_counts = offset_polylines(ref, np.asarray(line_seg), np.asarray(line_off))
+    line_pts, line_counts = offset_polylines(coarse, np.asarray(line_seg), np.asarray(line_off))
     corner_ctrl = tangent_bezier(np.asarray(corner_p0), np.asarray(corner_h0),
                                  np.asarray(corner_p3), np.asarray(corner_h3))
-    corner_pts, corner_counts = sample_beziers(corner_ctrl, p.spacing_m)
+    corner_pts, corner_counts = sample_beziers(corner_ctrl, p.feature_spacing_m)
     cw_pts = np.concatenate(crosswalks)
     cw_counts = np.full(len(crosswalks), 5, np.int64)
     features = _concat_sets([(line_pts, line_counts), (corner_pts, corner_counts),
@@ -721,11 +754,12 @@ def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadN
     both = np.repeat(np.arange(nseg), 2)
     rev = np.tile([False, True], nseg)
     if p.bike_lanes:
-        bike = PolylineSet.from_points(*offset_polylines(ref, both, seg_n_arr[both] * w + bike_w / 2, rev))
+        bike = PolylineSet.from_points(*offset_polylines(
+            coarse, both, seg_n_arr[both] * w + bike_w / 2, rev))
     else:
         bike = _empty_set()
-    walk = PolylineSet.from_points(*offset_polylines(
-        ref, both, seg_n_arr[both] * w + bike_w + p.sidewalk_offset_m, rev))
+    walk = PolylineSet.from_points(*decimate(*offset_polylines(
+        coarse, both, seg_n_arr[both] * w + bike_w + p.sidewalk_offset_m, rev), 2))
 
     njunc = n_grid
     green = rng.uniform(*p.signal_green_s, (njunc, 2))
@@ -785,7 +819,8 @@ class HighwayParams:
     aux_lane_length_m: Tuple[float, float] = (150.0, 250.0)
     ramp_length_m: Tuple[float, float] = (150.0, 220.0)
     ramp_angle_rad: Tuple[float, float] = (0.12, 0.25)
-    spacing_m: float = 0.5
+    spacing_m: float = 0.5  # lane centre lines
+    feature_spacing_m: float = 1.0  # road lines and edges
 
 
 def _highway_reference(p: HighwayParams, rng: np.random.Generator) -> Tuple[np.ndarray, float]:
@@ -827,8 +862,9 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
     succ: List[Tuple[int, int]] = []
     feat_parts: List[Tuple[np.ndarray, np.ndarray]] = []
     feat_types: List[int] = []
-    # ("on", aux lane row, carriageway, reference index, lateral offset) / ("off", kerb row, ...)
-    ramp_info: List[Tuple[str, int, int, int, float]] = []
+    # (kind, lane row it meets, carriageway, reference index, lateral offset, length, angle):
+    # "on" meets an aux lane's start, "off" leaves a kerb lane's end.
+    ramp_info: List[Tuple[str, int, int, int, float, float, float]] = []
     row = 0
 
     def idx_at(s_m: float) -> int:
@@ -837,9 +873,23 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
     for c in range(2):
         has_on = rng.random() < p.on_ramp_probability
         has_off = rng.random() < p.off_ramp_probability
+        ramp_len = rng.uniform(*p.ramp_length_m, 2)  # on, off
+        ramp_ang = rng.uniform(*p.ramp_angle_rad, 2)
         s_on = rng.uniform(0.30, 0.50) * length
         s_aux_end = s_on + rng.uniform(*p.aux_lane_length_m)
-        s_off = rng.uniform(0.55, 0.80) * length if rng.random() < 0.5 else rng.uniform(0.15, 0.28) * length
+        # The off-ramp diverges before the on-ramp starts or after the aux lane ends, so the
+        # two never cross.
+        first_on = s_on - ramp_len[0] if has_on else s_on
+        last_on = s_aux_end if has_on else s_on
+        before = (0.05 * length, first_on - ramp_len[1] - 20.0)
+        after = (last_on + 20.0, length - ramp_len[1] - 10.0)
+        options = [r for r in (before, after) if r[1] > r[0]]
+        has_off = has_off and bool(options)
+        if has_off:
+            lo, hi = options[int(rng.integers(len(options)))]
+            s_off = rng.uniform(lo, hi)
+        else:
+            s_off = s_on
         breaks = sorted({0, npts - 1, idx_at(s_on), idx_at(s_aux_end), idx_at(s_off)})
         i_on, i_aux_end, i_off = idx_at(s_on), idx_at(s_aux_end), idx_at(s_off)
         prev_rows: Optional[np.ndarray] = None  # kerb-first lane rows of the previous section
@@ -859,9 +909,11 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
             if prev_rows is not None:
                 succ += list(zip(prev_rows.tolist(), main.tolist()))
             if aux:
-                ramp_info.append(("on", int(rows[0]), c, a, float(offs[0])))
+                ramp_info.append(("on", int(rows[0]), c, a, float(offs[0]),
+                                  float(ramp_len[0]), float(ramp_ang[0])))
             if has_off and b == i_off:
-                ramp_info.append(("off", int(main[0]), c, b, float(offs[1 if aux else 0])))
+                ramp_info.append(("off", int(main[0]), c, b, float(offs[1 if aux else 0]),
+                                  float(ramp_len[1]), float(ramp_ang[1])))
             prev_rows = main
             row += len(ks)
             # Lines of this section.
@@ -889,10 +941,9 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
     # at about ``ramp_angle_rad``.
     ramp_rows = []
     r_parts = []
-    cos_h, sin_h = np.cos(ref.heading_rad), np.sin(ref.heading_rad)
-    for kind, r, c, i_ref, off in ramp_info:
-        m = int(rng.uniform(*p.ramp_length_m) / p.spacing_m)
-        ang = rng.uniform(*p.ramp_angle_rad)
+    cos_h, sin_h = ref.cos_h, ref.sin_h
+    for kind, r, c, i_ref, off, ramp_m, ang in ramp_info:
+        m = int(ramp_m / p.spacing_m)
         if kind == "on":
             idx = np.arange(max(i_ref - m, 0), i_ref + 1)
             u = (idx - idx[0]) / max(idx[-1] - idx[0], 1)
@@ -930,7 +981,8 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
         edge = offset_polylines(ramps, np.repeat(np.arange(k), 2), np.tile([half, -half], k))
         feat_parts.append(edge)
         feat_types.extend([MapFeatureType.ROAD_EDGE_BOUNDARY] * (2 * k))
-    features = _concat_sets(feat_parts)
+    every = max(int(round(p.feature_spacing_m / p.spacing_m)), 1)
+    features = _concat_sets([decimate(pts, cnt, every) for pts, cnt in feat_parts])
     pad = np.full(len(ramp_rows), -1, np.int64)
     return RoadNetwork(
         kind="highway",

@@ -34,7 +34,7 @@ true velocity plus noise.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -118,13 +118,6 @@ class VehicleTrace:
     @property
     def num_vehicles(self) -> int:
         return int(self.lane.shape[0])
-
-    def window(self, start: int) -> "VehicleTrace":
-        """The trace from step ``start`` on."""
-        sl = (slice(None), slice(start, None))
-        return VehicleTrace(self.lane[sl], self.s_m[sl], self.offset_m[sl],
-                            self.offset_rate_mps[sl], self.speed_mps[sl], self.active[sl],
-                            self.changing_lane[sl], self.size_m, self.is_truck)
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,7 +304,7 @@ def _spawn(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator, t0_s: f
 
 def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generator,
                       num_steps: int, dt_s: float = 0.1, t0_s: float = 0.0,
-                      substeps: int = 3, burn_in_step_s: float = 0.5) -> VehicleTrace:
+                      substeps: int = 3, burn_in_step_s: float = 0.8) -> VehicleTrace:
     """Simulate traffic and record ``num_steps`` states ``dt_s`` apart, the first at ``t0_s``.
 
     Vehicles are placed ``p.burn_in_s`` seconds before ``t0_s`` and simulated in steps of at
@@ -409,7 +402,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
     out_active = np.zeros((rows, N), bool)
     out_lc = np.zeros((rows, N), bool)
     rate_lc = p.lane_change_rate_per_min / 60.0 * 2.0  # per s; each direction every other step
-    fracs = np.arange(1, substeps) / substeps
+    fracs = (np.arange(1, substeps) / substeps)[:, None]
 
     for k in range(n_sim):
         recording = k >= n_burn
@@ -425,7 +418,8 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             ld = _find_leaders(lt, lane, s, half, active, nxt, nxt2)
         lead, ahead, gap = ld.lead, ld.ahead, ld.gap
         v_lead = v[ahead]
-        remaining = lt.length[lane] - s
+        lane_len = lt.length[lane]
+        remaining = lane_len - s
         stop_gap = remaining - half
 
         # --- standing obstacles at the lane end ----------------------------------------------
@@ -511,35 +505,42 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             d_rate = np.where(u < 1.0, -d0 * 6.0 * u * (1.0 - u) / lc_dur, 0.0)
 
         # --- the states between this step and the next, on the current lane ------------------
-        for j, f in enumerate(fracs if recording else (), start=1):
-            s_f = s + h * f * (v + 0.5 * f * (v_new - v))
-            over = s_f >= lt.length[lane]
+        if recording and substeps > 1:
+            sl = slice(r + 1, r + substeps)
+            s_f = s + h * fracs * (v + 0.5 * fracs * (v_new - v))  # [substeps - 1, N]
+            over = s_f >= lane_len
             ln_f = np.where(over, nxt, lane)
-            s_f = np.where(over, s_f - lt.length[lane], s_f)
-            out_lane[r + j], out_s[r + j] = ln_f, s_f
-            out_d[r + j] = d_old + f * (d - d_old)
-            out_dr[r + j] = d_rate
-            out_v[r + j] = v + f * (v_new - v)
-            out_active[r + j] = active & (ln_f < L)
-            out_lc[r + j] = progress < 1.0
+            out_lane[sl] = ln_f
+            out_s[sl] = np.where(over, s_f - lane_len, s_f)
+            out_d[sl] = d_old + fracs * (d - d_old)
+            out_dr[sl] = d_rate
+            out_v[sl] = v + fracs * (v_new - v)
+            out_active[sl] = active & (ln_f < L)
+            out_lc[sl] = progress < 1.0
         s_prev = s
         s = s + ds
         v = v_new
 
         # --- new lane changes: left on even steps, right on odd steps ------------------------
         go_left = k % 2 == 0
-        tgt = (lt.left if go_left else lt.right)[lane]
-        n_avail = (lt.left[lane] < L).astype(float) + (lt.right[lane] < L)
-        slow_leader = (lead < n) & (gap < 50.0) & (v_lead < v0 - 3.0)
-        p_try = rate_lc * h / np.maximum(n_avail, 1.0) * np.where(slow_leader, 5.0, 1.0)
-        mandatory = lt.ends[lane] & go_left
-        want = active & (progress >= 1.0) & (tgt < L) & (
-            mandatory | ((rng.random(N) < p_try) & (v > 3.0)))
-        ci = want.nonzero()[0]
+        # Draw for everyone, then look closer only at those whose draw could succeed.
+        u_lc = rng.random(N)
+        ci = (((u_lc < 5.0 * rate_lc * h) | (lt.ends[lane] & go_left)) & active
+              & (progress >= 1.0)).nonzero()[0]
         if ci.size:
-            tg = tgt[ci]
+            lc_lane = lane[ci]
+            tgt_ci = (lt.left if go_left else lt.right)[lc_lane]
+            n_avail = (lt.left[lc_lane] < L).astype(float) + (lt.right[lc_lane] < L)
+            slow_leader = (lead[ci] < n) & (gap[ci] < 50.0) & (v_lead[ci] < v0[ci] - 3.0)
+            p_try = rate_lc * h / np.maximum(n_avail, 1.0) * np.where(slow_leader, 5.0, 1.0)
+            mandatory_ci = lt.ends[lc_lane] & go_left
+            want = (tgt_ci < L) & (mandatory_ci | ((u_lc[ci] < p_try) & (v[ci] > 3.0)))
+            ci = ci[want]
+        if ci.size:
+            tg = tgt_ci[want]
+            mandatory_ci = mandatory_ci[want]
             st_ = net.lanes.transfer(s_prev[ci], lane[ci], tg)
-            ok = ~lt.ends[tg] & (mandatory[ci] | ~lt.into_junction[tg]
+            ok = ~lt.ends[tg] & (mandatory_ci | ~lt.into_junction[tg]
                                  | (lt.length[tg] - st_ > v[ci] * lc_dur[ci] + 10.0))
             key_t = lt.base[tg] + st_
             pos = np.searchsorted(ld.key_sorted, key_t)
@@ -586,7 +587,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
         s[n] = 1e12
 
         # --- inflow at the source lanes ------------------------------------------------------
-        if pool_next < n:
+        if pool_next < n and k % 2 == 1:
             t_next = times[k + 1]
             on_src = (active & lt.is_source[lane]).nonzero()[0]
             rear = np.full(L + 1, np.inf)
@@ -729,21 +730,36 @@ class WalkerTrace:
 def simulate_walkers(paths: PolylineSet, per_km: float, speed_mps: Tuple[float, float],
                      size_m: Tuple[float, float, float], decel_mps2: float,
                      rng: np.random.Generator, times_s: NDArrayFloat,
-                     standing_fraction: float = 0.0) -> WalkerTrace:
+                     standing_fraction: float = 0.0, near_m: Optional[NDArrayFloat] = None,
+                     radius_m: float = np.inf) -> WalkerTrace:
     """Agents on ``paths`` at a constant speed, braking at ``decel_mps2`` to stop 1 m before
-    the end of their path (closed form, all agents and steps at once)."""
+    the end of their path (closed form, all agents and steps at once).
+
+    ``Poisson(per_km x path length)`` agents are drawn on the whole path set; with ``near_m``
+    (``[T, 2]``, e.g. the ego's positions) only those that come within ``radius_m`` of it at
+    the same step are returned (the draws do not depend on it).
+    """
     t = np.asarray(times_s, float) - float(times_s[0])
+    T = t.shape[0]
     total_km = paths.length_m.sum() / 1000.0 if paths.num_polylines else 0.0
     count = int(rng.poisson(per_km * total_km)) if total_km > 0 else 0
-    if count == 0:
-        z = np.zeros((0, t.shape[0]))
-        return WalkerTrace(np.zeros((0, t.shape[0], 2)), z, np.zeros((0, t.shape[0], 2)),
-                           np.zeros((0, 3)))
-    k = rng.choice(paths.num_polylines, count, p=paths.length_m / paths.length_m.sum())
+    k = rng.choice(paths.num_polylines, count, p=paths.length_m / paths.length_m.sum()) if count else np.zeros(0, np.int64)
     plen = paths.length_m[k]
     s_start = rng.uniform(1.0, np.maximum(plen - 1.0, 1.0))
     forward = rng.random(count) < 0.5
     speed = rng.uniform(*speed_mps, count) * (rng.random(count) >= standing_fraction)
+    size = np.tile(np.asarray(size_m, float), (count, 1)) * rng.uniform(0.9, 1.1, (count, 1))
+    if near_m is not None and count:
+        # Nobody who starts farther than the radius plus the path they can cover is kept.
+        start = paths.locate(k, s_start, heading=False)
+        reach = radius_m + speed * t[-1] + 1.0
+        dmin = np.linalg.norm(start[:, None, :] - np.asarray(near_m)[None], axis=-1).min(axis=1)
+        sel = np.flatnonzero(dmin <= reach)
+        k, plen, s_start, forward, speed, size = (x[sel] for x in (k, plen, s_start, forward, speed, size))
+    count = k.shape[0]
+    if count == 0:
+        z = np.zeros((0, T))
+        return WalkerTrace(np.zeros((0, T, 2)), z, np.zeros((0, T, 2)), np.zeros((0, 3)))
     room = np.maximum(np.where(forward, plen - 1.0 - s_start, s_start - 1.0), 0.0)
     # Distance travelled: constant speed, then braking so as to stop after `room` metres.
     brake_d = speed**2 / (2.0 * decel_mps2)
@@ -761,9 +777,12 @@ def simulate_walkers(paths: PolylineSet, per_km: float, speed_mps: Tuple[float, 
     heading = np.where(forward[:, None], h, h + np.pi)
     heading = (heading + np.pi) % (2 * np.pi) - np.pi
     vel = spd[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    sz = np.asarray(size_m, float)
-    size = np.tile(sz, (count, 1)) * rng.uniform(0.9, 1.1, (count, 1))
-    return WalkerTrace(xy, heading, vel, size)
+    out = WalkerTrace(xy, heading, vel, size)
+    if near_m is None:
+        return out
+    close = (np.linalg.norm(xy - np.asarray(near_m)[None], axis=-1) <= radius_m).any(axis=1)
+    sel = np.flatnonzero(close)
+    return WalkerTrace(xy[sel], heading[sel], vel[sel], size[sel])
 
 
 # --------------------------------------------------------------------------------------------
@@ -784,7 +803,7 @@ class SensorParams:
         velocity_std_mps: noise of ``"state"`` velocities.
         sensor_range_m: tracks farther than this from the ego are not observed.
         dropout_at_range: probability that an observation is missing at the edge of the range,
-            falling off with the square of the distance (0 at the ego).
+            falling off with the fourth power of the distance (0 at the ego).
         map_radius_m: map features with a point within this distance of the ego at the current
             step are kept.
     """
@@ -828,7 +847,7 @@ def observe(position_m: NDArrayFloat, heading_rad: NDArrayFloat, velocity_mps: N
     a, t = present.shape
     dist = np.linalg.norm(position_m - position_m[ego_row][None], axis=-1)
     valid = present & (dist <= sensor.sensor_range_m)
-    p_drop = sensor.dropout_at_range * np.clip(dist / sensor.sensor_range_m, 0.0, 1.0) ** 2
+    p_drop = sensor.dropout_at_range * np.clip(dist / sensor.sensor_range_m, 0.0, 1.0) ** 4
     valid &= rng.random((a, t)) >= p_drop
     valid[ego_row] = present[ego_row]
     std = np.full((a, 1, 1), sensor.position_std_m)
