@@ -132,7 +132,7 @@ class ConcurrentTrainer:
         self.ape = ape
         self.deep_optimizer = deep_optimizer
         self.router_optimizer = router_optimizer
-        self.buffer = buffer or FootprintBuffer()
+        self.buffer = buffer if buffer is not None else FootprintBuffer()
         self.router_batch_size = router_batch_size
         self.router_updates_per_step = int(router_updates_per_step)
         self.generator = torch.Generator().manual_seed(seed)
@@ -149,25 +149,35 @@ class ConcurrentTrainer:
             logs.update({f"deep/{k}": float(v.detach()) for k, v in losses.items()})
         return features, cands, logs
 
-    def record(self, batch: Batch, features: Optional[SceneFeatures], candidates: Candidates) -> torch.Tensor:
-        """Step 3: rank the candidates and push them into the buffer. Returns ``[B, E]`` minADE."""
+    def record(self, batch: Batch, features: Optional[SceneFeatures], candidates: Candidates) -> Dict[str, torch.Tensor]:
+        """Step 3: rank the candidates and push them into the buffer.
+
+        Returns this batch's footprints (``features``, ``trajectories``, ``probabilities``,
+        ``min_ade`` ``[B', E]``, only samples with a valid ground-truth step)."""
         gt, valid = ground_truth(batch)
         ade = candidate_min_ade(candidates, gt.float(), valid)
         keep = valid.any(dim=1)
         center = features.center.detach() if features is not None else torch.zeros(ade.shape[0], 1)
+        fresh = {"features": center[keep], "trajectories": candidates.trajectories[keep],
+                 "probabilities": candidates.probabilities[keep], "min_ade": ade[keep]}
         if keep.any():
-            self.buffer.add(self.generator, features=center[keep], trajectories=candidates.trajectories[keep],
-                            probabilities=candidates.probabilities[keep], min_ade=ade[keep])
-        return ade
+            self.buffer.add(self.generator, **fresh)
+        return fresh
 
-    def router_update(self, batch_size: int) -> Dict[str, float]:
-        """Step 4: Bradley–Terry updates of the router on replayed footprints."""
+    def router_update(self, batch_size: int, fresh: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, float]:
+        """Step 4: Bradley–Terry updates of the router.
+
+        Each update's minibatch is this batch's fresh footprints (Algorithm 1 ranks and learns
+        from the current pair) plus ``router_batch_size`` (default: the batch size) footprints
+        replayed uniformly from the buffer (early and late predictions alike)."""
         router = self.ape.router
         if self.router_optimizer is None or not router.trainable or len(self.buffer) == 0:
             return {}
         losses = []
         for _ in range(self.router_updates_per_step):
             mb = self.buffer.sample(self.router_batch_size or batch_size, self.generator)
+            if fresh is not None and fresh["min_ade"].shape[0] > 0:
+                mb = {k: torch.cat([fresh[k].to(v.dtype), v], dim=0) for k, v in mb.items()}
             loss = router.loss(mb["features"], mb["trajectories"], mb["probabilities"], mb["min_ade"])
             self.router_optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -178,8 +188,9 @@ class ConcurrentTrainer:
     def step(self, batch: Batch) -> Dict[str, float]:
         """One full Algorithm-1 step on a batch."""
         features, cands, logs = self.deep_update(batch)
-        ade = self.record(batch, features, cands)
-        logs.update(self.router_update(int(batch["batch_size"])))
+        fresh = self.record(batch, features, cands)
+        logs.update(self.router_update(int(batch["batch_size"]), fresh))
+        ade = fresh["min_ade"]
         best = ade.argmin(dim=1)
         for i, name in enumerate(cands.names):
             logs[f"rank/best_{name}"] = float((best == i).float().mean())

@@ -108,7 +108,7 @@ class WrappedAPE(nn.Module):
         self.feature_fn, self.output_fn, self.model_name = feature_fn, output_fn, name
         self.router_kwargs = dict(router_kwargs or {})
         self.router_lr, self.router_batch_size = float(router_lr), router_batch_size
-        self.buffer = buffer or FootprintBuffer()
+        self.buffer = buffer if buffer is not None else FootprintBuffer()
         self.generator = torch.Generator().manual_seed(seed)
         self.router_optimizer: Optional[torch.optim.Optimizer] = None
         self._captured: Any = None
