@@ -102,7 +102,12 @@ class PolylineEncoder(nn.Module):
     def _points(self, points: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         h = self.pre(points)
         pooled = self._max_pool(h, mask, valid)
-        h = self.post(torch.cat([h, pooled[:, :, None, :].expand_as(h)], dim=-1))
+        # First post layer on cat([point, pooled]) without materialising the concatenation:
+        # W · [h; g] + b = W_h · h + (W_g · g + b), the second term once per polyline.
+        first = self.post[0]
+        H = h.shape[-1]
+        h = F.linear(h, first.weight[:, :H]) + F.linear(pooled, first.weight[:, H:], first.bias)[:, :, None, :]
+        h = self.post[1:](h)
         return self._max_pool(h, mask, valid)
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -336,7 +336,8 @@ def test_observation_noise_dropouts_and_sensor_range():
         ("synthetic:urban?n=0", 0, nullcontext()),
         ("synthetic:urban?seed=1&index=17&steps=91", 1, nullcontext()),
         ("synthetic:nowhere", 0, pytest.raises(UnknownSourceError, match="synthetic:nowhere")),
-        ("synthetic:urban?n=ten", 0, pytest.raises(UnknownSourceError, match=r"n must be an integer.*synthetic:urban\?n=ten")),
+        ("synthetic:urban?n=ten", 0,
+         pytest.raises(UnknownSourceError, match=r"n must be an integer.*synthetic:urban\?n=ten")),
         ("synthetic:urban?n=-2", 0, pytest.raises(UnknownSourceError, match="n must be >= 0")),
         ("synthetic:urban?colour=red", 0, pytest.raises(UnknownSourceError, match="unknown key")),
         ("synthetic:urban?n", 0, pytest.raises(UnknownSourceError, match="malformed")),
@@ -375,3 +376,48 @@ def test_reader_is_registered():
     assert ids == ["urban-000000", "urban-000001"]
     with pytest.raises(UnknownSourceError, match="synthetic:city"):
         list(iter_scenarios("synthetic:city"))
+
+
+# --------------------------------------------------------------------------------------------
+# roads
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("preset", ["urban", "highway"])
+def test_lane_graph_is_connected_and_neighbours_are_a_lane_apart(preset):
+    net = _gen(preset, 0).network
+    lanes = net.lanes
+    ends = lanes.points_m[lanes.offsets[1:] - 1]
+    starts = lanes.points_m[lanes.offsets[:-1]]
+    rows, cols = np.nonzero(net.successors >= 0)
+    succ = net.successors[rows, cols]
+    assert rows.size > 0
+    np.testing.assert_allclose(ends[rows], starts[succ], atol=1e-6)  # successors continue
+    # A lane change maps a position to the same cross-section one lane width away.
+    src = np.flatnonzero(net.left_neighbor >= 0)
+    tgt = net.left_neighbor[src]
+    s = np.random.default_rng(0).uniform(0.0, 1.0, src.size) * lanes.length_m[src]
+    s_to = lanes.transfer(s, src, tgt)
+    a, h = lanes.locate(src, s)
+    b = lanes.locate(tgt, s_to, heading=False)
+    offset = b - a
+    np.testing.assert_allclose(np.linalg.norm(offset, axis=1), net.lane_width_m[src], atol=0.05)
+    left = np.cos(h) * offset[:, 1] - np.sin(h) * offset[:, 0]
+    assert np.all(left > 0)  # the left neighbour is on the left
+    np.testing.assert_allclose(lanes.transfer(s_to, tgt, src), s, atol=1e-6)
+
+
+def test_signals_never_give_two_groups_green_at_once():
+    plan = _gen("urban", 0).network.signals
+    times = np.arange(0.0, 200.0, 0.5)
+    st = plan.states(times)  # [C, T]
+    for j in np.unique(plan.junction):
+        g0 = (st[(plan.junction == j) & (plan.group == 0)] == SignalState.GO).any(axis=0)
+        g1 = (st[(plan.junction == j) & (plan.group == 1)] == SignalState.GO).any(axis=0)
+        assert not (g0 & g1).any()
+        assert g0.any() and g1.any()
+    # Each controlled lane cycles green -> yellow -> red.
+    change = st[:, 1:] != st[:, :-1]
+    pairs = {(int(a), int(b)) for a, b in zip(st[:, :-1][change], st[:, 1:][change])}
+    assert pairs == {(SignalState.GO, SignalState.CAUTION), (SignalState.CAUTION, SignalState.STOP),
+                     (SignalState.STOP, SignalState.GO)}

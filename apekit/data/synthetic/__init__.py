@@ -20,9 +20,13 @@ Scenarios are at 10 Hz by default, 91 steps (11 past including the current one, 
 an 8 s horizon fits), ``current_index`` 10. The random stream of scenario ``index`` depends only
 on ``(preset name, seed, index)``: item 17 is the same whether 20 or 2000 are generated, in
 whichever process. Track z is half the object's height (a box centre on a flat road at z = 0).
-Track ids are the simulator's vehicle numbers; pedestrians start at 100000, cyclists at
-200000. Scenario ids are ``<preset>-<index:06d>`` for seed 0 and ``<preset>-s<seed>-<index:06d>``
-otherwise.
+Track ids are the simulator's vehicle numbers; pedestrians are numbered from 100000, cyclists
+from 200000. Scenario ids are ``<preset>-<index:06d>`` for seed 0 and
+``<preset>-s<seed>-<index:06d>`` otherwise; ``source`` is the reader item naming the scenario
+(``synthetic:urban?seed=0&index=17&steps=91``). :func:`generate` also returns the road network
+and the true vehicle states, for tests and plots.
+
+What each preset draws: :func:`get_preset` ``(name).describe()``.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from apekit.data.synthetic.traffic import (
     simulate_walkers,
     vehicle_poses,
 )
+from apekit.errors import NoEligibleAgentError
 from apekit.typing import NDArrayInt
 
 __all__ = [
@@ -180,7 +185,9 @@ def generate(
     if cand.size == 0:
         cand = np.flatnonzero(trace.active[:, ci])
     if cand.size == 0:
-        raise RuntimeError(f"no vehicle on the network in {scenario_id(p.name, seed, index)}")
+        raise NoEligibleAgentError("no vehicle on the network to be the ego",
+                                   file=spec_string(p.name, seed, index, num_steps, current_index),
+                                   record=scenario_id(p.name, seed, index))
     xy_c = net.lanes.locate(trace.lane[cand, ci], trace.s_m[cand, ci], heading=False)
     ego = int(cand[np.argmin(np.linalg.norm(xy_c - net.focus_m, axis=1))])
 

@@ -3,18 +3,24 @@
 The presets are meant to differ the way real datasets differ (road layout, speeds, manoeuvre
 mix, agent mix, sensor noise and how velocity is measured), so that a model trained on one is
 out of distribution on another. Their values describe plausible traffic; they are not tuned to
-make any predictor look good or bad. ``describe()`` prints every parameter a preset draws.
+make any predictor look good or bad. ``Preset.describe()`` lists every parameter a preset
+draws.
 
-- ``urban``: a signalised city grid, desired speeds ~ N(12, 2) m/s, frequent turns at
-  junctions, stop-and-go at red lights, rare lane changes, some trucks, pedestrians on the
-  sidewalks and cyclists on bike lanes; velocity reported by the tracker (true + noise).
-- ``highway``: a curving divided multi-lane road with ramps, desired speeds ~ N(28, 3) m/s,
-  frequent lane changes, 12 % trucks, no pedestrians; velocity from finite differences of
-  the noisy positions, a longer sensor range with more dropouts at its edge.
+- ``urban``: a 3-4 x 3-4 grid of signalised 4-way junctions (blocks 60-120 m, 1-2 lanes per
+  direction, bike lanes, crosswalks); desired speeds N(12, 2) m/s clipped to [5, 17]; turns
+  with probability 0.35 at each junction; 0.3 lane changes per vehicle-minute; 3 % trucks;
+  pedestrians (8 per km of sidewalk) and cyclists (3 per km of bike lane); fixed-time
+  two-phase signals, so many vehicles stand in queues; 8 s of burn-in so the recorded window
+  starts with settled queues. Sensor: 0.1 m position noise, velocity from the tracker (true
+  + 0.15 m/s noise), 70 m range.
+- ``highway``: a 1-1.2 km divided road, curve radii >= 500 m, 2-4 lanes per direction, on-ramps
+  with a merge lane and off-ramps (each with probability 0.6 per carriageway); desired speeds
+  N(28, 3) m/s clipped to [20, 36]; off-ramp taken with probability 0.15; 1 lane change per
+  vehicle-minute; 12 % trucks; no pedestrians. Sensor: 0.15 m position noise, velocity from
+  central differences of the noisy positions, 110 m range with more dropouts at its edge.
 - ``urban_lht``: ``urban`` mirrored into left-hand traffic (a right turn now crosses oncoming
   traffic), otherwise drawn exactly like ``urban``.
 """
-
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -54,8 +60,11 @@ class Preset:
     def describe(self) -> str:
         """Every parameter this preset draws, one per line, grouped by part."""
         network = "urban grid" if isinstance(self.roads, UrbanGridParams) else "highway"
+        t = self.traffic
         lines = [f"{self.name}: {self.summary}",
                  f"  traffic side: {'left' if self.left_hand_traffic else 'right'}",
+                 f"  desired speed: N({t.speed_mean_mps:g}, {t.speed_std_mps:g}) m/s clipped to "
+                 f"[{t.speed_range_mps[0]:g}, {t.speed_range_mps[1]:g}] (trucks x{t.truck_speed_factor:g})",
                  f"  tracks to predict: up to {self.max_tracks_to_predict} moving vehicles "
                  f"valid over the whole window within {self.predict_radius_m:g} m of the ego",
                  f"  roads ({network}):"]
@@ -67,16 +76,25 @@ class Preset:
         return "\n".join(lines)
 
 
-def _fmt(value) -> str:
+#: How a ``(low, high)`` field is used where it is not a uniform draw.
+_RANGE_NOTES = {
+    "speed_range_mps": "desired speeds clipped to this range",
+    "nodes_per_side": "integer, uniform",
+    "lanes_per_direction": "integer, uniform",
+    "curve_count": "integer, uniform",
+}
+
+
+def _fmt(name: str, value) -> str:
     if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value):
-        return f"{value[0]:g} .. {value[1]:g} (uniform)"
+        return f"{value[0]:g} .. {value[1]:g} ({_RANGE_NOTES.get(name, 'uniform')})"
     if isinstance(value, float):
         return f"{value:g}"
     return str(value)
 
 
 def _describe_fields(obj) -> List[str]:
-    return [f"    {f.name}: {_fmt(getattr(obj, f.name))}" for f in fields(obj)]
+    return [f"    {f.name}: {_fmt(f.name, getattr(obj, f.name))}" for f in fields(obj)]
 
 
 URBAN = Preset(

@@ -15,14 +15,20 @@ Two generators:
   connector lanes (cubic Béziers fitted to the lane end tangents, close to circular arcs),
   road-edge corner curves, crosswalks and a two-phase signal plan. Left turns come from the
   leftmost lane, right turns from the kerb lane.
-- :func:`build_highway`: a long, gently curving divided road (curvature integrated from a few
-  smooth bumps, radii >= a few hundred metres), 2-4 lanes per direction, a median, and per
+- :func:`build_highway`: a 1-1.2 km, gently curving divided road (curvature integrated from a
+  few smooth bumps, radius >= ``min_radius_m``), 2-4 lanes per direction, a median, and per
   carriageway an optional on-ramp feeding an auxiliary lane that ends (vehicles must merge) and
-  an optional off-ramp diverging from the kerb lane.
+  an optional off-ramp diverging from the kerb lane. Ramps follow the road's curve at a
+  lateral distance growing quadratically to ~15-30 m, and never cross each other.
 
-Polylines are sampled every ``spacing_m`` (default 0.5 m). Lanes of one road section share
-their sampling, so a position on a lane maps to the same cross-section on its neighbour
-(:meth:`PolylineSet.transfer`), which is how lane changes move between lanes.
+Lane centre lines are sampled every ``spacing_m`` (0.5 m), road lines, edges and bike lanes
+every ``feature_spacing_m`` (1 m). Lanes of one road section share their sampling, so a position
+on a lane maps to the same cross-section on its neighbour (:meth:`PolylineSet.transfer`),
+which is how lane changes move between lanes. Map feature types are UniTraj's codes
+(:class:`~apekit.data.schema.MapFeatureType`): ``LANE_SURFACE_STREET`` / ``LANE_FREEWAY`` /
+``LANE_BIKE_LANE``, broken single white lines between same-direction lanes, a solid double
+yellow centre line (city) or solid single yellow inner line (highway), solid white edge lines,
+``ROAD_EDGE_BOUNDARY`` kerbs, ``ROAD_EDGE_MEDIAN`` and ``CROSSWALK`` polygons.
 """
 
 from __future__ import annotations
@@ -891,7 +897,7 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
         else:
             s_off = s_on
         breaks = sorted({0, npts - 1, idx_at(s_on), idx_at(s_aux_end), idx_at(s_off)})
-        i_on, i_aux_end, i_off = idx_at(s_on), idx_at(s_aux_end), idx_at(s_off)
+        i_on, i_off = idx_at(s_on), idx_at(s_off)
         prev_rows: Optional[np.ndarray] = None  # kerb-first lane rows of the previous section
         for a, b in zip(breaks[:-1], breaks[1:]):
             aux = has_on and a == i_on
@@ -924,7 +930,8 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
             outer = median / 2 + n * w
             if aux:
                 line_offs += [outer, outer + w + p.shoulder_m]
-                line_types += [MapFeatureType.ROAD_LINE_BROKEN_SINGLE_WHITE, MapFeatureType.ROAD_EDGE_BOUNDARY]
+                line_types += [MapFeatureType.ROAD_LINE_BROKEN_SINGLE_WHITE,
+                               MapFeatureType.ROAD_EDGE_BOUNDARY]
             else:
                 line_offs += [outer, outer + p.shoulder_m]
                 line_types += [MapFeatureType.ROAD_LINE_SOLID_SINGLE_WHITE, MapFeatureType.ROAD_EDGE_BOUNDARY]
@@ -933,8 +940,8 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
                                                start=np.full(m, a), stop=np.full(m, b)))
             feat_types.extend(line_types)
 
-    lanes0 = PolylineSet.from_points(np.concatenate(lane_pts), np.concatenate(lane_counts))
-    n_main = lanes0.num_polylines
+    main_pts, main_counts = np.concatenate(lane_pts), np.concatenate(lane_counts)
+    n_main = main_counts.shape[0]
     # Ramps follow the road's curve at a growing lateral distance: the offset from the
     # reference is the lane's plus D (1 - u)^2 before an aux lane (u from 0 to 1 along the
     # ramp), plus D u^2 after a diverge, so they meet the lane tangentially and leave the road
@@ -961,8 +968,8 @@ def build_highway(params: HighwayParams, rng: np.random.Generator) -> RoadNetwor
         ramp_rows.append((kind, r))
     r_pts = np.concatenate(r_parts) if r_parts else np.zeros((0, 2))
     r_cnt = np.array([len(x) for x in r_parts], np.int64)
-    lanes = PolylineSet.from_points(np.concatenate([lanes0.points_m, r_pts]),
-                                    np.concatenate([lanes0.counts, r_cnt]))
+    lanes = PolylineSet.from_points(np.concatenate([main_pts, r_pts]),
+                                    np.concatenate([main_counts, r_cnt]))
     L = lanes.num_polylines
     turn = np.asarray(lane_turn + [0] * len(ramp_rows), np.int64)
     for j, (kind, r) in enumerate(ramp_rows):

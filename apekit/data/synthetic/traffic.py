@@ -1,34 +1,52 @@
 """Lane-following traffic on a :class:`~apekit.data.synthetic.roads.RoadNetwork`, and its
-observation by a noisy sensor.
+observation by a noisy sensor. Metres, seconds, m/s throughout.
 
 Vehicles (:func:`simulate_vehicles`):
 
-- state per vehicle: current lane, arc length ``s`` along it (metres), speed, lateral offset
-  from the lane centre line (metres, left positive) and a two-lane route horizon;
-- longitudinal control: the Intelligent Driver Model (Treiber et al.) with per-vehicle desired
-  speed, time headway, minimum gap, acceleration and comfortable deceleration. The leader is the
-  next vehicle on the same lane, else the first vehicle on the next two lanes of the route.
-  Red and yellow signals, the end of a merge lane and a permissive left turn with oncoming
-  traffic closer than ``left_turn_gap_s`` act as a standing obstacle at the lane end, unless
-  the vehicle can no longer stop at ``1.5 ×`` its comfortable deceleration. The desired speed is
-  capped by curvature (``lateral_accel_mps2``) on the current lane and, with a comfortable
-  braking distance, on the next one;
-- routing: at the end of a lane the vehicle moves to a successor; at a fork each turning
-  successor (left, right, off-ramp) is taken with probability ``turn_probability`` shared out
-  among them, the straight one otherwise;
-- lane changes at ``lane_change_rate_per_min`` (several times that when the leader is slower
-  than the desired speed), only with a gap ahead and behind on the target lane; mandatory off a
-  merge lane. The vehicle switches lane at once and its lateral offset decays smoothly
-  (``3u² − 2u³``) over ``lane_change_duration_s``;
-- all per-step work is vectorised over vehicles; the loop is over time steps only.
+- state: current lane, arc length ``s`` along it, speed, lateral offset from the lane centre
+  line (left positive) and a route horizon of the next two lanes. All per-step work is
+  vectorised over vehicles (one ``argsort`` along a global lane axis finds every vehicle's
+  leader); the Python loop is over time steps only;
+- placement: free flow at ``density_veh_per_km`` on every road lane (bumper gaps of at least a
+  standstill gap plus ~0.6 s at the mean speed, the rest exponential); lanes held at a red light
+  start with the queue that ``inflow_veh_per_h`` built over the red time so far. New vehicles
+  enter at the lanes where the network begins (a Poisson stream, 1 s minimum headway; on-ramps
+  a fraction ``ramp_inflow_fraction`` of it) and leave at dead ends. ``burn_in_s`` seconds are
+  simulated (in steps of <= 0.8 s) before the first recorded step;
+- longitudinal control: the Intelligent Driver Model (Treiber, Hennecke and Helbing 2000) with
+  per-vehicle desired speed, time headway, minimum gap, acceleration and comfortable
+  deceleration. The leader is the next vehicle on the lane, else the first one on the next two
+  lanes of the route (or, at a fork, one that just took another branch). A standing obstacle
+  at the lane end (a yellow or red signal, the end of a merge lane, a permissive crossing turn
+  with oncoming traffic closer than ``left_turn_gap_s`` or already in the junction, a junction
+  exit with no room) is braked for at the deceleration that stops before it, unless the vehicle
+  can no longer stop at 1.5x its comfortable deceleration (it then goes on). Vehicles about to
+  merge into a lane that several lanes feed yield to whoever is nearer the merge point. The
+  desired speed is capped by curvature (``sqrt(lateral_accel_mps2 / curvature)``) on the
+  current lane and, within a comfortable braking distance, on the next one;
+- routing: at a fork each turning successor (left, right, off-ramp) is taken with probability
+  ``turn_probability`` shared out among them, the straight one otherwise;
+- lane changes at ``lane_change_rate_per_min`` (5x while stuck behind a leader more than
+  3 m/s below the desired speed), only with room ahead and behind on the target lane, never
+  onto a junction connector or into the first 30 m of a lane that junction connectors or
+  several lanes feed; mandatory off a merge lane. The vehicle switches lane at once and its
+  lateral offset decays as ``1 - (3u^2 - 2u^3)`` over ``lane_change_duration_s``;
+- time: the dynamics advance in 0.3 s steps over the recorded window (IDM with a ballistic
+  update); the 0.1 s states between them are the exact interpolation of those constant-
+  acceleration steps along the lane.
 
 Pedestrians and cyclists (:func:`simulate_walkers`) move at a constant speed along sidewalks and
-bike lanes and brake to a halt before the end of their path (they do not interact).
+bike lanes and brake to a halt 1 m before the end of their path; they do not interact with
+vehicles.
 
 The sensor (:func:`observe`) sees tracks within ``sensor_range_m`` of the ego vehicle, drops
-single observations more often the farther a track is, adds Gaussian noise to positions and
-headings and reports velocity either as finite differences of the noisy positions or as the
-true velocity plus noise.
+single observations with a probability growing with the fourth power of the distance, adds
+Gaussian noise to positions and headings and reports velocity either as central differences of
+the noisy positions or as the true velocity plus noise.
+
+Known simplifications: no conflict handling between crossing paths other than the signals and
+the permissive-turn rule (a vehicle that runs a yellow light is not yielded to); merging at
+junction exits only looks one lane back; walkers ignore vehicles.
 """
 
 from __future__ import annotations
@@ -142,6 +160,7 @@ class _Lanes:
     ends: NDArrayBool  # merge lane that ends (a standing obstacle at its end)
     junction: NDArrayBool
     into_junction: NDArrayBool  # some successor is a junction connector
+    merged_start: NDArrayFloat  # no lane change ends closer than this to a merged lane's start
     crossing: NDArrayBool  # the turn that crosses oncoming traffic
     siblings: NDArrayInt  # [L + 1, G] other lanes feeding this lane's only successor
     has_sib: NDArrayBool
@@ -203,6 +222,11 @@ def _lane_tables(net: RoadNetwork, p: TrafficParams) -> _Lanes:
     is_source = np.zeros(L + 1, bool)
     is_source[source] = True
     into_j = (has & net.is_junction[np.maximum(succ, 0)]).any(axis=1)
+    # Lanes fed by several lanes, or by a junction connector: vehicles arriving there are not
+    # found by the follower search of a lane change, so none ends in their first 30 m.
+    from_junction = np.zeros(L, bool)
+    from_junction[to[net.is_junction[rows]]] = True
+    merged_start = np.where((n_pred >= 2) | from_junction, 30.0, 0.0)
     return _Lanes(
         L=L,
         length=_pad(net.lanes.length_m, 1e9, L),
@@ -216,6 +240,7 @@ def _lane_tables(net: RoadNetwork, p: TrafficParams) -> _Lanes:
         ends=_pad(net.lane_ends, False, L),
         junction=_pad(net.is_junction, False, L),
         into_junction=_pad(into_j, False, L),
+        merged_start=_pad(merged_start, 0.0, L),
         crossing=_pad(crossing, False, L),
         siblings=_pad(sib, L, L),
         has_sib=_pad((sib < L).any(axis=1), False, L),
@@ -556,11 +581,13 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
             foll_pos = np.where(fo < n, s[fo], s[fo_prev] - lt.length[lt.single_pred[tg]])
             fo = np.where(fo < n, fo, fo_prev)
             vc = v[ci]
+            st_ = st_ + ds[ci]  # where it will be, as the others already moved this step
             g_lead = lead_pos - st_ - half[la] - half[ci]
             ok &= g_lead > s0[ci] + 0.5 * vc + np.maximum(vc - v[la], 0.0) * 1.5
             vf = v[fo]
             g_foll = np.where(fo < n, st_ - foll_pos - half[fo] - half[ci], big)
             ok &= g_foll > s0[fo] + 0.8 * vf + np.maximum(vf - vc, 0.0) * 2.0
+            ok &= st_ >= lt.merged_start[tg]
             ci, tg, st_ = ci[ok], tg[ok], st_[ok]
             if ci.size:
                 wsum = 0.5 * (lt.width[lane[ci]] + lt.width[tg])
@@ -568,7 +595,7 @@ def simulate_vehicles(net: RoadNetwork, p: TrafficParams, rng: np.random.Generat
                 d[ci] = d0[ci]
                 progress[ci] = 0.0
                 lane[ci] = tg
-                s[ci] = st_ + ds[ci]
+                s[ci] = st_
                 nxt[ci] = _choose(lt, tg, rng.random(ci.size))
                 nxt2[ci] = _choose(lt, nxt[ci], rng.random(ci.size))
 
@@ -743,7 +770,8 @@ def simulate_walkers(paths: PolylineSet, per_km: float, speed_mps: Tuple[float, 
     T = t.shape[0]
     total_km = paths.length_m.sum() / 1000.0 if paths.num_polylines else 0.0
     count = int(rng.poisson(per_km * total_km)) if total_km > 0 else 0
-    k = rng.choice(paths.num_polylines, count, p=paths.length_m / paths.length_m.sum()) if count else np.zeros(0, np.int64)
+    k = (rng.choice(paths.num_polylines, count, p=paths.length_m / paths.length_m.sum())
+         if count else np.zeros(0, np.int64))
     plen = paths.length_m[k]
     s_start = rng.uniform(1.0, np.maximum(plen - 1.0, 1.0))
     forward = rng.random(count) < 0.5
