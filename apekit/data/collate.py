@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from apekit.data.config import BuilderConfig
+from apekit.data.memory import reuse_freed_memory
 from apekit.data.schema import NUM_MAP_FEATURE_TYPES, ObjectType
 from apekit.data.store import SampleStore
 
@@ -31,6 +32,7 @@ def _rotate(x: np.ndarray, y: np.ndarray, cos: np.ndarray, sin: np.ndarray):
 
 def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -> Dict[str, Any]:
     """The ``input_dict`` of a batch as numpy arrays (and lists of strings)."""
+    reuse_freed_memory()
     a = store.arrays
     ids = np.asarray(ids, dtype=np.int64)
     B = ids.shape[0]

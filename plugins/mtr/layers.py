@@ -165,11 +165,21 @@ def knn_neighbors(positions: torch.Tensor, valid: torch.Tensor, k: int) -> Tuple
     return index, neighbor_valid
 
 
+#: Bytes of gathered neighbour keys (or values) per block of :class:`_LocalAttention`. Blocks
+#: this small are served from the allocator's free lists; one [B·H·S, K, dh] tensor at MTR's size
+#: (436 MB at B = 32) is a fresh mmap each time, and its page faults cost more than the maths.
+LOCAL_ATTENTION_BLOCK_BYTES = 8 * 2**20
+
+
 class _LocalAttention(torch.autograd.Function):
-    """Local attention with a hand-written backward that saves only the per-head q, k, v
-    ([B·H·S, dh] each), the gather rows and the attention weights [B·H·S, K]; the gathered
-    [B·H·S, K, dh] neighbour keys/values are fetched again in backward instead of being stored.
-    Gradients of the gathers are ``scatter_add`` (deterministic on CPU)."""
+    """Local attention over gathered neighbours with a hand-written backward.
+
+    Works on per-head rows (``[B·H·S, dh]``) in blocks of rows, so the gathered neighbour
+    keys/values ``[rows, K, dh]`` exist one block at a time (blocking only bounds temporaries; every
+    block is one batched gather + ``bmm``). Saved for backward: per-head q, k, v, the gather rows
+    and the attention weights ``[B·H·S, K]``; neighbours are gathered again in backward.
+    Gradients of the gathers are ``index_add_`` (deterministic on CPU).
+    """
 
     @staticmethod
     def forward(ctx, q, k, v, index, neighbor_valid, num_heads):  # type: ignore[override]
@@ -177,44 +187,57 @@ class _LocalAttention(torch.autograd.Function):
         K = index.shape[-1]
         H = num_heads
         dh = D // H
+        N = B * H * S
         scale = dh**-0.5
 
         def per_head(t: torch.Tensor) -> torch.Tensor:
-            return t.reshape(B, S, H, dh).transpose(1, 2).reshape(B * H * S, dh)
+            return t.reshape(B, S, H, dh).transpose(1, 2).reshape(N, dh)
 
         qh, kh, vh = per_head(q), per_head(k), per_head(v)
         offsets = (torch.arange(B * H, device=q.device) * S).view(B, H, 1, 1)
-        rows = (index[:, None] + offsets).reshape(-1)  # [B*H*S*K] rows of kh / vh
-        keep = neighbor_valid[:, None].expand(B, H, S, K).reshape(B * H * S, K)
-        k_nb = kh.index_select(0, rows).view(B * H * S, K, dh)
-        scores = torch.bmm(k_nb, qh.unsqueeze(-1)).squeeze(-1) * scale  # [BHS, K]
-        del k_nb
-        scores = scores.masked_fill(~keep, torch.finfo(scores.dtype).min)
-        attn = scores.softmax(dim=-1) * keep.any(dim=-1, keepdim=True).to(scores.dtype)
-        v_nb = vh.index_select(0, rows).view(B * H * S, K, dh)
-        out = torch.bmm(attn.unsqueeze(1), v_nb).squeeze(1)  # [BHS, dh]
+        rows = (index[:, None] + offsets).reshape(N, K)  # rows of kh / vh
+        keep = neighbor_valid[:, None].expand(B, H, S, K).reshape(N, K)
+        scores = torch.empty(N, K, dtype=q.dtype, device=q.device)
+        out = torch.empty(N, dh, dtype=q.dtype, device=q.device)
+        step = max(1, LOCAL_ATTENTION_BLOCK_BYTES // (K * dh * q.element_size()))
+        for a in range(0, N, step):  # blocks of rows, not of agents/polylines
+            r = rows[a : a + step].reshape(-1)
+            k_nb = kh.index_select(0, r).view(-1, K, dh)
+            scores[a : a + step] = torch.bmm(k_nb, qh[a : a + step].unsqueeze(-1)).squeeze(-1)
+        scores.mul_(scale).masked_fill_(~keep, torch.finfo(scores.dtype).min)
+        attn = scores.softmax(dim=-1).mul_(keep.any(dim=-1, keepdim=True).to(scores.dtype))
+        for a in range(0, N, step):
+            r = rows[a : a + step].reshape(-1)
+            v_nb = vh.index_select(0, r).view(-1, K, dh)
+            out[a : a + step] = torch.bmm(attn[a : a + step].unsqueeze(1), v_nb).squeeze(1)
         ctx.save_for_backward(qh, kh, vh, rows, attn)
-        ctx.dims = (B, S, H, dh, K, scale)
+        ctx.dims = (B, S, H, dh, K, scale, step)
         return out.view(B, H, S, dh).transpose(1, 2).reshape(B, S, D)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
         qh, kh, vh, rows, attn = ctx.saved_tensors
-        B, S, H, dh, K, scale = ctx.dims
+        B, S, H, dh, K, scale, step = ctx.dims
         N = B * H * S
         g = grad_out.reshape(B, S, H, dh).transpose(1, 2).reshape(N, dh)
-        expanded_rows = rows[:, None].expand(-1, dh)
-
-        v_nb = vh.index_select(0, rows).view(N, K, dh)
-        d_attn = torch.bmm(v_nb, g.unsqueeze(-1)).squeeze(-1)  # [N, K]
-        del v_nb
-        d_v = torch.zeros_like(vh).scatter_add_(0, expanded_rows, (attn.unsqueeze(-1) * g.unsqueeze(1)).view(-1, dh))
+        d_attn = torch.empty_like(attn)
+        d_v = torch.zeros_like(vh)
+        for a in range(0, N, step):
+            r = rows[a : a + step].reshape(-1)
+            v_nb = vh.index_select(0, r).view(-1, K, dh)
+            g_blk = g[a : a + step]
+            d_attn[a : a + step] = torch.bmm(v_nb, g_blk.unsqueeze(-1)).squeeze(-1)
+            d_v.index_add_(0, r, (attn[a : a + step].unsqueeze(-1) * g_blk.unsqueeze(1)).view(-1, dh))
         d_scores = attn * (d_attn - (attn * d_attn).sum(dim=-1, keepdim=True)) * scale
-        k_nb = kh.index_select(0, rows).view(N, K, dh)
-        d_q = torch.bmm(d_scores.unsqueeze(1), k_nb).squeeze(1)
-        del k_nb
-        d_k = torch.zeros_like(kh).scatter_add_(0, expanded_rows, (d_scores.unsqueeze(-1) * qh.unsqueeze(1)).view(-1, dh))
+        d_q = torch.empty_like(qh)
+        d_k = torch.zeros_like(kh)
+        for a in range(0, N, step):
+            r = rows[a : a + step].reshape(-1)
+            k_nb = kh.index_select(0, r).view(-1, K, dh)
+            ds_blk = d_scores[a : a + step]
+            d_q[a : a + step] = torch.bmm(ds_blk.unsqueeze(1), k_nb).squeeze(1)
+            d_k.index_add_(0, r, (ds_blk.unsqueeze(-1) * qh[a : a + step].unsqueeze(1)).view(-1, dh))
 
         def back(t: torch.Tensor) -> torch.Tensor:
             return t.view(B, H, S, dh).transpose(1, 2).reshape(B, S, H * dh)
