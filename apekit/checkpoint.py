@@ -79,3 +79,45 @@ def expert_from_state(payload: Dict[str, Any], *, source: str = "<memory>"):
 def load_expert(path: Union[str, Path]):
     """Load a checkpoint written by :func:`save_expert` (``weights_only=True``)."""
     return expert_from_state(safe_load(path), source=str(path))
+
+
+APE_FORMAT = "apekit-ape/1"
+
+
+def ape_state(ape) -> Dict[str, Any]:
+    """Checkpoint payload of an APE: every deep expert (name, config, weights), the rule experts
+    (name, config) and the router (name, config, weights). All plain, ``weights_only``-safe."""
+    router = ape.router
+    return {
+        "format": APE_FORMAT,
+        "deep_experts": [expert_state(e) for e in ape.deep_experts],
+        "rule_experts": [{"name": r.name, "config": dict(r.get_config())} for r in ape.rule_experts],
+        "router": {"name": router.name, "config": dict(router.get_config()), "state_dict": router.state_dict()},
+    }
+
+
+def save_ape(ape, path: Union[str, Path]) -> Path:
+    """Save an APE (deep experts, rule experts, router) atomically."""
+    return atomic_save(ape_state(ape), path)
+
+
+def load_ape(path: Union[str, Path]):
+    """Rebuild an APE saved by :func:`save_ape` through the registry (``weights_only=True``).
+
+    Routers whose configuration holds other models (the bootstrap router's members) are not
+    saved this way; save their members with :func:`save_expert`."""
+    from apekit.ensemble import APE
+    from apekit.registry import create_expert, create_router
+
+    payload = safe_load(path)
+    if not isinstance(payload, dict) or payload.get("format") != APE_FORMAT:
+        raise CheckpointError(f"{path} is not an apekit APE checkpoint ({APE_FORMAT})")
+    deep = [expert_from_state(p, source=str(path)) for p in payload["deep_experts"]]
+    rules = [create_expert(r["name"], **r["config"]) for r in payload["rule_experts"]]
+    r = payload["router"]
+    router = create_router(r["name"], **r["config"])
+    try:
+        router.load_state_dict(r["state_dict"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: router weights do not match {r['name']!r}: {err}") from err
+    return APE(deep + rules, router)

@@ -4,6 +4,8 @@
     apekit data inspect PATH [--json]    what a source holds, scenario by scenario
     apekit data build PATH [...]         build (or refresh) the sample cache of a source
     apekit bench [--experts ..] [...]    the paper's cross-domain table (see apekit bench --help)
+    apekit ablate ood-mix|horizon        Perf Gain vs OOD share / vs horizon: CSV + PNG
+    apekit viz                           routed predictions over the map, PNG
 
 Errors in the input print one line naming the file and exit with status 2; ``--debug`` shows
 the traceback.
@@ -158,9 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _bench(sub) -> None:
-    from apekit.bench.cli import add_bench_command
+    from apekit.bench.cli import add_ablate_command, add_bench_command, add_viz_command
 
     add_bench_command(sub)
+    add_ablate_command(sub)
+    add_viz_command(sub)
 
 
 #: Functions ``register(subparsers)`` adding more commands.

@@ -5,6 +5,40 @@ from __future__ import annotations
 import argparse
 
 
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    """Arguments shared by bench, ablate and viz (what to train and test)."""
+    p.add_argument("--experts", default="mtr,constvel", help="registered expert names (default mtr,constvel)")
+    p.add_argument("--train", help="training source (ScenarioNet dir, WOMD TFRecords, AV2 dir, synthetic:<preset>)")
+    p.add_argument("--test", nargs="*", default=[], help="zero-shot test sources")
+    p.add_argument("--config", help="JSON file overriding any BenchConfig field")
+    p.add_argument("--out", help="output directory")
+    p.add_argument("--quick", action="store_true", help="small data and few epochs (about 2 minutes)")
+    p.add_argument("--epochs", type=int, help="training epochs")
+    p.add_argument("--seed", type=int, help="global seed")
+    p.add_argument("--convention", choices=("waymo", "av2"), help="metric convention (default waymo)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def add_ablate_command(sub) -> None:
+    p = sub.add_parser("ablate", help="the paper's ablations: Perf Gain vs OOD share of the test set, or vs horizon",
+                       description="Train as `apekit bench` does (one direction: --train, OOD = first --test; "
+                                   "default synthetic urban → highway), then write the curve as CSV and PNG.")
+    p.add_argument("kind", choices=("ood-mix", "horizon"))
+    _add_run_args(p)
+    p.set_defaults(func=run_ablate_command, router="learned", both_ways=False)
+
+
+def add_viz_command(sub) -> None:
+    p = sub.add_parser("viz", help="draw routed predictions over the map (cases the deep expert wins and cases "
+                                   "the rule expert wins), PNG",
+                       description="Train as `apekit bench` does (one direction) or load --checkpoint (saved by "
+                                   "`apekit bench --out`), then draw test samples of every test domain.")
+    _add_run_args(p)
+    p.add_argument("--checkpoint", help="an APE checkpoint (ape-<expert>-<train>.pt from apekit bench --out)")
+    p.add_argument("--cases", type=int, default=3, help="cases per kind (default 3)")
+    p.set_defaults(func=run_viz_command, router="learned", both_ways=False)
+
+
 def add_bench_command(sub) -> None:
     p = sub.add_parser(
         "bench",
@@ -13,25 +47,14 @@ def add_bench_command(sub) -> None:
                     "distribution (held-out split) and zero-shot on each --test. With no data arguments: the "
                     "embedded synthetic urban and highway domains, both ways.",
     )
-    p.add_argument("--experts", default="mtr,constvel", help="registered expert names (default mtr,constvel)")
+    _add_run_args(p)
     p.add_argument("--router", default="learned", help="routers: learned, bootstrap or both comma-separated")
-    p.add_argument("--train", help="training source (ScenarioNet dir, WOMD TFRecords, AV2 dir, synthetic:<preset>)")
-    p.add_argument("--test", nargs="*", default=[], help="zero-shot test sources")
     p.add_argument("--both-ways", action="store_true", help="also train on the first --test and test on --train")
-    p.add_argument("--config", help="JSON file overriding any BenchConfig field")
-    p.add_argument("--out", help="directory for results.json / .csv / .md")
-    p.add_argument("--quick", action="store_true", help="small data and few epochs (about 2 minutes)")
-    p.add_argument("--epochs", type=int, help="training epochs")
-    p.add_argument("--seed", type=int, help="global seed")
-    p.add_argument("--convention", choices=("waymo", "av2"), help="metric convention (default waymo)")
-    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=run_bench_command)
 
 
-def run_bench_command(args: argparse.Namespace) -> int:
+def _config_from_args(args: argparse.Namespace, *, one_direction: bool = False):
     from apekit.bench.config import BenchConfig
-    from apekit.bench.report import render, write_outputs
-    from apekit.bench.runner import run_bench
 
     cfg = BenchConfig.quick() if args.quick else BenchConfig()
     if args.config:
@@ -48,9 +71,96 @@ def run_bench_command(args: argparse.Namespace) -> int:
     bad = [r for r in changes["routers"] if r not in ("learned", "bootstrap")]
     if bad:
         raise ValueError(f"--router accepts learned and bootstrap, not {bad}")
-    cfg = cfg.replace(**changes)
+    if one_direction and not args.train:
+        n = cfg.synthetic_scenarios
+        changes.update(train=f"synthetic:urban?n={n}&seed={cfg.seed}",
+                       test=[f"synthetic:highway?n={n}&seed={cfg.seed}"], both_ways=False)
+    return cfg.replace(**changes)
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    from apekit.bench.report import render, write_outputs
+    from apekit.bench.runner import run_bench
+
+    cfg = _config_from_args(args)
     result = run_bench(cfg, progress=not args.no_progress)
     print(render(result))
     for path in write_outputs(result, args.out):
         print(f"wrote {path}")
+    if args.out:
+        from pathlib import Path
+
+        from apekit.checkpoint import save_ape
+
+        for direction in result.directions:
+            for deep, ape in direction.apes.items():
+                path = save_ape(ape, Path(args.out) / f"ape-{deep}-{direction.source}.pt")
+                print(f"wrote {path}")
+    return 0
+
+
+def run_ablate_command(args: argparse.Namespace) -> int:
+    import csv
+    from pathlib import Path
+
+    from apekit.bench.ablations import horizon_curve, ood_mix_curve, plot_curve
+    from apekit.bench.runner import run_bench
+
+    cfg = _config_from_args(args, one_direction=True)
+    if not cfg.test:
+        raise ValueError("apekit ablate needs an out-of-distribution --test source")
+    result = run_bench(cfg, progress=not args.no_progress)
+    direction = result.directions[0]
+    out = Path(args.out or "apekit-ablate")
+    out.mkdir(parents=True, exist_ok=True)
+    for deep in direction.apes:
+        tests = [t for (d, t) in direction.collected if d == deep]
+        source, target = direction.source, next(t for t in tests if t != direction.source)
+        if args.kind == "ood-mix":
+            rows = ood_mix_curve(direction.collected[(deep, source)], direction.collected[(deep, target)],
+                                 router="learned", deep=deep, seed=cfg.seed)
+            x, xlabel = "ood_share", f"share of OOD ({target}) samples in the test set"
+        else:
+            rows = horizon_curve(direction.collected[(deep, target)], router="learned", deep=deep)
+            x, xlabel = "horizon_steps", f"prediction horizon (steps of {direction.collected[(deep, target)].dt_s} s)"
+        stem = out / f"{args.kind}-{deep}-{source}-to-{target}"
+        with open(f"{stem}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        plot_curve(rows, x, ["gain_minADE", "gain_minFDE"], f"{stem}.png",
+                   title=f"APE ({deep}) vs {deep}: trained on {source}, OOD {target}", xlabel=xlabel)
+        for r in rows:
+            print("  ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
+        print(f"wrote {stem}.csv and {stem}.png")
+    return 0
+
+
+def run_viz_command(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from apekit.bench.runner import run_bench, split_domain
+    from apekit.bench.viz import draw_cases
+    from apekit.checkpoint import load_ape
+    from apekit.data.config import builder_config
+
+    cfg = _config_from_args(args, one_direction=True)
+    out = Path(args.out or "apekit-viz")
+    out.mkdir(parents=True, exist_ok=True)
+    if args.checkpoint:
+        ape = load_ape(args.checkpoint)
+        builder = builder_config(cfg.builder_preset)
+        sets = {}
+        for src in [cfg.train] + list(cfg.test):
+            dom = split_domain(src, builder, cfg, progress=not args.no_progress)
+            sets[dom.name] = dom.test
+        pairs = [("model", ape, sets)]
+    else:
+        direction = run_bench(cfg, progress=not args.no_progress).directions[0]
+        pairs = [(deep, ape, direction.test_sets) for deep, ape in direction.apes.items()]
+    for deep, ape, sets in pairs:
+        for name, ds in sets.items():
+            path = out / f"cases-{deep}-{name}.png"
+            draw_cases(ape, ds, str(path), per_kind=args.cases, title=f"APE ({deep}) on {name}")
+            print(f"wrote {path}")
     return 0

@@ -44,6 +44,19 @@ class Domain:
 
 
 @dataclass
+class DirectionResult:
+    """One training direction: table rows, routing diagnostics, the trained ensembles and the
+    per-sample evaluation arrays (keyed by ``(deep expert, test domain)``) for ablations/pictures."""
+
+    source: str
+    rows: List[Dict[str, Any]]
+    diagnostics: List[Dict[str, Any]]
+    apes: Dict[str, APE] = field(default_factory=dict)
+    collected: Dict[Tuple[str, str], Collected] = field(default_factory=dict)
+    test_sets: Dict[str, SampleDataset] = field(default_factory=dict)
+
+
+@dataclass
 class BenchResult:
     """Rows of the table plus what produced them."""
 
@@ -51,6 +64,7 @@ class BenchResult:
     config: Dict[str, Any]
     meta: Dict[str, Any] = field(default_factory=dict)
     diagnostics: List[Dict[str, Any]] = field(default_factory=list)
+    directions: List[DirectionResult] = field(default_factory=list)
 
 
 def _progress(it, total, desc, enabled=True):
@@ -148,7 +162,7 @@ def _metrics_row(method: str, test: str, train: str, pred, probs, data: Collecte
 
 
 def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderConfig, cfg: BenchConfig,
-                  *, progress: bool = True) -> Tuple[List[Dict[str, Any]], List[Dict[str, Any]]]:
+                  *, progress: bool = True) -> DirectionResult:
     """Train on ``source`` and evaluate on every domain's test split."""
     deep_names = [n for n in cfg.experts if isinstance(_make_expert(n, builder, cfg, 0), DeepExpert)]
     rule_names = [n for n in cfg.experts if n not in deep_names]
@@ -157,6 +171,7 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
     rows: List[Dict[str, Any]] = []
     diags: List[Dict[str, Any]] = []
     tests = [source] + [t for t in targets if t.name != source.name]
+    result = DirectionResult(source.name, rows, diags, test_sets={t.name: t.test for t in tests})
     for d_i, deep_name in enumerate(deep_names):
         seed = cfg.seed + 101 * d_i
         deep = _make_expert(deep_name, builder, cfg, seed)
@@ -172,8 +187,10 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
         if "bootstrap" in cfg.routers:
             routers["bootstrap"] = _bootstrap_router(deep, deep_name, rules, source, builder, cfg, seed, progress)
         routers["oracle"] = create_router("oracle")
+        result.apes[deep_name] = ape
         for test in tests:
             data = collect(ape, _batches(test.test, 64, shuffle=False, seed=0), routers=routers)
+            result.collected[(deep_name, test.name)] = data
             in_d = test.name == source.name
             label = f"{deep_name} ({'in-distribution' if in_d else 'zero-shot'})"
             row_deep = _metrics_row(label, test.name, source.name, *data.candidate(deep_name), data, cfg)
@@ -194,7 +211,7 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
                 rows.append(row)
                 diags.append(_diagnostics(rname, deep_name, test.name, source.name, data))
             rows.append(oracle_row)
-    return rows, diags
+    return result
 
 
 def _diagnostics(router: str, deep: str, test: str, train: str, data: Collected) -> Dict[str, Any]:
@@ -230,11 +247,11 @@ def run_bench(cfg: BenchConfig, *, progress: bool = True) -> BenchResult:
         sources = [cfg.train] + list(cfg.test)
         both = cfg.both_ways
     domains = [split_domain(s, builder, cfg, progress=progress) for s in sources]
-    rows, diags = run_direction(domains[0], domains[1:], builder, cfg, progress=progress)
+    directions = [run_direction(domains[0], domains[1:], builder, cfg, progress=progress)]
     if both and len(domains) > 1:
-        r2, d2 = run_direction(domains[1], [domains[0]], builder, cfg, progress=progress)
-        rows += r2
-        diags += d2
+        directions.append(run_direction(domains[1], [domains[0]], builder, cfg, progress=progress))
+    rows = [r for d in directions for r in d.rows]
+    diags = [g for d in directions for g in d.diagnostics]
     meta = {
         "seconds": round(time.perf_counter() - t0, 1),
         "sources": sources,
@@ -243,7 +260,7 @@ def run_bench(cfg: BenchConfig, *, progress: bool = True) -> BenchResult:
         "versions": _versions(),
         "torch_threads": torch.get_num_threads(),
     }
-    return BenchResult(rows=rows, config=cfg.to_dict(), meta=meta, diagnostics=diags)
+    return BenchResult(rows=rows, config=cfg.to_dict(), meta=meta, diagnostics=diags, directions=directions)
 
 
 def _versions() -> Dict[str, str]:
