@@ -237,6 +237,12 @@ def _bootstrap_router(deep, deep_name, rules, source: Domain, builder, cfg: Benc
 def run_bench(cfg: BenchConfig, *, progress: bool = True) -> BenchResult:
     """The whole benchmark: build/split the domains, train per direction, evaluate, table rows."""
     t0 = time.perf_counter()
+    from apekit.registry import get_registry
+
+    for name in cfg.experts:  # fail on a typo before any data is built
+        get_registry().get("expert", name)
+    for name in cfg.routers:
+        get_registry().get("router", name)
     torch.manual_seed(cfg.seed)
     builder = builder_config(cfg.builder_preset)
     if cfg.train is None:

@@ -1,0 +1,117 @@
+"""apekit bench / ablate / viz end to end on a tiny synthetic run, and the CLI's error handling."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from apekit.bench.ablations import horizon_curve, ood_mix_curve
+from apekit.bench.config import BenchConfig
+from apekit.bench.report import render, write_outputs
+from apekit.bench.runner import run_bench
+from apekit.checkpoint import load_ape, save_ape
+
+TINY_MTR = {"variant": "small", "d_model": 32, "num_encoder_layers": 1, "num_decoder_layers": 1,
+            "num_intention_points": 16, "num_attn_neighbors": 8}
+
+
+@pytest.fixture(scope="module")
+def tiny_result(tmp_path_factory):
+    torch.set_num_threads(1)
+    cache = tmp_path_factory.mktemp("cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("APEKIT_CACHE", str(cache))
+    cfg = BenchConfig(synthetic_scenarios=8, epochs=1, routers=("learned", "bootstrap"), bootstrap_members=2,
+                      expert_config={"mtr": TINY_MTR}, workers=1)
+    try:
+        yield run_bench(cfg, progress=False)
+    finally:
+        mp.undo()
+
+
+def test_table_rows_both_ways(tiny_result, tmp_path):
+    rows = tiny_result.rows
+    methods = {(r["method"], r["test"], r["train"]) for r in rows}
+    for train, other in (("urban", "highway"), ("highway", "urban")):
+        assert ("mtr (in-distribution)", train, train) in methods
+        assert ("mtr (zero-shot)", other, train) in methods
+        for test in (train, other):
+            for m in ("constvel", "APE (mtr)", "APE (mtr-bs)", "Oracle (mtr)"):
+                assert (m, test, train) in methods
+    for r in rows:
+        assert r["convention"] == "waymo" and r["num_samples"] > 0
+        assert r["minADE"] is not None and np.isfinite(r["minADE"])
+    # The oracle is never worse than any single expert or APE on minADE (UniTraj ranking ≈ metric).
+    by = {(r["method"], r["test"], r["train"]): r for r in rows}
+    for train, test in (("urban", "urban"), ("urban", "highway")):
+        oracle = by[("Oracle (mtr)", test, train)]["minADE"]
+        assert oracle <= by[("constvel", test, train)]["minADE"] + 1e-6
+    text = render(tiny_result)
+    assert "Method" in text and "Miss Rate" in text and "routing accuracy" in text
+    paths = write_outputs(tiny_result, str(tmp_path))
+    payload = json.loads(paths[0].read_text())
+    assert payload["config"]["seed"] == 0 and "torch" in payload["meta"]["versions"]
+    assert (tmp_path / "results.md").read_text().startswith("# apekit bench")
+
+
+def test_ablations_from_the_same_pass(tiny_result):
+    d = tiny_result.directions[0]
+    id_data, ood_data = d.collected[("mtr", "urban")], d.collected[("mtr", "highway")]
+    rows = ood_mix_curve(id_data, ood_data, router="learned", deep="mtr", repeats=2)
+    assert [r["ood_share"] for r in rows] == pytest.approx(list(np.linspace(0, 1, 11)))
+    assert all(np.isfinite(r["gain_minADE"]) for r in rows)
+    h = horizon_curve(ood_data, router="learned", deep="mtr")
+    assert [r["horizon_steps"] for r in h] == list(range(1, 81))
+    # APE routes per sample: where it chose the deep expert everywhere the gain is exactly 0.
+    if (ood_data.choices["learned"] == 0).all():
+        assert all(abs(r["gain_minADE"]) < 1e-9 for r in h)
+
+
+def test_ape_checkpoint_round_trip_and_viz(tiny_result, tmp_path):
+    from apekit.bench.viz import draw_cases
+
+    d = tiny_result.directions[0]
+    ape = d.apes["mtr"]
+    path = save_ape(ape, tmp_path / "ape.pt")
+    again = load_ape(path)
+    batch = d.test_sets["urban"].batch(list(range(min(4, len(d.test_sets["urban"])))))
+    a, b = ape.predict(batch), again.predict(batch)
+    assert torch.allclose(a.prediction.trajectories, b.prediction.trajectories)
+    assert torch.equal(a.choice, b.choice)
+    png = draw_cases(ape, d.test_sets["urban"], str(tmp_path / "cases.png"), per_kind=1)
+    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "apekit.cli", *args], capture_output=True, text=True)
+
+
+def test_cli_bad_file_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "broken.tfrecord"
+    bad.write_bytes(b"\x00" * 5)
+    proc = _cli("data", "inspect", str(bad))
+    assert proc.returncode == 2
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "broken.tfrecord" in err[0] and "Traceback" not in proc.stderr
+    proc = _cli("--debug", "data", "inspect", str(bad))
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+def test_cli_inspect_json_on_real_files(shared_data):
+    proc = _cli("data", "inspect", str(shared_data / "womd"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    (sc,) = out["scenarios"]
+    assert sc["scenario_id"] == "637f20cafde22ff8" and sc["steps"] == 91 and sc["tracks"] == 83
+    assert len(sc["tracks_to_predict"]) == 3 and sc["samples"] == 3
+    assert sc["map_features"] == 301
+
+
+def test_cli_unknown_expert_is_a_clear_error():
+    proc = _cli("bench", "--experts", "nope,constvel", "--quick", "--no-progress")
+    assert proc.returncode == 2 and "unknown expert 'nope'" in proc.stderr
