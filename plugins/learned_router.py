@@ -9,6 +9,10 @@ encoder — with
   ``num_traj_points`` points, plus its probability) through a per-mode MLP, pooled over modes
   by max and by probability-weighted sum;
 - optionally a learned embedding of the candidate's slot (which expert proposed it);
+- optionally (``compare_candidates=True``, off by default and not part of the paper's design)
+  each candidate's encoding minus the mean encoding of the *other* candidates, so a score can
+  depend on how a candidate departs from the rest (e.g. from constant velocity, which is
+  accurate in the short term everywhere);
 - 3 dense layers of width ``width`` (256 by default) on the concatenation, to a scalar score.
 
 Loss (:func:`bradley_terry_loss`): ``−log σ(R(chosen) − R(rejected))`` over every ordered pair of
@@ -51,6 +55,7 @@ class LearnedRouter(Router):
 
     Args:
         embedding_dim: D of the deep expert's ``SceneFeatures.center``.
+        compare_candidates: add each candidate's encoding relative to the others (see above).
         future_len: F of the candidates.
         num_modes: K of the candidates (max over experts).
         num_experts: E, for the slot embedding.
@@ -63,11 +68,13 @@ class LearnedRouter(Router):
     trainable = True
 
     def __init__(self, *, embedding_dim: int, future_len: int, num_modes: int = 6, num_experts: int = 2,
-                 width: int = 256, num_traj_points: int = 16, use_expert_embedding: bool = True) -> None:
+                 width: int = 256, num_traj_points: int = 16, use_expert_embedding: bool = True,
+                 compare_candidates: bool = False) -> None:
         super().__init__()
         self.config = dict(embedding_dim=int(embedding_dim), future_len=int(future_len), num_modes=int(num_modes),
                            num_experts=int(num_experts), width=int(width), num_traj_points=int(num_traj_points),
-                           use_expert_embedding=bool(use_expert_embedding))
+                           use_expert_embedding=bool(use_expert_embedding),
+                           compare_candidates=bool(compare_candidates))
         n_pts = min(int(num_traj_points), int(future_len))
         idx = torch.linspace(0, future_len - 1, n_pts).round().long()
         self.register_buffer("point_index", idx, persistent=False)
@@ -77,7 +84,8 @@ class LearnedRouter(Router):
         #: With slot embeddings the router scores at most ``num_experts`` candidates.
         self.max_experts = int(num_experts) if use_expert_embedding else None
         self.head = nn.Sequential(
-            nn.Linear(3 * width + (width if use_expert_embedding else 0), width), nn.ReLU(),
+            nn.Linear((4 if compare_candidates else 3) * width + (width if use_expert_embedding else 0), width),
+            nn.ReLU(),
             nn.Linear(width, width), nn.ReLU(),
             nn.Linear(width, width), nn.ReLU(),
             nn.Linear(width, 1),
@@ -97,6 +105,9 @@ class LearnedRouter(Router):
         pooled_avg = (modes * probabilities[..., None]).sum(dim=2)
         scene = self.scene_proj(center.detach())[:, None].expand(B, E, -1)
         parts = [scene, pooled_max, pooled_avg]
+        if self.config["compare_candidates"]:
+            others = (pooled_avg.sum(dim=1, keepdim=True) - pooled_avg) / max(E - 1, 1)
+            parts.append(pooled_avg - others)
         if self.expert_embed is not None:
             parts.append(self.expert_embed.weight[:E][None].expand(B, E, -1))
         return self.head(torch.cat(parts, dim=-1)).squeeze(-1)

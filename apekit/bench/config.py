@@ -44,6 +44,7 @@ class BenchConfig:
         expert_config: per-expert factory keywords (merged over the defaults).
         convention: metric convention (``waymo`` or ``av2``); k: modes scored.
         seed: global seed. workers: data-building processes. max_train_batches: cap per epoch.
+        router_config: extra keywords of the learned router (e.g. ``{"compare_candidates": true}``).
     """
 
     experts: Tuple[str, ...] = ("mtr", "constvel")
@@ -52,10 +53,10 @@ class BenchConfig:
     test: Tuple[str, ...] = ()
     both_ways: bool = False
     builder_preset: str = "small"
-    synthetic_scenarios: int = 160
+    synthetic_scenarios: int = 120
     val_fraction: float = 0.1
     test_fraction: float = 0.2
-    epochs: int = 8
+    epochs: int = 6
     batch_size: int = 32
     lr: float = 1e-3
     router_lr: float = 1e-3
@@ -72,6 +73,7 @@ class BenchConfig:
     seed: int = 0
     workers: Optional[int] = None
     max_train_batches: Optional[int] = None
+    router_config: Dict[str, Any] = field(default_factory=dict)
 
     @staticmethod
     def quick() -> "BenchConfig":

@@ -36,7 +36,7 @@ def table_lines(rows: List[Dict[str, Any]], markdown: bool = False) -> List[str]
 def render(result: BenchResult) -> str:
     conv = {r["convention"] for r in result.rows}
     head = (f"APE cross-domain table (metrics: {', '.join(sorted(conv))} convention, K={result.config['k']}; "
-            f"'Gap closed' = share of the best-single-expert-to-oracle minADE gap the APE row closes)")
+            f"'Gap closed' = share of the gap between the best single expert and the oracle, in mean per-sample minADE_K, that the APE row closes)")
     lines = [head] + table_lines(result.rows)
     lines.append("")
     for d in result.diagnostics:

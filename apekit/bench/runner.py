@@ -29,7 +29,7 @@ from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
 from apekit.routing.buffer import FootprintBuffer
-from apekit.routing.diagnostics import gap_closed, routing_diagnostics
+from apekit.routing.diagnostics import routing_diagnostics
 
 
 @dataclass
@@ -178,7 +178,7 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
         rules = [_make_expert(r, builder, cfg, seed) for r in rule_names]
         E = 1 + len(rules)
         router = create_router("learned", embedding_dim=deep.embedding_dim, future_len=builder.future_len,
-                               num_modes=max(cfg.k, 1), num_experts=E)
+                               num_modes=max(cfg.k, 1), num_experts=E, **cfg.router_config)
         ape = APE([deep] + rules, router)
         train_ape(ape, source, cfg, seed=seed, desc=f"train {deep_name}+router on {source.name}", progress=progress)
         routers: Dict[str, Any] = {}
@@ -205,11 +205,12 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
             for rname in [r for r in ("bootstrap", "learned") if r in routers]:
                 label = f"APE ({deep_name}-bs)" if rname == "bootstrap" else f"APE ({deep_name})"
                 row = _metrics_row(label, test.name, source.name, *data.routed(rname), data, cfg)
-                best = min((s["minADE"] for s in singles if s["minADE"] is not None), default=None)
-                row["gap_closed_minADE"] = (None if None in (best, row["minADE"], oracle_row["minADE"])
-                                            else gap_closed(best, row["minADE"], oracle_row["minADE"]))
+                diag = _diagnostics(rname, deep_name, test.name, source.name, data)
+                # Gap closed on per-sample minADE_K (the oracle's own ranking), so that the
+                # oracle is by construction no worse than any single expert.
+                row["gap_closed_minADE"] = diag["gap_closed"]
                 rows.append(row)
-                diags.append(_diagnostics(rname, deep_name, test.name, source.name, data))
+                diags.append(diag)
             rows.append(oracle_row)
     return result
 

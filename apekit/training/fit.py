@@ -103,7 +103,10 @@ def resolve_strategy(strategy: Any, *, accelerator: str, devices: Any, num_nodes
     name = "ddp" if strategy == "auto" and (many or num_nodes > 1) else strategy
     if name in _DDP_START:
         backend = "gloo" if accelerator == "cpu" else None
-        return DDPStrategy(start_method=_DDP_START[name], process_group_backend=backend)
+        # broadcast_buffers=False: DDP would broadcast module buffers in every forward, a
+        # collective that hangs when validation shards have different numbers of batches;
+        # apekit's experts keep no running statistics (LayerNorm), so there is nothing to sync.
+        return DDPStrategy(start_method=_DDP_START[name], process_group_backend=backend, broadcast_buffers=False)
     return name
 
 

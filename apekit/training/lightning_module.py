@@ -32,11 +32,13 @@ state (``uint8`` tensor) and the epoch's running sums.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import numbers
+import os
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import pytorch_lightning as pl
@@ -254,6 +256,21 @@ def average_gradients(params: Sequence[torch.nn.Parameter], world_size: int) -> 
         offset += n
 
 
+class ReplayBuffer(FootprintBuffer):
+    """A :class:`FootprintBuffer` kept in CPU memory whose replayed minibatches are moved to
+    ``device`` (the router's, e.g. a GPU); same state dict."""
+
+    device = torch.device("cpu")
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+        return {k: v.to(self.device) for k, v in super().sample(batch_size, generator).items()}
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        # unpickled in a spawned process: own copies (torch's pickler would share the memory)
+        self.__dict__.update(state)
+        self._data = {k: v.clone() for k, v in self._data.items()}
+
+
 # --------------------------------------------------------------------------- the module
 class APELightningModule(pl.LightningModule):
     """Algorithm 1 as a LightningModule (see the module docstring).
@@ -280,7 +297,7 @@ class APELightningModule(pl.LightningModule):
         self.automatic_optimization = False
         self.ape = ape
         self.config = config or TrainingConfig()
-        self.buffer = FootprintBuffer(self.config.buffer_capacity, self.config.buffer_policy)
+        self.buffer = ReplayBuffer(self.config.buffer_capacity, self.config.buffer_policy)
         self.core = ConcurrentTrainer(
             ape, None, None, buffer=self.buffer, router_batch_size=self.config.router_batch_size,
             router_updates_per_step=self.config.router_updates_per_step,
@@ -301,6 +318,28 @@ class APELightningModule(pl.LightningModule):
         self._train_sums = torch.zeros(len(self._train_keys), dtype=torch.float64)
         self._val_sums: Optional[torch.Tensor] = None
         self._val_k = 0
+
+    # ------------------------------------------------------------------ pickling (ddp_spawn)
+    def __getstate__(self) -> Dict[str, Any]:
+        # torch.Generator does not survive multiprocessing's pickler (its state tensor is sent
+        # through shared memory and fails to rebuild here): ship the state as bytes instead.
+        state = super().__getstate__()
+        core = copy.copy(state["core"])
+        state["_generator_state"] = bytes(core.generator.get_state().numpy().tobytes())
+        core.generator = None
+        state["core"] = core
+        return state
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        blob = state.pop("_generator_state", None)
+        super().__setstate__(state)
+        # torch's multiprocessing pickler puts tensors in shared memory, and Lightning un-shares
+        # only parameters and buffers: the running sums must be this process's own
+        self._train_sums = self._train_sums.clone()
+        if blob is not None:
+            gen = torch.Generator()
+            gen.set_state(torch.frombuffer(bytearray(blob), dtype=torch.uint8).clone())
+            self.core.generator = gen
 
     # ------------------------------------------------------------------ setup
     def forward(self, batch: Batch) -> APEOutput:
@@ -352,11 +391,16 @@ class APELightningModule(pl.LightningModule):
     def training_step(self, batch: Batch, batch_idx: int) -> None:
         self.in_training_step = True  # stays True if the step raises: its state is then unsafe to save
         torch.manual_seed(mix_seed(self.config.seed, _SEED_STEP, self.steps_done, self.global_rank))
+        self.buffer.device = self.device
         opts = self._optimizers_by_role()
         clip = self.config.grad_clip
         self.core.deep_optimizer = _SyncedStep(opts["deep"], self, clip) if "deep" in opts else None
         self.core.router_optimizer = _SyncedStep(opts["router"], self, clip) if "router" in opts else None
         logs = self.core.step(batch)
+        bad = {k: v for k, v in logs.items() if not math.isfinite(v)}
+        if bad:
+            raise FloatingPointError(f"non-finite training loss at step {self.steps_done} (rank {self.global_rank}): "
+                                     f"{bad}; {self.__class__.__name__} stops so that the last checkpoint stays valid")
         B = int(batch["batch_size"])
         self.steps_done += 1
         self.last_step_logs = logs
@@ -492,7 +536,7 @@ class APELightningModule(pl.LightningModule):
             self.load_apekit_state(checkpoint["apekit"])
 
 
-def load_ape_module(path: Union[str, "os.PathLike[str]"], *, config: Optional[TrainingConfig] = None,
+def load_ape_module(path: Union[str, os.PathLike], *, config: Optional[TrainingConfig] = None,
                     ape: Optional[APE] = None) -> APELightningModule:
     """An :class:`APELightningModule` from a checkpoint written during :func:`fit_ape`, read with
     ``weights_only=True``. The ensemble is rebuilt from the stored registry names and

@@ -14,7 +14,15 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from .layers import PolylineEncoder, build_mlp, knn_neighbors, local_attention, sine_position_embedding
+from .layers import (
+    LocalAttentionPattern,
+    PolylineEncoder,
+    build_mlp,
+    knn_neighbors,
+    local_attention,
+    local_attention_pattern,
+    sine_position_embedding,
+)
 
 __all__ = ["EncodedScene", "LocalEncoderLayer", "MTREncoder", "constant_velocity_rollout"]
 
@@ -40,11 +48,11 @@ def constant_velocity_rollout(
         steps = torch.arange(1, T + 1, device=obj.device)
         last = (mask.long() * steps).argmax(dim=-1)  # [B, N]
         vel = obj[..., 14 + T : 16 + T].gather(2, last[:, :, None, None].expand(B, N, 1, 2)).squeeze(2)
-    vel = vel * agent_valid[..., None].to(obj.dtype)
+    vel = torch.where(agent_valid[..., None], vel, 0.0)
     dt = d.get("dt_s")
     dt = obj.new_full((B,), DEFAULT_DT_S) if dt is None else torch.as_tensor(dt, dtype=obj.dtype, device=obj.device)
     t = torch.arange(1, future_len + 1, device=obj.device, dtype=obj.dtype)[None, :] * dt.reshape(-1, 1)  # [B, F]
-    xy = agent_pos[:, :, None, :] * agent_valid[..., None, None].to(obj.dtype) + vel[:, :, None, :] * t[:, None, :, None]
+    xy = torch.where(agent_valid[..., None], agent_pos, 0.0)[:, :, None, :] + vel[:, :, None, :] * t[:, None, :, None]
     return torch.cat([xy, vel[:, :, None, :].expand(B, N, future_len, 2)], dim=-1)
 
 
@@ -93,20 +101,20 @@ class LocalEncoderLayer(nn.Module):
         self.dropout = nn.Dropout(dropout)
 
     def forward(
-        self, x: torch.Tensor, pos_embed: torch.Tensor, valid: torch.Tensor, index: torch.Tensor, neighbor_valid: torch.Tensor
+        self, x: torch.Tensor, pos_embed: torch.Tensor, valid: torch.Tensor, pattern: LocalAttentionPattern
     ) -> torch.Tensor:
-        """``x``, ``pos_embed`` [B, S, D]; ``valid`` [B, S]; ``index``/``neighbor_valid`` [B, S, K]
-        from :func:`knn_neighbors` → [B, S, D] (invalid tokens zero)."""
+        """``x``, ``pos_embed`` [B, S, D]; ``valid`` [B, S]; ``pattern`` the kNN graph
+        (:func:`local_attention_pattern`) → [B, S, D] (invalid tokens zero)."""
         if self.activation_checkpointing and torch.is_grad_enabled():
             # Only the layer's input is kept; its activations ([B, S, 4D] FFN ones included) are
             # recomputed in backward (dropout masks replayed from the saved RNG state).
-            return checkpoint(self._forward, x, pos_embed, valid, index, neighbor_valid, use_reentrant=False)
-        return self._forward(x, pos_embed, valid, index, neighbor_valid)
+            return checkpoint(self._forward, x, pos_embed, valid, pattern, use_reentrant=False)
+        return self._forward(x, pos_embed, valid, pattern)
 
-    def _forward(self, x, pos_embed, valid, index, neighbor_valid):
+    def _forward(self, x, pos_embed, valid, pattern):
         xp = x + pos_embed
         q, k, v = self.q_proj(xp), self.k_proj(xp), self.v_proj(x)
-        attn = local_attention(q, k, v, index, neighbor_valid, self.num_heads)
+        attn = local_attention(q, k, v, pattern)
         x = self.norm1(x + self.dropout(self.out_proj(attn)))
         x = self.norm2(x + self.dropout(self.ffn(x)))
         return x * valid[..., None].to(x.dtype)
@@ -150,6 +158,7 @@ class MTREncoder(nn.Module):
     ) -> None:
         super().__init__()
         self.d_model = d_model
+        self.num_heads = num_heads
         self.num_neighbors = num_neighbors
         self.future_len = future_len
         self.agent_encoder = PolylineEncoder(
@@ -167,6 +176,28 @@ class MTREncoder(nn.Module):
         self.future_fusion = build_mlp(2 * d_model, d_model, d_model, 2)
         self.future_norm = nn.LayerNorm(d_model)
 
+    def _transformer(self, x: torch.Tensor, pos: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """The local-attention layers over tokens ``x`` [B, S, D] at ``pos`` [B, S, 2] (``valid``
+        [B, S]) → [B, S, D], invalid tokens zero.
+
+        Valid tokens are first packed to the front of each sample (stable order) and the batch is
+        cut to the largest valid count S' ≤ S, so padding slots cost nothing; results per token
+        are the same as without packing (padding is masked everywhere and never attended to).
+        """
+        B, S, D = x.shape
+        order = torch.sort((~valid).to(torch.uint8), dim=1, stable=True).indices
+        packed = max(1, int(valid.sum(dim=1).max()))
+        keep = order[:, :packed]  # [B, S'] original slots of the packed tokens
+        xc = x.gather(1, keep[..., None].expand(-1, -1, D))
+        pc = pos.gather(1, keep[..., None].expand(-1, -1, 2))
+        vc = valid.gather(1, keep)
+        pos_embed = sine_position_embedding(pc, self.d_model)
+        index, neighbor_valid = knn_neighbors(pc, vc, self.num_neighbors)  # once, reused by every layer
+        pattern = local_attention_pattern(index, neighbor_valid, self.num_heads)
+        for layer in self.layers:
+            xc = layer(xc, pos_embed, vc, pattern)
+        return torch.zeros_like(x).scatter(1, keep[..., None].expand(-1, -1, D), xc)
+
     def forward(self, d: Mapping[str, Any]) -> EncodedScene:
         """Encode one batch's ``input_dict`` ``d`` (keys as in the UniTraj batch spec)."""
         obj = d["obj_trajs"]
@@ -178,21 +209,20 @@ class MTREncoder(nn.Module):
         agent_in = torch.cat([obj, obj_mask[..., None].to(obj.dtype)], dim=-1)
         agent_tok, agent_valid = self.agent_encoder(agent_in, obj_mask)
         map_tok, map_valid = self.map_encoder(roads, road_mask)
-        agent_pos = d["obj_trajs_last_pos"][..., :2].to(obj.dtype)
-        map_pos = d["map_polylines_center"][..., :2].to(obj.dtype)
+        # Positions of padding slots may be anything (even NaN): pin them to the origin.
+        agent_pos = torch.where(agent_valid[..., None], d["obj_trajs_last_pos"][..., :2].to(obj.dtype), 0.0)
+        map_pos = torch.where(map_valid[..., None], d["map_polylines_center"][..., :2].to(obj.dtype), 0.0)
 
         x = torch.cat([agent_tok, map_tok], dim=1)  # [B, S, D]
         pos = torch.cat([agent_pos, map_pos], dim=1)
         valid = torch.cat([agent_valid, map_valid], dim=1)
-        pos_embed = sine_position_embedding(pos, self.d_model)
-        index, neighbor_valid = knn_neighbors(pos, valid, self.num_neighbors)  # once, reused by every layer
-        for layer in self.layers:
-            x = layer(x, pos_embed, valid, index, neighbor_valid)
+        x = self._transformer(x, pos, valid)
         agent_tok, map_tok = x[:, :N], x[:, N:]
+        pos_embed = sine_position_embedding(agent_pos, self.d_model)
 
         # Dense future of every agent (offsets from its constant-velocity rollout), encoded and
         # fused back into the agent tokens.
-        dense_in = torch.cat([agent_tok, self.dense_pos_mlp(pos_embed[:, :N])], dim=-1)
+        dense_in = torch.cat([agent_tok, self.dense_pos_mlp(pos_embed)], dim=-1)
         raw = self.dense_future_head(dense_in).view(B, N, self.future_len, 4)
         dense_future = raw + constant_velocity_rollout(d, agent_pos, agent_valid, self.future_len)
         future_feat = self.future_encoder(dense_future.flatten(2))

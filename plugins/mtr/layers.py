@@ -10,6 +10,8 @@ K neighbours per token. Positions are x, y in metres in the centre-agent frame.
 from __future__ import annotations
 
 import math
+import warnings
+from dataclasses import dataclass, field
 from typing import Optional, Tuple
 
 import torch
@@ -22,6 +24,8 @@ __all__ = [
     "PolylineEncoder",
     "sine_position_embedding",
     "knn_neighbors",
+    "LocalAttentionPattern",
+    "local_attention_pattern",
     "local_attention",
     "MaskedAttention",
 ]
@@ -112,14 +116,24 @@ class PolylineEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Encode ``points`` [B, R, P, C] with ``mask`` [B, R, P] (bool, True = valid) into
-        tokens [B, R, D] and their validity [B, R] (True where any point is valid)."""
+        tokens [B, R, D] and their validity [B, R] (True where any point is valid).
+
+        Only polylines with a valid point are computed (padding slots, often most of MTR's 768
+        map slots and 64 agent slots on real data, are gathered out and get the zero token)."""
+        B, R, P, C = points.shape
         valid = mask.any(dim=-1)
-        points = torch.where(mask[..., None], points, torch.zeros_like(points))  # padding may be non-finite
+        ids = valid.reshape(-1).nonzero().squeeze(1)  # [M] flat ids of non-empty polylines
+        m = mask.reshape(B * R, P).index_select(0, ids)[None]  # [1, M, P]
+        pts = points.reshape(B * R, P, C).index_select(0, ids)[None]  # [1, M, P, C]
+        pts = torch.where(m[..., None], pts, torch.zeros_like(pts))  # padding may be non-finite
+        ones = torch.ones(m.shape[:2], dtype=torch.bool, device=m.device)
         if self.activation_checkpointing and torch.is_grad_enabled():
-            pooled = checkpoint(self._points, points, mask, valid, use_reentrant=False)
+            pooled = checkpoint(self._points, pts, m, ones, use_reentrant=False)
         else:
-            pooled = self._points(points, mask, valid)
-        return self.out(pooled) * valid[..., None].to(pooled.dtype), valid
+            pooled = self._points(pts, m, ones)
+        tokens = self.out(pooled[0])  # [M, D]
+        out = tokens.new_zeros(B * R, tokens.shape[-1]).index_copy(0, ids, tokens)
+        return out.view(B, R, -1), valid
 
 
 def sine_position_embedding(
@@ -165,27 +179,96 @@ def knn_neighbors(positions: torch.Tensor, valid: torch.Tensor, k: int) -> Tuple
     return index, neighbor_valid
 
 
-#: Bytes of gathered neighbour keys (or values) per block of :class:`_LocalAttention`. Blocks
-#: this small are served from the allocator's free lists; one [B·H·S, K, dh] tensor at MTR's size
-#: (436 MB at B = 32) is a fresh mmap each time, and its page faults cost more than the maths.
-LOCAL_ATTENTION_BLOCK_BYTES = 8 * 2**20
+@dataclass
+class LocalAttentionPattern:
+    """Who attends to whom, for every head: a block-diagonal sparse [N, N] matrix, N = B·H·S
+    (block b·H + h is sample b's kNN graph), with exactly K entries per row.
+
+    Attributes:
+        num_heads: H.
+        shape: (B, S, K).
+        crow, col: CSR structure of the pattern (columns sorted within each row), int32 when it fits.
+        crow_t, col_t: CSR structure of its transpose.
+        perm_t: [N·K] positions that reorder the pattern's values into the transpose's.
+        keep: [N, K] bool, False for neighbours that must get zero weight.
+        row_ok: [N, 1] bool, False for rows without any valid neighbour (their output is zero).
+    """
+
+    num_heads: int
+    shape: Tuple[int, int, int]
+    crow: torch.Tensor
+    col: torch.Tensor
+    crow_t: torch.Tensor
+    col_t: torch.Tensor
+    perm_t: torch.Tensor
+    keep: torch.Tensor
+    row_ok: torch.Tensor
+    _zeros: dict = field(default_factory=dict, repr=False)
+
+    def structure(self, dtype: torch.dtype) -> torch.Tensor:
+        """The pattern as a CSR matrix of zeros (the ``input`` of ``sampled_addmm``; cached)."""
+        if dtype not in self._zeros:
+            self._zeros[dtype] = torch.zeros(self.col.numel(), dtype=dtype, device=self.col.device)
+        return _csr(self.crow, self.col, self._zeros[dtype], self.crow.numel() - 1)
+
+
+@torch.no_grad()
+def local_attention_pattern(index: torch.Tensor, neighbor_valid: torch.Tensor, num_heads: int) -> LocalAttentionPattern:
+    """Build the sparse pattern of :func:`local_attention` from :func:`knn_neighbors`' output
+    (``index`` / ``neighbor_valid`` [B, S, K]); done once per forward and shared by every layer."""
+    B, S, K = index.shape
+    H = num_heads
+    G = B * H
+    N = G * S
+    dev = index.device
+    itype = torch.int32 if N * K < 2**31 - 1 else torch.int64
+    index, order = index.sort(dim=-1)  # CSR wants sorted columns; neighbour order is irrelevant
+    neighbor_valid = neighbor_valid.gather(-1, order)
+    block = torch.arange(G, device=dev).view(B, H, 1, 1)
+    col = (index[:, None] + block * S).reshape(-1)
+    crow = torch.arange(0, N * K + 1, K, device=dev)
+    # Transpose of sample b's S × S pattern, then replicated over heads with block offsets.
+    flat = index.reshape(B, S * K)
+    perm_b = torch.sort(flat, dim=-1, stable=True).indices  # [B, S*K] entries grouped by column
+    rows_b = torch.div(perm_b, K, rounding_mode="floor")  # querying token of each entry
+    counts = torch.zeros(B, S, dtype=torch.long, device=dev).scatter_add_(1, flat, torch.ones_like(flat))
+    starts_b = torch.cumsum(counts, dim=1) - counts  # [B, S] offset of each transposed row
+    crow_t = torch.cat([(starts_b[:, None] + block.view(B, H, 1) * (S * K)).reshape(-1), crow.new_tensor([N * K])])
+    col_t = (rows_b[:, None] + block.view(B, H, 1) * S).reshape(-1)
+    perm_t = (perm_b[:, None] + block.view(B, H, 1) * (S * K)).reshape(-1)
+    keep = neighbor_valid[:, None].expand(B, H, S, K).reshape(N, K)
+    return LocalAttentionPattern(
+        num_heads=H,
+        shape=(B, S, K),
+        crow=crow.to(itype),
+        col=col.to(itype),
+        crow_t=crow_t.to(itype),
+        col_t=col_t.to(itype),
+        perm_t=perm_t,
+        keep=keep,
+        row_ok=keep.any(dim=-1, keepdim=True),
+    )
+
+
+def _csr(crow: torch.Tensor, col: torch.Tensor, values: torch.Tensor, n: int) -> torch.Tensor:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*[Ss]parse CSR tensor support is in beta.*")
+        return torch.sparse_csr_tensor(crow, col, values, size=(n, n), check_invariants=False)
 
 
 class _LocalAttention(torch.autograd.Function):
-    """Local attention over gathered neighbours with a hand-written backward.
-
-    Works on per-head rows (``[B·H·S, dh]``) in blocks of rows, so the gathered neighbour
-    keys/values ``[rows, K, dh]`` exist one block at a time (blocking only bounds temporaries; every
-    block is one batched gather + ``bmm``). Saved for backward: per-head q, k, v, the gather rows
-    and the attention weights ``[B·H·S, K]``; neighbours are gathered again in backward.
-    Gradients of the gathers are ``index_add_`` (deterministic on CPU).
+    """Local attention as sparse matrix products over the fixed kNN pattern, with a
+    hand-written backward. Scores are a sampled dense-dense product (``sampled_addmm``), outputs
+    and gradients sparse × dense products (CSR, and CSR of the transpose for the key/value
+    gradients). Nothing of size [N, K, dh] is ever materialised; saved for backward: per-head
+    q, k, v ([N, dh]) and the attention weights [N, K]. Deterministic on CPU (row-wise kernels).
     """
 
     @staticmethod
-    def forward(ctx, q, k, v, index, neighbor_valid, num_heads):  # type: ignore[override]
-        B, S, D = q.shape
-        K = index.shape[-1]
-        H = num_heads
+    def forward(ctx, q, k, v, pattern: LocalAttentionPattern):  # type: ignore[override]
+        B, S, K = pattern.shape
+        H = pattern.num_heads
+        D = q.shape[-1]
         dh = D // H
         N = B * H * S
         scale = dh**-0.5
@@ -194,74 +277,49 @@ class _LocalAttention(torch.autograd.Function):
             return t.reshape(B, S, H, dh).transpose(1, 2).reshape(N, dh)
 
         qh, kh, vh = per_head(q), per_head(k), per_head(v)
-        offsets = (torch.arange(B * H, device=q.device) * S).view(B, H, 1, 1)
-        rows = (index[:, None] + offsets).reshape(N, K)  # rows of kh / vh
-        keep = neighbor_valid[:, None].expand(B, H, S, K).reshape(N, K)
-        scores = torch.empty(N, K, dtype=q.dtype, device=q.device)
-        out = torch.empty(N, dh, dtype=q.dtype, device=q.device)
-        step = max(1, LOCAL_ATTENTION_BLOCK_BYTES // (K * dh * q.element_size()))
-        for a in range(0, N, step):  # blocks of rows, not of agents/polylines
-            r = rows[a : a + step].reshape(-1)
-            k_nb = kh.index_select(0, r).view(-1, K, dh)
-            scores[a : a + step] = torch.bmm(k_nb, qh[a : a + step].unsqueeze(-1)).squeeze(-1)
-        scores.mul_(scale).masked_fill_(~keep, torch.finfo(scores.dtype).min)
-        attn = scores.softmax(dim=-1).mul_(keep.any(dim=-1, keepdim=True).to(scores.dtype))
-        for a in range(0, N, step):
-            r = rows[a : a + step].reshape(-1)
-            v_nb = vh.index_select(0, r).view(-1, K, dh)
-            out[a : a + step] = torch.bmm(attn[a : a + step].unsqueeze(1), v_nb).squeeze(1)
-        ctx.save_for_backward(qh, kh, vh, rows, attn)
-        ctx.dims = (B, S, H, dh, K, scale, step)
+        structure = pattern.structure(q.dtype)
+        scores = torch.sparse.sampled_addmm(structure, qh, kh.t(), beta=0.0, alpha=scale).values().view(N, K)
+        scores = scores.masked_fill(~pattern.keep, torch.finfo(scores.dtype).min)
+        attn = scores.softmax(dim=-1).mul_(pattern.row_ok.to(scores.dtype))
+        out = _csr(pattern.crow, pattern.col, attn.reshape(-1), N) @ vh  # [N, dh]
+        ctx.save_for_backward(qh, kh, vh, attn)
+        ctx.pattern = pattern
+        ctx.dims = (B, S, H, dh, K, scale)
         return out.view(B, H, S, dh).transpose(1, 2).reshape(B, S, D)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
-        qh, kh, vh, rows, attn = ctx.saved_tensors
-        B, S, H, dh, K, scale, step = ctx.dims
+        qh, kh, vh, attn = ctx.saved_tensors
+        p: LocalAttentionPattern = ctx.pattern
+        B, S, H, dh, K, scale = ctx.dims
         N = B * H * S
         g = grad_out.reshape(B, S, H, dh).transpose(1, 2).reshape(N, dh)
-        d_attn = torch.empty_like(attn)
-        d_v = torch.zeros_like(vh)
-        for a in range(0, N, step):
-            r = rows[a : a + step].reshape(-1)
-            v_nb = vh.index_select(0, r).view(-1, K, dh)
-            g_blk = g[a : a + step]
-            d_attn[a : a + step] = torch.bmm(v_nb, g_blk.unsqueeze(-1)).squeeze(-1)
-            d_v.index_add_(0, r, (attn[a : a + step].unsqueeze(-1) * g_blk.unsqueeze(1)).view(-1, dh))
-        d_scores = attn * (d_attn - (attn * d_attn).sum(dim=-1, keepdim=True)) * scale
-        d_q = torch.empty_like(qh)
-        d_k = torch.zeros_like(kh)
-        for a in range(0, N, step):
-            r = rows[a : a + step].reshape(-1)
-            k_nb = kh.index_select(0, r).view(-1, K, dh)
-            ds_blk = d_scores[a : a + step]
-            d_q[a : a + step] = torch.bmm(ds_blk.unsqueeze(1), k_nb).squeeze(1)
-            d_k.index_add_(0, r, (ds_blk.unsqueeze(-1) * qh[a : a + step].unsqueeze(1)).view(-1, dh))
+        structure = p.structure(g.dtype)
+        d_attn = torch.sparse.sampled_addmm(structure, g, vh.t(), beta=0.0).values().view(N, K)
+        d_v = _csr(p.crow_t, p.col_t, attn.reshape(-1)[p.perm_t], N) @ g
+        d_scores = (attn * (d_attn - (attn * d_attn).sum(dim=-1, keepdim=True))).mul_(scale)
+        d_q = _csr(p.crow, p.col, d_scores.reshape(-1), N) @ kh
+        d_k = _csr(p.crow_t, p.col_t, d_scores.reshape(-1)[p.perm_t], N) @ qh
 
         def back(t: torch.Tensor) -> torch.Tensor:
             return t.view(B, H, S, dh).transpose(1, 2).reshape(B, S, H * dh)
 
-        return back(d_q), back(d_k), back(d_v), None, None, None
+        return back(d_q), back(d_k), back(d_v), None
 
 
-def local_attention(
-    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index: torch.Tensor, neighbor_valid: torch.Tensor, num_heads: int
-) -> torch.Tensor:
+def local_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, pattern: LocalAttentionPattern) -> torch.Tensor:
     """Multi-head attention of every token over its K neighbours only.
 
     Args:
-        q, k, v: [B, S, D] projected queries, keys and values.
-        index: [B, S, K] neighbour indices (from :func:`knn_neighbors`).
-        neighbor_valid: [B, S, K] bool, False for neighbours to ignore.
-        num_heads: H (D divisible by H).
+        q, k, v: [B, S, D] projected queries, keys and values (D divisible by the pattern's H).
+        pattern: from :func:`local_attention_pattern` (kNN graph of :func:`knn_neighbors`).
 
     Returns:
         [B, S, D] attended values; rows with no valid neighbour are zero (never NaN).
-        Memory O(B·S·K·D): the neighbours' keys and values are gathered (no S × S tensor), and
-        only O(B·S·(D + H·K)) is kept for backward.
+        Memory O(B·S·(D + H·K)): no S × S tensor and no gathered [B, S, K, D] keys either.
     """
-    return _LocalAttention.apply(q, k, v, index, neighbor_valid, num_heads)
+    return _LocalAttention.apply(q, k, v, pattern)
 
 
 class MaskedAttention(nn.Module):

@@ -77,8 +77,9 @@ def mtr_loss(
     Returns:
         ``{"loss", "loss_gmm", "loss_cls", "loss_dense"}`` scalars (gmm/cls averaged over layers).
     """
-    gt = input_dict["center_gt_trajs"].to(dense_future.dtype)
     gt_mask = input_dict["center_gt_trajs_mask"].bool()
+    # Invalid ground-truth steps may hold anything (even NaN): zero them before any arithmetic.
+    gt = torch.where(gt_mask[..., None], input_dict["center_gt_trajs"].to(dense_future.dtype), 0.0)
     has_gt = gt_mask.any(dim=-1)  # [B]
     positive = positive_queries(gt, gt_mask, intention_points)
     B = gt.shape[0]
@@ -88,16 +89,16 @@ def mtr_loss(
     for layer in layers:
         pos_gmm = layer["gmm"][rows, positive]  # [B, F, 5]
         nll = gmm_nll(pos_gmm, gt[..., 0:2])  # [B, F]
-        per_sample = (nll * gt_mask).sum(-1) / gt_mask.sum(-1).clamp(min=1)
+        per_sample = torch.where(gt_mask, nll, 0.0).sum(-1) / gt_mask.sum(-1).clamp(min=1)
         gmm_terms.append(_masked_mean(per_sample, has_gt))
         ce = F.cross_entropy(layer["logits"], positive, reduction="none")
         cls_terms.append(_masked_mean(ce, has_gt))
     loss_gmm = torch.stack(gmm_terms).mean()
     loss_cls = torch.stack(cls_terms).mean()
 
-    fut = input_dict["obj_trajs_future_state"].to(dense_future.dtype)
     fut_mask = input_dict["obj_trajs_future_mask"].bool() & input_dict["obj_trajs_mask"].bool().any(-1)[..., None]
-    l1 = (dense_future - fut).abs().sum(-1)  # [B, N, F]
+    fut = torch.where(fut_mask[..., None], input_dict["obj_trajs_future_state"].to(dense_future.dtype), 0.0)
+    l1 = torch.where(fut_mask, (dense_future - fut).abs().sum(-1), 0.0)  # [B, N, F]
     loss_dense = _masked_mean(l1, fut_mask)
 
     total = torch.stack([g + cls_weight * c for g, c in zip(gmm_terms, cls_terms)]).mean() + dense_weight * loss_dense

@@ -5,35 +5,36 @@ configures it, running on CPU and CUDA alike (no custom ops).
 rebuilds the same architecture. Configuration keys and their UniTraj (``configs/method/MTR.yaml``)
 equivalents:
 
-=========================  ==========================================================  ========  =======
-key                        UniTraj                                                     small     paper
-=========================  ==========================================================  ========  =======
-``d_model``                ``CONTEXT_ENCODER.D_MODEL`` (also ``MOTION_DECODER.MAP_D_MODEL``)  64   256
-``decoder_d_model``        ``MOTION_DECODER.D_MODEL``                                   64        512
-``num_encoder_layers``     ``CONTEXT_ENCODER.NUM_ATTN_LAYERS``                          2         6
-``num_decoder_layers``     ``MOTION_DECODER.NUM_DECODER_LAYERS``                        2         6
-``num_attn_heads``         ``CONTEXT_ENCODER.NUM_ATTN_HEAD`` / ``MOTION_DECODER.NUM_ATTN_HEAD``  4   8
-``num_attn_neighbors``     ``CONTEXT_ENCODER.NUM_OF_ATTN_NEIGHBORS``                    16        16
-``num_map_neighbors``      ``MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES``                128       128
-``num_intention_points``   ``NUM_QUERY`` (clusters in ``INTENTION_POINTS_FILE``)        64        64
-``num_motion_modes``       ``MOTION_DECODER.NUM_MOTION_MODES`` (= ``num_modes``)        6         6
-``nms_dist_thresh``        ``MOTION_DECODER.NMS_DIST_THRESH`` (metres)                  2.5       2.5
-``future_len``             ``future_len`` (steps at 10 Hz)                              60        80
-``dropout``                ``CONTEXT_ENCODER.DROPOUT_OF_ATTN`` / ``MOTION_DECODER.DROPOUT_OF_ATTN``  0.1  0.1
-``intention_points``       contents of ``INTENTION_POINTS_FILE`` ([Q, 2] list, metres)  fan       fan
-``num_input_attr_agent``   ``CONTEXT_ENCODER.NUM_INPUT_ATTR_AGENT`` (18 + past_len)    39        39
-``num_input_attr_map``     ``CONTEXT_ENCODER.NUM_INPUT_ATTR_MAP`` (map_polylines columns)  29     29
-``agent_mlp_channels``     ``CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT``                 64        256
-``agent_mlp_layers``       ``CONTEXT_ENCODER.NUM_LAYER_IN_MLP_AGENT``                   3         3
-``map_mlp_channels``       ``CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP``                   32        64
-``map_mlp_layers``         ``CONTEXT_ENCODER.NUM_LAYER_IN_MLP_MAP``                     3         5
-``map_pre_mlp_layers``     ``CONTEXT_ENCODER.NUM_LAYER_IN_PRE_MLP_MAP``                 1         3
-``activation_checkpointing``  — (apekit: recompute local attention in backward)        True      True
-``variant``                — (the preset the rest was resolved from)                    "small"   "paper"
-=========================  ==========================================================  ========  =======
+========================  ===========================================================  =====  =====
+key                       UniTraj equivalent                                           small  paper
+========================  ===========================================================  =====  =====
+d_model                   CONTEXT_ENCODER.D_MODEL (and MOTION_DECODER.MAP_D_MODEL)     64     256
+decoder_d_model           MOTION_DECODER.D_MODEL                                       64     512
+num_encoder_layers        CONTEXT_ENCODER.NUM_ATTN_LAYERS                              2      6
+num_decoder_layers        MOTION_DECODER.NUM_DECODER_LAYERS                            2      6
+num_attn_heads            CONTEXT_ENCODER.NUM_ATTN_HEAD, MOTION_DECODER.NUM_ATTN_HEAD  4      8
+num_attn_neighbors        CONTEXT_ENCODER.NUM_OF_ATTN_NEIGHBORS                        16     16
+num_map_neighbors         MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES                    128    128
+num_intention_points      NUM_QUERY (clusters in INTENTION_POINTS_FILE)                64     64
+num_motion_modes          MOTION_DECODER.NUM_MOTION_MODES (alias num_modes)            6      6
+nms_dist_thresh           MOTION_DECODER.NMS_DIST_THRESH (metres)                      2.5    2.5
+future_len                future_len (steps at 10 Hz)                                  60     80
+dropout                   CONTEXT_ENCODER/MOTION_DECODER.DROPOUT_OF_ATTN               0.1    0.1
+intention_points          contents of INTENTION_POINTS_FILE ([Q, 2] metres)            fan    fan
+num_input_attr_agent      CONTEXT_ENCODER.NUM_INPUT_ATTR_AGENT (18 + past_len)         39     39
+num_input_attr_map        CONTEXT_ENCODER.NUM_INPUT_ATTR_MAP (map_polylines columns)   29     29
+agent_mlp_channels        CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT                     64     256
+agent_mlp_layers          CONTEXT_ENCODER.NUM_LAYER_IN_MLP_AGENT                       3      3
+map_mlp_channels          CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP                       32     64
+map_mlp_layers            CONTEXT_ENCODER.NUM_LAYER_IN_MLP_MAP                         3      5
+map_pre_mlp_layers        CONTEXT_ENCODER.NUM_LAYER_IN_PRE_MLP_MAP                     1      3
+activation_checkpointing  none (apekit: recompute activations in backward)             True   True
+variant                   none (the preset the rest was resolved from)                 small  paper
+========================  ===========================================================  =====  =====
 
-The paper preset is MTR's as UniTraj ships it, with the APE paper's 8 s horizon; the agent
-input projection is the 3-layer MLP of width 256 the APE paper states. ``intention_points``
+The paper preset is UniTraj's ``MTR.yaml`` with the MTR paper's 16 attention neighbours
+(UniTraj ships 7), all 29 map columns (UniTraj's yaml says 9) and the APE paper's 8 s horizon;
+the agent input projection is the 3-layer MLP of width 256 the APE paper states. ``intention_points``
 defaults to :func:`~.intention.default_intention_points` (a documented fan) until
 :meth:`MTRExpert.set_intention_points` installs k-means centres
 (:func:`~.intention.fit_intention_points`). They live in the ``intention_points`` buffer
@@ -274,7 +275,13 @@ class MTRExpert(DeepExpert):
         )
 
     def decode(self, features: SceneFeatures, batch: Batch) -> Prediction:
-        scene: EncodedScene = features.extras["scene"]
+        scene = features.extras.get("scene")
+        if not isinstance(scene, EncodedScene):
+            raise InvalidValueError(
+                "features lack MTR's encoder outputs (extras['scene']); pass what MTRExpert.encode returned "
+                "(SceneFeatures.detach() drops extras)",
+                field="features.extras",
+            )
         layers = self.decoder(scene, self.intention_points)
         last = layers[-1]
         gmm_all, logits_all = last["gmm"], last["logits"]
