@@ -19,6 +19,7 @@ torch 2.13, 2 threads, same batch sizes): 28.5 s per training step, 7.1 s per no
     python benchmarks/bench_wayformer.py                         # unitraj, small, paper
     python benchmarks/bench_wayformer.py --variants unitraj --steps 3
     python benchmarks/bench_wayformer.py --variants unitraj+factorized
+    python benchmarks/bench_wayformer.py --max-load 1.0   # on a shared machine: wait for quiet
 """
 
 from __future__ import annotations
@@ -94,10 +95,17 @@ def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
         "infer_all_s": [t for t, _ in inference],
         "infer_cpu_s": statistics.median(c for _, c in inference),
         "load_avg_1min": [load_before, os.getloadavg()[0]],
-        "infer_ms_per_sample": 1000 * statistics.median(inference) / batch_size,
+        "infer_ms_per_sample": 1000 * statistics.median(t for t, _ in inference) / batch_size,
         "peak_rss_gib": _peak_rss_gib(),
         "batch_size": batch_size,
     }
+
+
+def _wait_for_load(max_load: float, max_wait_s: float) -> None:
+    """Sleep until the 1-minute load average drops below ``max_load`` (at most ``max_wait_s``)."""
+    t0 = time.monotonic()
+    while os.getloadavg()[0] >= max_load and time.monotonic() - t0 < max_wait_s:
+        time.sleep(5.0)
 
 
 def main(argv=None) -> int:
@@ -106,6 +114,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--steps", type=int, default=3, help="timed steps after one warm-up (median)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-load", type=float, default=None,
+                    help="before each configuration wait until the 1-min load average is below this")
+    ap.add_argument("--max-wait", type=float, default=1800.0, help="longest wait for --max-load, s")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -120,6 +131,8 @@ def main(argv=None) -> int:
     )
     results = []
     for name in args.variants:
+        if args.max_load is not None:
+            _wait_for_load(args.max_load, args.max_wait)
         cmd = [sys.executable, __file__, "--child", name, "--batch-size", str(args.batch_size),
                "--steps", str(args.steps), "--threads", str(args.threads)]
         proc = subprocess.run(cmd, capture_output=True, text=True)

@@ -23,14 +23,16 @@ Distributed (CPU: gloo; GPU: Lightning's default backend):
   ``out_dir`` must be on a shared file system). It does not work from pytest or a notebook
   (the re-run would be pytest itself): run a script in a subprocess there, as apekit's tests do.
 - ``strategy="ddp_spawn"``: processes started with ``multiprocessing`` spawn; the module, the
-  datasets and the callbacks are pickled to them, so they must be picklable and importable.
-  After fit the calling process's module is reloaded from ``out_dir/last.ckpt`` (weights,
-  buffer, history).
+  datasets and the callbacks are pickled to them, so they must be picklable and importable
+  (the module takes care of its generator and of un-sharing its own tensors). After fit the
+  calling process's module is reloaded from ``out_dir/last.ckpt`` (weights, buffer, history).
+  Checked from a script; apekit's tests use ``"ddp"`` in a subprocess.
 - ``strategy="auto"`` with ``devices > 1`` or ``num_nodes > 1`` means ``"ddp"``.
 """
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Union
 
@@ -106,8 +108,16 @@ def resolve_strategy(strategy: Any, *, accelerator: str, devices: Any, num_nodes
         # broadcast_buffers=False: DDP would broadcast module buffers in every forward, a
         # collective that hangs when validation shards have different numbers of batches;
         # apekit's experts keep no running statistics (LayerNorm), so there is nothing to sync.
-        return DDPStrategy(start_method=_DDP_START[name], process_group_backend=backend, broadcast_buffers=False)
+        return DDPStrategy(start_method=_DDP_START[name], process_group_backend=backend, **{_no_forward_buffer_sync(): False})
     return name
+
+
+def _no_forward_buffer_sync() -> str:
+    """The DDP keyword that turns off the per-forward buffer broadcast (torch >= 2.13 renamed it)."""
+    from torch.nn.parallel import DistributedDataParallel
+
+    params = inspect.signature(DistributedDataParallel.__init__).parameters
+    return "forward_sync_buffers" if "forward_sync_buffers" in params else "broadcast_buffers"
 
 
 def _is_spawn(strategy: Any) -> bool:

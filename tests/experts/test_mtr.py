@@ -24,7 +24,7 @@ from apekit_plugins.mtr import (
     resolve_config,
 )
 from apekit_plugins.mtr.decoder import map_neighbor_mask, nms_select
-from apekit_plugins.mtr.layers import PolylineEncoder, knn_neighbors, local_attention
+from apekit_plugins.mtr.layers import PolylineEncoder, knn_neighbors, local_attention, local_attention_pattern
 from apekit_plugins.mtr.loss import gmm_nll, positive_queries
 
 torch.set_num_threads(1)
@@ -87,7 +87,7 @@ def test_local_attention_matches_dense_masked_attention():
     valid = torch.ones(B, S, dtype=torch.bool)
     valid[1, 5:] = False  # fewer valid tokens than K for sample 1
     idx, ok = knn_neighbors(torch.randn(B, S, 2, generator=g, dtype=torch.float64), valid, 6)
-    out = local_attention(q, k, v, idx, ok, H)
+    out = local_attention(q, k, v, local_attention_pattern(idx, ok, H))
     ref = _dense_local_reference(q, k, v, idx, ok, H)
     assert torch.allclose(out, ref, atol=1e-10)
     assert out[1, 5:].abs().max() == 0  # invalid queries: zero, not NaN
@@ -137,6 +137,10 @@ def test_nms_select_suppresses_near_endpoints():
     # more picks than survivors: filled with the best suppressed, by score
     assert nms_select(end, scores, 5, 2.5).tolist() == [[0, 2, 4, 1, 3]]
     assert nms_select(end, scores, 3, 0.0).tolist() == [[0, 1, 2]]
+    # batched: each sample is suppressed on its own
+    end2 = torch.cat([end, end.flip(1)])
+    scores2 = torch.cat([scores, torch.tensor([[0.05, 0.1, 0.15, 0.3, 0.4]])])
+    assert nms_select(end2, scores2, 3, 2.5).tolist() == [[0, 2, 4], [4, 2, 0]]
 
 
 def test_gmm_nll_matches_torch_distributions():
@@ -311,6 +315,9 @@ def _empty_scene(b, *, no_map=True, only_center=True, no_gt_sample=None):
         d["obj_trajs"][:, 1:] = 0
     if no_gt_sample is not None:
         d["center_gt_trajs_mask"][no_gt_sample] = False
+        d["center_gt_trajs"][no_gt_sample] = float("nan")  # invalid ground truth may be anything
+        d["obj_trajs_future_mask"][no_gt_sample, 1] = False
+        d["obj_trajs_future_state"][no_gt_sample, 1] = float("nan")
     return b
 
 
@@ -351,6 +358,26 @@ def test_masked_agents_and_polylines_do_not_change_the_prediction():
         d["map_polylines"][~d["map_polylines_mask"]] = 77.0
         out = m(b)
     assert torch.allclose(ref.gmm, out.gmm, atol=1e-5) and torch.allclose(ref.probabilities, out.probabilities, atol=1e-6)
+
+
+def test_non_finite_padding_is_ignored():
+    torch.manual_seed(0)
+    m = tiny().eval()
+    b = batch(B=2)
+    d = b["input_dict"]
+    d["obj_trajs_mask"][:, 4] = False
+    d["obj_trajs"][:, 4] = 0
+    d["map_polylines_mask"][:, 6] = False
+    d["map_polylines"][:, 6] = 0
+    with torch.no_grad():
+        ref = m(b)
+        d["obj_trajs"][~d["obj_trajs_mask"]] = float("nan")
+        d["obj_trajs_last_pos"][:, 4] = float("nan")
+        d["map_polylines"][~d["map_polylines_mask"]] = float("nan")
+        d["map_polylines_center"][:, 6] = float("nan")
+        out = m(b)
+    assert torch.isfinite(out.gmm).all()
+    assert torch.allclose(ref.gmm, out.gmm, atol=1e-5)
 
 
 def test_batch_size_invariance_in_eval():

@@ -11,7 +11,9 @@ same processes, and writes
 - ``OUT_DIR/ddp_metrics.json`` on rank 0: the validation metrics over ``devices`` processes.
 
 The sizes are chosen so that the shards are uneven (22 training samples over 2 ranks with
-batch 4: padded to 11 per rank; 21 validation samples: 11 + 10, nothing padded).
+batch 4: padded to 11 per rank; 17 validation samples: 9 + 8, nothing padded, so the ranks run
+3 and 2 validation batches). Validation runs during fit (through the DDP wrapper) and again
+with ``validate_ape`` (``trainer.validate``).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ def main() -> None:
     ap.add_argument("--devices", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--n-train", type=int, default=22)
-    ap.add_argument("--n-val", type=int, default=21)
+    ap.add_argument("--n-val", type=int, default=17)
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -41,11 +43,12 @@ def main() -> None:
     train = RandomBatchDataset(args.n_train, seed=2, stop_below_speed=6.0)
     val = RandomBatchDataset(args.n_val, seed=5, stop_below_speed=6.0)
     config = TrainingConfig(seed=3, lr=1e-3, buffer_capacity=32, router_batch_size=8)
-    module = fit_ape(tiny_ape(seed=1), train, config=config, max_epochs=args.epochs, batch_size=4, out_dir=out,
+    module = fit_ape(tiny_ape(seed=1), train, val, config=config, max_epochs=args.epochs, batch_size=4, out_dir=out,
                      devices=args.devices, strategy="ddp", logger=False)
     rank = module.global_rank
     torch.save({"state_dict": module.state_dict(), "steps_done": module.steps_done, "history": module.history,
-                "buffer_seen": module.buffer.seen, "world_size": module.trainer.world_size},
+                "buffer_seen": module.buffer.seen, "world_size": module.trainer.world_size,
+                "val_history": module.val_history},
                out / f"rank{rank}.pt")
     metrics = validate_ape(module, val, batch_size=4, devices=args.devices, strategy="ddp")
     if rank == 0:

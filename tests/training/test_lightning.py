@@ -25,7 +25,6 @@ import torch
 from apekit.errors import CheckpointError
 from apekit.routing.ranking import candidate_min_ade, ground_truth
 from apekit.training import (
-    APECheckpoint,
     EpochSeededSampler,
     ResumableDataLoader,
     ShardedEpochSeededSampler,
@@ -191,6 +190,27 @@ def test_router_update_never_moves_the_deep_expert(tmp_path, trained):
     assert _same_weights({k: ref[k] for k in router}, other.state_dict())  # the router did learn
 
 
+def test_fit_and_validate_on_a_built_sample_dataset(tmp_path):
+    """The data layer's SampleDataset (synthetic urban scenes, batches assembled by
+    ``__getitems__``) trains and validates through fit_ape."""
+    from apekit.data.config import builder_config
+    from apekit.data.dataset import load_dataset
+
+    cfg = builder_config("small", future_len=12, max_num_agents=8, max_num_roads=32)
+    ds = load_dataset("synthetic:urban?n=6&seed=0", cfg, cache_dir=tmp_path / "cache", workers=1, progress=False)
+    assert len(ds) >= 24
+    n_val = len(ds) // 3
+    train, val = ds.subset(range(n_val, len(ds))), ds.subset(range(n_val))
+    module = fit_ape(tiny_ape(seed=0), train, val, config=TrainingConfig(**CFG), max_epochs=2, batch_size=8,
+                     out_dir=tmp_path / "run", logger=True,
+                     log_every_n_steps=1)
+    assert module.steps_done == 2 * math.ceil(len(train) / 8)
+    assert all(math.isfinite(h["deep_loss"]) and math.isfinite(h["router_loss"]) for h in module.history)
+    last = module.val_history[-1]
+    assert last["val/num_samples"] == len(val) and math.isfinite(last["val/minADE6"])
+    assert (tmp_path / "run" / "logs").is_dir()  # the CSV logger
+
+
 # --------------------------------------------------------------------------- checkpoints
 def test_checkpoints_are_weights_only_and_rebuild_the_ensemble(trained):
     out, module = trained["out"], trained["module"]
@@ -316,8 +336,9 @@ def test_sigkill_and_sigterm_mid_epoch_then_resume_is_bit_identical(tmp_path):
 # --------------------------------------------------------------------------- DDP
 def test_two_process_ddp_trains_in_sync_and_matches_one_process_metrics(tmp_path):
     """2 processes (gloo): both ranks end with identical weights (gradients averaged for both
-    optimisers), and validation over 2 uneven shards (11 + 10 samples) equals 1 process to
-    float32 round-off (relative 1e-5; batches are composed differently)."""
+    optimisers), and validation over 2 uneven shards (9 + 8 samples, 3 and 2 batches), during
+    fit and with validate_ape, equals 1 process to float32 round-off (relative 1e-5; the
+    batches are composed differently)."""
     rc, out = _finish(_run([HERE / "_ddp_script.py", tmp_path, "--devices", 2]), timeout=300)
     assert rc == 0, out
     r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
@@ -332,9 +353,12 @@ def test_two_process_ddp_trains_in_sync_and_matches_one_process_metrics(tmp_path
     assert len(ranks) == 2 and not torch.equal(ranks[0]["buffer"]["data"]["min_ade"],
                                                ranks[1]["buffer"]["data"]["min_ade"])
     ddp = json.loads((tmp_path / "ddp_metrics.json").read_text())
-    single = validate_ape(load_ape_module(tmp_path / "last.ckpt"), RandomBatchDataset(21, seed=5, stop_below_speed=6.0),
+    single = validate_ape(load_ape_module(tmp_path / "last.ckpt"), RandomBatchDataset(17, seed=5, stop_below_speed=6.0),
                           batch_size=4)
-    assert ddp["val/num_samples"] == single["val/num_samples"] == 21
-    assert set(ddp) == set(single)
+    during_fit = r0["val_history"][-1]
+    assert r1["val_history"] == r0["val_history"]  # reduced: every rank has the global numbers
+    assert ddp["val/num_samples"] == single["val/num_samples"] == during_fit["val/num_samples"] == 17
+    assert set(ddp) == set(single) == set(during_fit) - {"epoch"}
     for k in single:
         assert ddp[k] == pytest.approx(single[k], rel=1e-5, abs=1e-7), k
+        assert during_fit[k] == pytest.approx(single[k], rel=1e-5, abs=1e-7), k
