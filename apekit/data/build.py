@@ -13,7 +13,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple, Union
@@ -100,14 +102,29 @@ def build_store(
             if on_error == "raise" and res[2]:
                 raise res[2][0][1]
     else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-            futs = pool.map(_build_item, [j[0] for j in jobs], [j[1] for j in jobs],
-                            [cfg] * len(jobs), [on_error] * len(jobs), chunksize=max(1, len(jobs) // (8 * workers)))
-            for res in _progress(futs, len(jobs), "building samples", progress):
+        try:
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+                futs = pool.map(_build_item, [j[0] for j in jobs], [j[1] for j in jobs], [cfg] * len(jobs),
+                                [on_error] * len(jobs), chunksize=max(1, len(jobs) // (8 * workers)))
+                for res in _progress(futs, len(jobs), "building samples", progress):
+                    results.append(res)
+                    if on_error == "raise" and res[2]:
+                        pool.shutdown(cancel_futures=True)
+                        raise res[2][0][1]
+        except BrokenProcessPool as err:
+            # A worker died (killed for memory, a signal): nothing is lost, build the rest here.
+            warnings.warn(f"a sample-building worker died ({err}); building the remaining items in-process",
+                          RuntimeWarning, stacklevel=2)
+            done = {r[0] for r in results}
+            for name, item in jobs:
+                if item in done:
+                    continue
+                res = _build_item(name, item, cfg, on_error)
                 results.append(res)
                 if on_error == "raise" and res[2]:
-                    pool.shutdown(cancel_futures=True)
                     raise res[2][0][1]
+            order = {item: i for i, (_, item) in enumerate(jobs)}
+            results.sort(key=lambda r: order[r[0]])
     records = [r for _, recs, _ in results for r in recs]
     if report is not None:
         for _, _, errs in results:
