@@ -26,7 +26,13 @@ Pipeline (shapes for batch B, N agents, T past steps, R polylines of P points, w
    to the latents + FFN, then self-attention + FFN), as UniTraj's ``PerceiverDecoder``. The
    first ``num_modes`` outputs feed a GMM head (``[F, 5]`` per mode) and a logit head.
    ``log σ`` is clamped to ``[-1.609, 5.0]`` (0.2 m to 148 m, UniTraj's range) and
-   ``ρ = 0.5 tanh(·)``.
+   ``ρ = 0.5 tanh(·)``. apekit departs from UniTraj in two documented ways: the mode queries
+   are offset by a projection of the centre agent's current-step token (the decoder sees the
+   agent's own state directly, not only through the latents), and the mean trajectory is
+   predicted as an offset from the centre agent's constant-velocity rollout
+   (``x_t = x_0 + v_0 t + Δ_t``). Both keep the output scale O(1) at initialisation; with the
+   absolute head the initial NLL was in the thousands and 8 CPU epochs on the synthetic
+   urban domain did not bring Wayformer below constant velocity.
 
 ``SceneFeatures``: ``center`` ``[B, D]`` is the **mean of the latent array** after the encoder
 (the latents summarise the scene in the centre agent's frame, and they are all the decoder
@@ -209,6 +215,21 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
     return cfg
 
 
+def _constant_velocity_anchor(batch: Batch, future_len: int, dtype: torch.dtype) -> torch.Tensor:
+    """``[B, F, 2]`` constant-velocity rollout of the centre agent from its current step
+    (position columns 0:2, velocity ``14+T:16+T`` of ``obj_trajs``; zeros if invalid there)."""
+    obj = _field(batch, "obj_trajs")
+    mask = _field(batch, "obj_trajs_mask")
+    b, _, t, _ = obj.shape
+    idx = _field(batch, "track_index_to_predict").long().to(obj.device)
+    ar = torch.arange(b, device=obj.device)
+    now = obj[ar, idx, t - 1] * mask[ar, idx, t - 1, None].to(obj.dtype)
+    d = batch["input_dict"]
+    dt = d["dt_s"].to(obj.device, obj.dtype).view(b) if "dt_s" in d else torch.full((b,), 0.1, device=obj.device, dtype=obj.dtype)
+    steps = torch.arange(1, future_len + 1, device=obj.device, dtype=obj.dtype)
+    return (now[:, None, 0:2] + now[:, None, 14 + t : 16 + t] * (steps[None, :, None] * dt[:, None, None])).to(dtype)
+
+
 def _field(batch: Batch, key: str) -> torch.Tensor:
     try:
         return batch["input_dict"][key]
@@ -261,6 +282,7 @@ class WayformerExpert(DeepExpert):
         )
 
         self.mode_queries = nn.Parameter(torch.randn(cfg["num_queries_dec"], d) * 0.1)
+        self.center_query_proj = nn.Linear(d, d)
         self.dec_cross = nn.ModuleList(
             [CrossAttentionBlock(d, heads, ffn, drop) for _ in range(cfg["num_decoder_layers"])]
         )
@@ -357,7 +379,10 @@ class WayformerExpert(DeepExpert):
         latents = features.tokens
         if latents is None:
             raise ValueError("Wayformer decode needs SceneFeatures.tokens (the latent array)")
-        x = self.mode_queries[None]
+        center_token = features.extras.get("center_agent_token")
+        if center_token is None:
+            raise ValueError("Wayformer decode needs SceneFeatures.extras['center_agent_token']")
+        x = self.mode_queries[None] + self.center_query_proj(center_token)[:, None]
         for cross, self_attn in zip(self.dec_cross, self.dec_self):  # num_decoder_layers >= 1
             x = self_attn(cross(x, latents))
         q = self.out_norm(x[:, : self.num_modes])  # [B, K, D]
@@ -365,7 +390,7 @@ class WayformerExpert(DeepExpert):
         raw = self.traj_head(q).view(b, k, self.future_len, 5)
         gmm = torch.cat(
             [
-                raw[..., 0:2],
+                _constant_velocity_anchor(batch, self.future_len, raw.dtype)[:, None] + raw[..., 0:2],
                 raw[..., 2:4].clamp(LOG_STD_MIN, LOG_STD_MAX),
                 RHO_LIMIT * torch.tanh(raw[..., 4:5]),
             ],
