@@ -82,20 +82,24 @@ class APE(nn.Module):
     def primary(self) -> Optional[DeepExpert]:
         return self.deep_experts[0] if len(self.deep_experts) else None
 
-    def propose(self, batch: Batch) -> tuple:
-        """``(features, deep_prediction, candidates)``; the primary expert keeps its graph."""
-        preds: List[Prediction] = []
-        features = deep_pred = None
+    def propose_all(self, batch: Batch) -> tuple:
+        """``(features, deep_predictions, candidates)``: the primary expert's scene features,
+        every deep expert's prediction (with its autograd graph) and the stacked candidates."""
+        deep_preds: List[Prediction] = []
+        features = None
         for i, expert in enumerate(self.deep_experts):
             feats = expert.encode(batch)
-            p = expert.decode(feats, batch)
+            deep_preds.append(expert.decode(feats, batch))
             if i == 0:
-                features, deep_pred = feats, p
-            preds.append(p if i == 0 else p.detach())
-        for rule in self.rule_experts:
-            preds.append(rule.predict(batch))
+                features = feats
+        preds = [p.detach() for p in deep_preds] + [rule.predict(batch) for rule in self.rule_experts]
         # Candidates never carry gradients: the router only ranks them.
-        return features, deep_pred, stack_candidates([p.detach() for p in preds])
+        return features, deep_preds, stack_candidates(preds)
+
+    def propose(self, batch: Batch) -> tuple:
+        """``(features, primary deep prediction, candidates)``."""
+        features, deep_preds, cands = self.propose_all(batch)
+        return features, (deep_preds[0] if deep_preds else None), cands
 
     def forward(self, batch: Batch) -> APEOutput:
         features, deep_pred, cands = self.propose(batch)
@@ -138,15 +142,20 @@ class ConcurrentTrainer:
         self.generator = torch.Generator().manual_seed(seed)
 
     def deep_update(self, batch: Batch) -> tuple:
-        """Steps 1-2: predictions and the deep update. Returns (features, candidates, logs)."""
-        features, deep_pred, cands = self.ape.propose(batch)
+        """Steps 1-2: predictions and the deep update (every deep expert with its own loss, summed,
+        one optimiser step). Returns (features, candidates, logs)."""
+        features, deep_preds, cands = self.ape.propose_all(batch)
         logs: Dict[str, float] = {}
-        if self.deep_optimizer is not None and deep_pred is not None:
-            losses = self.ape.primary.loss(batch, deep_pred)
+        if self.deep_optimizer is not None and deep_preds:
+            total = None
+            for expert, pred in zip(self.ape.deep_experts, deep_preds):
+                losses = expert.loss(batch, pred)
+                total = losses["loss"] if total is None else total + losses["loss"]
+                prefix = "deep" if expert is self.ape.primary else f"deep_{expert.name}"
+                logs.update({f"{prefix}/{k}": float(v.detach()) for k, v in losses.items()})
             self.deep_optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
+            total.backward()
             self.deep_optimizer.step()
-            logs.update({f"deep/{k}": float(v.detach()) for k, v in losses.items()})
         return features, cands, logs
 
     def record(self, batch: Batch, features: Optional[SceneFeatures], candidates: Candidates) -> Dict[str, torch.Tensor]:

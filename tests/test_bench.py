@@ -115,3 +115,16 @@ def test_cli_inspect_json_on_real_files(shared_data):
 def test_cli_unknown_expert_is_a_clear_error():
     proc = _cli("bench", "--experts", "nope,constvel", "--quick", "--no-progress")
     assert proc.returncode == 2 and "unknown expert 'nope'" in proc.stderr
+
+
+def test_several_deep_experts_give_one_ape_each_plus_ape_over_all(tmp_path, monkeypatch):
+    monkeypatch.setenv("APEKIT_CACHE", str(tmp_path))
+    cfg = BenchConfig(experts=("mtr", "wayformer", "constvel"), train="synthetic:urban?n=6&seed=0",
+                      test=("synthetic:highway?n=6&seed=0",), epochs=1, max_train_batches=2, workers=1,
+                      expert_config={"mtr": TINY_MTR, "wayformer": {"variant": "small"}})
+    res = run_bench(cfg, progress=False)
+    methods = {r["method"] for r in res.rows}
+    assert {"APE (mtr)", "APE (wayformer)", "APE (all)", "Oracle (all)", "wayformer (zero-shot)"} <= methods
+    all_data = res.directions[0].collected[("all", "highway")]
+    assert all_data.names == ("mtr", "wayformer", "constvel")
+    assert all_data.scores["learned"].shape[1] == 3

@@ -212,7 +212,34 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
                 rows.append(row)
                 diags.append(diag)
             rows.append(oracle_row)
+    if len(deep_names) > 1 and "learned" in cfg.routers:
+        _run_all_deep(source, tests, deep_names, rule_names, builder, cfg, result, progress)
     return result
+
+
+def _run_all_deep(source: Domain, tests, deep_names, rule_names, builder, cfg: BenchConfig,
+                  result: DirectionResult, progress: bool) -> None:
+    """APE over all deep experts + the rule experts: every deep expert trained jointly (their
+    losses summed) with one learned router over all candidates on the first one's encoder."""
+    seed = cfg.seed + 997
+    deeps = [_make_expert(n, builder, cfg, seed + i) for i, n in enumerate(deep_names)]
+    rules = [_make_expert(r, builder, cfg, seed) for r in rule_names]
+    router = create_router("learned", embedding_dim=deeps[0].embedding_dim, future_len=builder.future_len,
+                           num_modes=max(cfg.k, 1), num_experts=len(deeps) + len(rules), **cfg.router_config)
+    ape = APE(deeps + rules, router)
+    train_ape(ape, source, cfg, seed=seed, desc=f"train {'+'.join(deep_names)}+router on {source.name}",
+              progress=progress)
+    result.apes["all"] = ape
+    routers = {"learned": router, "oracle": create_router("oracle")}
+    for test in tests:
+        data = collect(ape, _batches(test.test, 64, shuffle=False, seed=0), routers=routers)
+        result.collected[("all", test.name)] = data
+        row = _metrics_row("APE (all)", test.name, source.name, *data.routed("learned"), data, cfg)
+        diag = _diagnostics("learned", "all", test.name, source.name, data)
+        row["gap_closed_minADE"] = diag["gap_closed"]
+        result.rows.append(row)
+        result.diagnostics.append(diag)
+        result.rows.append(_metrics_row("Oracle (all)", test.name, source.name, *data.routed("oracle"), data, cfg))
 
 
 def _diagnostics(router: str, deep: str, test: str, train: str, data: Collected) -> Dict[str, Any]:
