@@ -55,14 +55,14 @@ def last_valid_state(batch: Batch) -> Dict[str, torch.Tensor]:
     obj = d["obj_trajs"]
     mask = d["obj_trajs_mask"]
     B, _, T, _ = obj.shape
-    idx = d["track_index_to_predict"].long().view(B, 1, 1, 1)
-    traj = torch.take_along_dim(obj, idx.expand(B, 1, T, obj.shape[-1]), dim=1)[:, 0]  # [B, T, C]
-    valid = torch.take_along_dim(mask, idx[..., 0].expand(B, 1, T), dim=1)[:, 0]  # [B, T]
+    ar = torch.arange(B, device=obj.device)
+    idx = d["track_index_to_predict"].long()
+    valid = mask[ar, idx]  # [B, T] (small: no copy of the feature tensor)
     steps = torch.arange(T, device=obj.device)
     last = torch.where(valid, steps, -1).max(dim=1).values
     any_valid = last >= 0
     last_c = last.clamp(min=0)
-    state = traj[torch.arange(B, device=obj.device), last_c]  # [B, C]
+    state = obj[ar, idx, last_c]  # [B, C]: only the rows needed are gathered
     if "dt_s" in d:
         dt = d["dt_s"].to(obj.dtype).view(B)
     else:
@@ -72,8 +72,8 @@ def last_valid_state(batch: Batch) -> Dict[str, torch.Tensor]:
     window = 5
     recent = valid & (steps[None, :] >= (last_c - window)[:, None]) & (steps[None, :] <= last_c[:, None])
     first_recent = torch.where(recent, steps, T).min(dim=1).values.clamp(max=T - 1)
-    h0 = traj[torch.arange(B, device=obj.device), first_recent]
-    heading0 = torch.atan2(h0[:, 12 + T], h0[:, 13 + T])
+    h0 = obj[ar, idx, first_recent, 12 + T : 14 + T]
+    heading0 = torch.atan2(h0[:, 0], h0[:, 1])
     dsteps = (last_c - first_recent).clamp(min=0).to(obj.dtype)
     dh = torch.remainder(heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
     yaw_rate = torch.where(dsteps > 0, dh / (dsteps * dt).clamp(min=1e-6), torch.zeros_like(dh))
@@ -112,7 +112,7 @@ class _KinematicExpert(RuleExpert):
     def _times(self, st: Dict[str, torch.Tensor]) -> torch.Tensor:
         """``[B, F]`` seconds from the last valid state to each future step."""
         k = torch.arange(1, self.future_len + 1, dtype=st["dt"].dtype, device=st["dt"].device)
-        return (k[None, :] + st["gap"][:, None]) * st["dt"][:, None]
+        return torch.addcmul((st["gap"] * st["dt"])[:, None], k[None, :], st["dt"][:, None])
 
     def _rollout(self, st: Dict[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -160,7 +160,8 @@ class ConstantVelocity(_KinematicExpert):
     name = "constvel"
 
     def _rollout(self, st, t):
-        return st["pos"][:, None, :] + st["vel"][:, None, :] * t[..., None]
+        # One fused pass: pos + t · v as a batched outer product ([B, F, 1] @ [B, 1, 2]).
+        return torch.baddbmm(st["pos"][:, None, :], t[..., None], st["vel"][:, None, :])
 
 
 class ConstantAcceleration(_KinematicExpert):

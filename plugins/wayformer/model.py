@@ -390,7 +390,8 @@ class WayformerExpert(DeepExpert):
         raw = self.traj_head(q).view(b, k, self.future_len, 5)
         gmm = torch.cat(
             [
-                _constant_velocity_anchor(batch, self.future_len, raw.dtype)[:, None] + raw[..., 0:2],
+                _constant_velocity_anchor(batch, self.future_len, raw.dtype).to(raw.device)[:, None]
+                + raw[..., 0:2],
                 raw[..., 2:4].clamp(LOG_STD_MIN, LOG_STD_MAX),
                 RHO_LIMIT * torch.tanh(raw[..., 4:5]),
             ],

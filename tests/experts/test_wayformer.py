@@ -383,3 +383,20 @@ def test_device_agnostic_to_and_dtype_cast():
     b["input_dict"]["map_polylines"] = b["input_dict"]["map_polylines"].double()
     out = model.to("cpu").predict(b)
     assert out.trajectories.dtype == torch.float32 and all_finite(out)
+
+
+def test_mean_is_an_offset_from_the_constant_velocity_rollout():
+    """With a zero trajectory head every mode is the centre agent's constant-velocity rollout."""
+    model = tiny().eval()
+    with torch.no_grad():
+        model.traj_head.weight.zero_()
+        model.traj_head.bias.zero_()
+    b = batch(2)
+    b["input_dict"]["track_index_to_predict"] = torch.tensor([0, 2])
+    pred = model.predict(b)
+    t = SHAPE["past_len"]
+    now = b["input_dict"]["obj_trajs"][torch.arange(2), torch.tensor([0, 2]), -1]
+    steps = torch.arange(1, SHAPE["future_len"] + 1) * 0.1
+    expected = now[:, None, 0:2] + now[:, None, 14 + t : 16 + t] * steps[None, :, None]
+    assert torch.allclose(pred.trajectories, expected[:, None].expand(-1, 6, -1, -1), atol=1e-5)
+    assert torch.allclose(pred.gmm[..., 2:4], torch.zeros(()))  # log σ = 0 → σ = 1 m
