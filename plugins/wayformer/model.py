@@ -29,8 +29,9 @@ Pipeline (shapes for batch B, N agents, T past steps, R polylines of P points, w
    ``ρ = 0.5 tanh(·)``. apekit departs from UniTraj in two documented ways: the mode queries
    are offset by a projection of the centre agent's current-step token (the decoder sees the
    agent's own state directly, not only through the latents), and the mean trajectory is
-   predicted as an offset from the centre agent's constant-velocity rollout
-   (``x_t = x_0 + v_0 t + Δ_t``). Both keep the output scale O(1) at initialisation; with the
+   predicted as an offset from a per-mode anchor: the centre agent's constant-velocity
+   rollout with its displacement scaled by a mode-specific speed factor spread over
+   :data:`MODE_SPEED_FACTORS` (``x_t = x_0 + s_k v_0 t + Δ_t``), so the modes start apart. Both keep the output scale O(1) at initialisation; with the
    absolute head the initial NLL was in the thousands and 8 CPU epochs on the synthetic
    urban domain did not bring Wayformer below constant velocity.
 
@@ -95,6 +96,8 @@ from .layers import MLP, CrossAttentionBlock, SelfAttentionBlock, TimeAgentBlock
 
 LOG_STD_MIN: Final = -1.609  # log(0.2 m)
 LOG_STD_MAX: Final = 5.0
+#: Range of the per-mode speed factors of the constant-velocity anchors (slowest, fastest).
+MODE_SPEED_FACTORS: Final = (0.3, 1.3)
 RHO_LIMIT: Final = 0.5
 NUM_AGENT_STATIC_FEATURES: Final = 18  # obj_trajs columns besides the T time-step one-hot
 
@@ -390,8 +393,7 @@ class WayformerExpert(DeepExpert):
         raw = self.traj_head(q).view(b, k, self.future_len, 5)
         gmm = torch.cat(
             [
-                _constant_velocity_anchor(batch, self.future_len, raw.dtype).to(raw.device)[:, None]
-                + raw[..., 0:2],
+                self._mode_anchors(batch, raw.dtype).to(raw.device) + raw[..., 0:2],
                 raw[..., 2:4].clamp(LOG_STD_MIN, LOG_STD_MAX),
                 RHO_LIMIT * torch.tanh(raw[..., 4:5]),
             ],
@@ -406,6 +408,20 @@ class WayformerExpert(DeepExpert):
             logits=logits,
             extras={"mode_embeddings": q},
         )
+
+    def _mode_anchors(self, batch: Batch, dtype: torch.dtype) -> torch.Tensor:
+        """``[B, K, F, 2]``: the centre agent's constant-velocity rollout with its displacement
+        scaled per mode by factors spread over :data:`MODE_SPEED_FACTORS`, so the K modes start
+        apart along the direction of travel instead of all on one line."""
+        cv = _constant_velocity_anchor(batch, self.future_len, dtype)  # [B, F, 2]
+        k = self.num_modes
+        if k == 1:
+            factors = torch.ones(1, device=cv.device, dtype=dtype)
+        else:
+            factors = torch.linspace(MODE_SPEED_FACTORS[0], MODE_SPEED_FACTORS[1], k, device=cv.device, dtype=dtype)
+        step = cv[:, 1:2] - cv[:, :1] if cv.shape[1] > 1 else torch.zeros_like(cv[:, :1])
+        origin = cv[:, :1] - step  # the position at t = 0
+        return origin[:, None] + (cv - origin)[:, None] * factors[None, :, None, None]
 
     def loss(self, batch: Batch, prediction: Prediction) -> Dict[str, torch.Tensor]:
         """GMM NLL of the closest mode + cross-entropy towards it (see the module docstring)."""

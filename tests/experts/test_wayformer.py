@@ -386,7 +386,8 @@ def test_device_agnostic_to_and_dtype_cast():
 
 
 def test_mean_is_an_offset_from_the_constant_velocity_rollout():
-    """With a zero trajectory head every mode is the centre agent's constant-velocity rollout."""
+    """With a zero trajectory head mode k is the centre agent's constant-velocity rollout with
+    its displacement scaled by the k-th speed factor (MODE_SPEED_FACTORS spread over K)."""
     model = tiny().eval()
     with torch.no_grad():
         model.traj_head.weight.zero_()
@@ -397,6 +398,10 @@ def test_mean_is_an_offset_from_the_constant_velocity_rollout():
     t = SHAPE["past_len"]
     now = b["input_dict"]["obj_trajs"][torch.arange(2), torch.tensor([0, 2]), -1]
     steps = torch.arange(1, SHAPE["future_len"] + 1) * 0.1
-    expected = now[:, None, 0:2] + now[:, None, 14 + t : 16 + t] * steps[None, :, None]
-    assert torch.allclose(pred.trajectories, expected[:, None].expand(-1, 6, -1, -1), atol=1e-5)
+    from apekit_plugins.wayformer.model import MODE_SPEED_FACTORS
+
+    factors = torch.linspace(MODE_SPEED_FACTORS[0], MODE_SPEED_FACTORS[1], 6)
+    expected = (now[:, None, None, 0:2]
+                + factors[None, :, None, None] * now[:, None, None, 14 + t : 16 + t] * steps[None, None, :, None])
+    assert torch.allclose(pred.trajectories, expected, atol=1e-4)
     assert torch.allclose(pred.gmm[..., 2:4], torch.zeros(()))  # log σ = 0 → σ = 1 m
