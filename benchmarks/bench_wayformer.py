@@ -9,8 +9,9 @@ points, F = 60 (``apekit.testing.random_batch``, 90 % of steps / points valid).
   warm-up step (train mode, dropout on).
 - no-grad forward: eval mode under ``torch.no_grad``; median of ``--steps`` after one warm-up;
   also reported per sample.
-- process CPU time of the same steps and the 1-minute load average are printed too: on a
-  shared 2-core machine a load above 2 means the wall times include waiting for the CPU.
+- process CPU time of the same steps, the thread utilisation (CPU time / wall time / threads)
+  and the 1-minute load average are printed too: on a shared machine a utilisation well below
+  1 means the wall times include waiting for the CPU (``--max-load`` waits for a quiet one).
 
 The ``unitraj`` variant has UniTraj's Wayformer architecture size (15.2 M parameters); its
 times are printed beside UniTraj's own, measured on this kind of machine (2 CPU cores,
@@ -150,9 +151,11 @@ def main(argv=None) -> int:
         )
         print(
             f"{'':>19}  process CPU time: train step {res['train_cpu_s']:.2f} s, no-grad forward "
-            f"{res['infer_cpu_s']:.2f} s; 1-min load average before/after "
-            f"{res['load_avg_1min'][0]:.2f}/{res['load_avg_1min'][1]:.2f} (2 cores: > 2 means "
-            "other processes shared them and wall times are inflated)",
+            f"{res['infer_cpu_s']:.2f} s; thread utilisation (CPU / wall / threads) "
+            f"{res['train_cpu_s'] / res['train_s'] / args.threads:.2f}; 1-min load average "
+            f"before/after {res['load_avg_1min'][0]:.2f}/{res['load_avg_1min'][1]:.2f} "
+            "(utilisation well below 1 or load above the core count: other processes shared the "
+            "cores and the wall times are inflated)",
             flush=True,
         )
         if name.startswith("unitraj") and args.batch_size == 32:
