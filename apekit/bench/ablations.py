@@ -21,23 +21,12 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from apekit.evaluation import Collected
+from apekit.metrics.displacement import min_ade, min_fde
 
 
 def _per_sample_errors(traj: np.ndarray, data: Collected) -> np.ndarray:
     """``[N, K, F]`` L2 errors (metres) against the ground truth."""
     return np.linalg.norm(traj - data.gt[:, None], axis=-1)
-
-
-def _min_ade_fde(err: np.ndarray, valid: np.ndarray) -> tuple:
-    """Per-sample minADE / minFDE ``[N]`` (FDE at the last valid step; NaN without one)."""
-    w = valid[:, None].astype(np.float64)
-    ade = (err * w).sum(-1) / np.maximum(w.sum(-1), 1.0)
-    any_valid = valid.any(axis=1)
-    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
-    fde = np.take_along_axis(err, np.broadcast_to(last[:, None, None], err.shape[:2] + (1,)), axis=2)[..., 0]
-    ade_min = np.where(any_valid, ade.min(axis=1), np.nan)
-    fde_min = np.where(any_valid, fde.min(axis=1), np.nan)
-    return ade_min, fde_min
 
 
 def _gain(proposed: float, baseline: float) -> float:
@@ -57,8 +46,8 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
     per = {}
     for key, data in (("id", id_data), ("ood", ood_data)):
         routed, deep_traj = _routed_and_deep(data, router, deep)
-        ra, rf = _min_ade_fde(_per_sample_errors(routed, data), data.gt_valid)
-        da, df = _min_ade_fde(_per_sample_errors(deep_traj, data), data.gt_valid)
+        ra, rf = min_ade(routed, data.gt, data.gt_valid), min_fde(routed, data.gt, data.gt_valid)
+        da, df = min_ade(deep_traj, data.gt, data.gt_valid), min_fde(deep_traj, data.gt, data.gt_valid)
         ok = np.isfinite(ra) & np.isfinite(rf) & np.isfinite(da) & np.isfinite(df)
         per[key] = np.stack([ra[ok], rf[ok], da[ok], df[ok]], axis=1)  # [n, 4]
     size = int(n or min(len(per["id"]), len(per["ood"])))
