@@ -22,7 +22,7 @@ _LAZY = {
     "is_router": "apekit.registry", "list_experts": "apekit.registry", "list_routers": "apekit.registry",
     "plugin_errors": "apekit.registry",
     "wrap": "apekit.wrapping",
-    "APE": "apekit.ensemble",
+    "APE": "apekit.routing.ensemble",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]

@@ -57,7 +57,7 @@ def _builder_config(args: argparse.Namespace):
 def _inspect_rows(path: str, cfg, on_error: str):
     import numpy as np
 
-    from apekit.data.builder import build_scene
+    from apekit.data.scene_record import build_scene
     from apekit.data.schema import ObjectType
     from apekit.data.sources import SkipReport, iter_scenarios
 
@@ -105,7 +105,7 @@ def _cmd_data_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_data_build(args: argparse.Namespace) -> int:
-    from apekit.data.build import load_or_build
+    from apekit.data.cache_build import load_or_build
     from apekit.data.sources import SkipReport
 
     cfg = _builder_config(args)

@@ -1,6 +1,6 @@
 """Run experts and routers over a dataset and score them with the official metrics.
 
-:func:`collect` runs an :class:`~apekit.ensemble.APE` (its candidates) and any number of
+:func:`collect` runs an :class:`~apekit.routing.ensemble.APE` (its candidates) and any number of
 routers over a loader once, keeping per-sample arrays (numpy): candidates ``[N, E, K, F, 2]``,
 their probabilities ``[N, E, K]``, each router's choices ``[N]`` and scores ``[N, E]``, and the
 ground truth with what the Waymo metrics need (headings, current velocity, types).
@@ -20,9 +20,9 @@ from typing import Dict, Iterable, List, Optional, Tuple
 import numpy as np
 import torch
 
-from apekit.ensemble import APE
+from apekit.routing.ensemble import APE
 from apekit.metrics.suite import MetricResult, evaluate
-from apekit.routing.base import Router
+from apekit.routing.base import Candidates, Router
 from apekit.routing.ranking import candidate_min_ade, ground_truth
 from apekit.typing import Batch
 
@@ -55,6 +55,10 @@ class Collected:
         e = self.names.index(name)
         return self.trajectories[:, e], self.probabilities[:, e]
 
+    def candidates_tensor(self) -> Candidates:
+        """The stacked candidates as torch :class:`~apekit.routing.base.Candidates` (CPU)."""
+        return Candidates(torch.from_numpy(self.trajectories), torch.from_numpy(self.probabilities), self.names)
+
     def routed(self, router: str) -> Tuple[np.ndarray, np.ndarray]:
         """The routed prediction of a router: the chosen candidate per sample."""
         c = self.choices[router]
@@ -85,17 +89,21 @@ class Collected:
 
 
 def _truth(batch: Batch) -> Dict[str, np.ndarray]:
+    from apekit.data.layout import FUTURE, WORLD, agent_columns_of  # the batch's named columns
+
     d = batch["input_dict"]
     T = d["obj_trajs"].shape[2]
+    cols = agent_columns_of(d["obj_trajs"])
     gt, valid = ground_truth(batch)
-    heading = d["center_gt_trajs_src"][:, T:, 6] - d["center_objects_world"][:, 6:7]
+    heading = d["center_gt_trajs_src"][:, T:, WORLD.heading] - d["center_objects_world"][:, WORLD.heading, None]
     heading = torch.remainder(heading + torch.pi, 2 * torch.pi) - torch.pi
     return {
         "gt": gt.numpy().astype(np.float32),
         "gt_valid": valid.numpy(),
         "gt_heading": heading.numpy().astype(np.float32),
-        "gt_velocity": d["center_gt_trajs"][..., 2:4].numpy().astype(np.float32),
-        "current_velocity": d["obj_trajs"][torch.arange(gt.shape[0]), d["track_index_to_predict"], -1, 14 + T: 16 + T].numpy(),
+        "gt_velocity": d["center_gt_trajs"][..., FUTURE.velocity].numpy().astype(np.float32),
+        "current_velocity":
+            d["obj_trajs"][torch.arange(gt.shape[0]), d["track_index_to_predict"], -1, cols.velocity].numpy(),
         "object_type": d["center_objects_type"].numpy(),
         "trajectory_type": d["trajectory_type"].numpy(),
         "dataset": np.asarray(d["dataset_name"]),

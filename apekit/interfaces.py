@@ -14,7 +14,7 @@ centre agent's frame (the agent at the origin facing +x at the current step), in
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Dict, Mapping, Optional
 
 import torch
@@ -66,20 +66,6 @@ class Prediction:
             logits=None if self.logits is None else self.logits.detach(),
         )
 
-    def sorted_by_probability(self) -> "Prediction":
-        """Modes reordered by descending probability (stable)."""
-        order = torch.argsort(self.probabilities, dim=1, descending=True, stable=True)
-        idx = order[:, :, None, None]
-        traj = torch.take_along_dim(self.trajectories, idx, dim=1)
-        gmm = None if self.gmm is None else torch.take_along_dim(self.gmm, idx, dim=1)
-        return replace(
-            self,
-            trajectories=traj,
-            probabilities=torch.take_along_dim(self.probabilities, order, dim=1),
-            gmm=gmm,
-            logits=None if self.logits is None else torch.take_along_dim(self.logits, order, dim=1),
-        )
-
 
 @dataclass
 class SceneFeatures:
@@ -112,7 +98,6 @@ class Expert(abc.ABC):
     """
 
     name: str = ""
-    is_deep: bool = False
 
     @abc.abstractmethod
     def predict(self, batch: Batch) -> Prediction:
@@ -121,8 +106,6 @@ class Expert(abc.ABC):
 
 class RuleExpert(Expert):
     """A closed-form expert. Constructed with keyword configuration only; nothing to fit."""
-
-    is_deep = False
 
     def __init__(self, *, future_len: int = 60, num_modes: int = 1, dt_s: float = 0.1) -> None:
         self.future_len = int(future_len)
@@ -142,10 +125,9 @@ class DeepExpert(nn.Module, Expert):
 
     Subclasses implement :meth:`encode`, :meth:`decode` and :meth:`loss`, and store their
     configuration (a plain dict of JSON-able values) in ``self.config`` so a checkpoint can
-    rebuild them (:func:`apekit.checkpoint.save_expert`).
+    rebuild them (:func:`apekit.serialization.save_expert`).
     """
 
-    is_deep = True
     config: Dict[str, Any]
 
     @abc.abstractmethod
@@ -161,8 +143,14 @@ class DeepExpert(nn.Module, Expert):
         """Training losses; must contain ``"loss"`` (the total, a scalar tensor)."""
 
     def fit_data_priors(self, batches) -> None:
-        """Fit data-dependent constants from training batches before training (MTR: k-means
-        intention points over the training set's endpoints). Default: nothing to fit."""
+        """Fit data-dependent constants on training batches (an iterable of collated batches,
+        read once) before the first training step; apekit's training loop calls it.
+
+        Default: nothing to fit. MTR overrides it to fit its intention points: k-means (fixed
+        ``random_state``) on the centre agents' ground-truth endpoints in the centre frame, as
+        MTR does (``apekit_plugins.mtr.MTRExpert.fit_data_priors``). An override must be
+        deterministic for the same batches and keep what it fits in the state dict / config so
+        a checkpoint restores it."""
 
     @property
     def embedding_dim(self) -> int:

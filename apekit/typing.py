@@ -12,7 +12,6 @@ NDArrayFloat = npt.NDArray[np.floating]
 NDArrayFloat32 = npt.NDArray[np.float32]
 NDArrayInt = npt.NDArray[np.integer]
 NDArrayBool = npt.NDArray[np.bool_]
-NDArrayObject = npt.NDArray[np.object_]
 
 #: A UniTraj-format batch: ``{"batch_size": int, "input_dict": {...}}`` (see ``apekit.data.batch``).
 Batch = Dict[str, Any]

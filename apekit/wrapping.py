@@ -7,10 +7,10 @@ returns a :class:`WrappedAPE` whose
 
 - ``forward(batch)`` runs the model once and returns :class:`WrapOutput`: the model's own raw
   output (for the user's loss), the routed prediction, choices and scores;
-- ``update_router(batch, output)`` is Algorithm 1's router step: rank the candidates against the
-  ground truth, push them into the footprint buffer, update the router on a replayed minibatch
-  with the encoder features detached. Call it after the model's own optimiser step, from a
-  plain loop or inside a LightningModule's ``training_step``.
+- ``update_router(batch, output)`` is Algorithm 1's router step, the very
+  :class:`~apekit.routing.concurrent.RouterTrainer` step ``fit_ape`` and ``apekit bench`` run
+  (same :class:`~apekit.routing.config.TrainingConfig`). Call it after the model's own
+  optimiser step, from a plain loop or inside a LightningModule's ``training_step``.
 
 Outputs recognised without glue code: an apekit :class:`~apekit.interfaces.Prediction`;
 UniTraj's convention — a dict with ``predicted_probability`` ``[B, K]`` and
@@ -33,6 +33,8 @@ from torch import nn
 from apekit.interfaces import Expert, Prediction, SceneFeatures
 from apekit.routing.base import Candidates, RoutingDecision, stack_candidates
 from apekit.routing.buffer import FootprintBuffer
+from apekit.routing.concurrent import RouterTrainer
+from apekit.routing.config import TrainingConfig
 from apekit.typing import Batch
 
 
@@ -94,23 +96,29 @@ class WrapOutput:
 
 
 class WrappedAPE(nn.Module):
-    """A user's model + rule experts + a learned router on the model's encoder."""
+    """A user's model + rule experts + a learned router on the model's encoder.
+
+    Args:
+        config: the router half of :class:`~apekit.routing.config.TrainingConfig` is used
+            (``router_lr`` or ``lr``, ``weight_decay``, ``router_batch_size``,
+            ``router_updates_per_step``, buffer capacity/policy, ``grad_clip``, ``seed``).
+        buffer: a footprint buffer to use instead of a new one from ``config``.
+    """
 
     def __init__(self, model: nn.Module, encoder: nn.Module, rule_experts: Sequence[Union[str, Expert]], *,
                  router: Optional[nn.Module] = None, feature_fn: Callable = default_feature_fn,
                  output_fn: Callable[[Any], Prediction] = unitraj_to_prediction, name: str = "model",
-                 router_kwargs: Optional[dict] = None, router_lr: float = 1e-4, router_batch_size: Optional[int] = None,
-                 buffer: Optional[FootprintBuffer] = None, seed: int = 0) -> None:
+                 router_kwargs: Optional[dict] = None, config: Optional[TrainingConfig] = None,
+                 buffer: Optional[FootprintBuffer] = None) -> None:
         super().__init__()
         self.model = model
         self.rule_experts = list(rule_experts)
         self.router = router
         self.feature_fn, self.output_fn, self.model_name = feature_fn, output_fn, name
         self.router_kwargs = dict(router_kwargs or {})
-        self.router_lr, self.router_batch_size = float(router_lr), router_batch_size
-        self.buffer = buffer if buffer is not None else FootprintBuffer()
-        self.generator = torch.Generator().manual_seed(seed)
-        self.router_optimizer: Optional[torch.optim.Optimizer] = None
+        self.config = config or TrainingConfig()
+        self._buffer = buffer
+        self.router_trainer: Optional[RouterTrainer] = None
         self._captured: Any = None
         self._hook = encoder.register_forward_hook(self._capture)
 
@@ -148,30 +156,23 @@ class WrappedAPE(nn.Module):
         decision: RoutingDecision = self.router.select(features, batch, candidates)
         return WrapOutput(out, decision.prediction, decision.choice, decision.scores, candidates, features, pred)
 
-    def update_router(self, batch: Batch, output: WrapOutput) -> float:
-        """Algorithm 1's router step for this batch; returns the router loss."""
-        from apekit.routing.ranking import candidate_min_ade, ground_truth
+    @property
+    def buffer(self) -> FootprintBuffer:
+        """The footprint buffer (created with the router trainer at the first update)."""
+        return self._trainer().buffer
 
-        if self.router_optimizer is None:
-            self.router_optimizer = torch.optim.AdamW(self.router.parameters(), lr=self.router_lr)
-        gt, valid = ground_truth(batch)
-        cands = output.candidates
-        ade = candidate_min_ade(cands, gt.float().to(cands.trajectories.device), valid.to(cands.trajectories.device))
-        keep = valid.any(dim=1).to(ade.device)
-        if keep.any():
-            self.buffer.add(self.generator, features=output.features.center.detach()[keep],
-                            trajectories=cands.trajectories[keep], probabilities=cands.probabilities[keep],
-                            min_ade=ade[keep])
-        if len(self.buffer) == 0:
-            return 0.0
-        dev = output.features.center.device
-        mb = self.buffer.sample(self.router_batch_size or int(batch["batch_size"]), self.generator)
-        mb = {k: v.to(dev) for k, v in mb.items()}
-        loss = self.router.loss(mb["features"], mb["trajectories"], mb["probabilities"], mb["min_ade"])
-        self.router_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.router_optimizer.step()
-        return float(loss.detach())
+    def _trainer(self) -> RouterTrainer:
+        if self.router is None:
+            raise RuntimeError("the router is built at the first forward: call the wrapped model on a batch first")
+        if self.router_trainer is None:
+            self.router_trainer = RouterTrainer(self.router, self.config, buffer=self._buffer)
+        return self.router_trainer
+
+    def update_router(self, batch: Batch, output: WrapOutput) -> float:
+        """Algorithm 1's router step for this batch (:class:`~apekit.routing.concurrent.RouterTrainer`);
+        returns the mean router loss (0.0 when no sample had a valid ground-truth step)."""
+        logs = self._trainer().step(batch, output.features.center, output.candidates)
+        return float(logs.get("router/loss", 0.0))
 
     def remove_hook(self) -> None:
         self._hook.remove()
@@ -191,8 +192,8 @@ def wrap(model: nn.Module, encoder: Union[str, nn.Module, None] = None, *,
         future_len: F of the model's output (default: read from its first prediction).
         feature_fn, output_fn: see the module docstring.
         name: the model's name in candidates (default: its class name).
-        **kwargs: ``router``, ``router_kwargs``, ``router_lr``, ``router_batch_size``, ``buffer``,
-            ``seed`` for :class:`WrappedAPE`.
+        **kwargs: ``router``, ``router_kwargs``, ``config`` (a
+            :class:`~apekit.routing.config.TrainingConfig`), ``buffer`` for :class:`WrappedAPE`.
     """
     from apekit.registry import create_expert
 

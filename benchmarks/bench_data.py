@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from apekit.data.build import build_store, load_or_build
+from apekit.data.cache_build import build_store, load_or_build
 from apekit.data.collate import assemble_batch
 from apekit.data.config import builder_config
 

@@ -6,7 +6,7 @@ velocity, candidate stacking, the learned router's scores and the argmax), at ba
 Target: router overhead <= 5 %.
 
 Training: a plain deep-expert step (forward + MTR loss + backward + AdamW) against Algorithm 1's
-full step (:meth:`apekit.ensemble.ConcurrentTrainer.step`: the same deep update, constant
+full step (:meth:`apekit.routing.concurrent.ConcurrentTrainer.step`: the same deep update, constant
 velocity, ranking by minADE_K, footprint-buffer push, and one Bradley–Terry router update on a
 replayed minibatch of the same size with its own AdamW). Target: <= 15 %.
 
@@ -48,7 +48,7 @@ PAST, FUTURE = 11, 80
 
 def build(variant: str, seed: int = 0):
     import apekit
-    from apekit.ensemble import APE
+    from apekit.routing.ensemble import APE
 
     torch.manual_seed(seed)
     mtr = apekit.create_expert("mtr", variant=variant, future_len=FUTURE, num_input_attr_agent=18 + PAST)
@@ -124,7 +124,8 @@ def bench_inference(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, f
 
 
 def bench_training(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, float]:
-    from apekit.ensemble import ConcurrentTrainer
+    from apekit.routing.concurrent import ConcurrentTrainer
+    from apekit.routing.config import TrainingConfig
     from apekit.routing.base import stack_candidates
     from apekit.routing.buffer import FootprintBuffer
 
@@ -134,7 +135,8 @@ def bench_training(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, fl
     plain_opt = torch.optim.AdamW(plain_mtr.parameters(), lr=1e-4, weight_decay=0.01)
     deep_opt = torch.optim.AdamW(mtr.parameters(), lr=1e-4, weight_decay=0.01)
     router_opt = torch.optim.AdamW(ape.router.parameters(), lr=1e-4, weight_decay=0.01)
-    core = ConcurrentTrainer(ape, deep_opt, router_opt, buffer=FootprintBuffer(10000), seed=0)
+    core = ConcurrentTrainer(ape, TrainingConfig(), deep_optimizer=deep_opt, router_optimizer=router_opt,
+                             buffer=FootprintBuffer(10000))
     plain_mtr.train()
     ape.train()
 

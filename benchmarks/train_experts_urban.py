@@ -23,7 +23,7 @@ import torch
 from apekit.bench.config import BenchConfig
 from apekit.bench.runner import _batches, _make_expert, split_domain, train_ape
 from apekit.data.config import builder_config
-from apekit.ensemble import APE
+from apekit.routing.ensemble import APE
 from apekit.evaluation import collect, score
 from apekit.registry import create_router
 

@@ -49,6 +49,7 @@ from typing import Any, Iterable, List, Mapping, Optional, Sequence, Union
 import torch
 from torch import nn
 
+from apekit.data.layout import expert_past_len
 from apekit.errors import InvalidValueError, MissingFieldError, NotFittedError
 from apekit.hookspecs import hookimpl
 from apekit.interfaces import Expert, Prediction, SceneFeatures
@@ -109,12 +110,8 @@ def prediction_variance(summaries: torch.Tensor) -> torch.Tensor:
 
 
 def _past_len(member: Expert) -> Optional[int]:
-    cfg = getattr(member, "config", None) or {}
-    if "past_len" in cfg:
-        return int(cfg["past_len"])
-    if "num_input_attr_agent" in cfg:  # UniTraj: 18 + past_len agent columns
-        return int(cfg["num_input_attr_agent"]) - 18
-    return None
+    """The history length the member was built for (:func:`apekit.data.layout.expert_past_len`)."""
+    return expert_past_len(member)
 
 
 class BootstrapRouter(Router):

@@ -2,10 +2,16 @@
 constant turn rate. Plugin names ``constvel``, ``constacc``, ``constturn``.
 
 All three start from the centre agent's *last valid observed* state in the batch
-(``obj_trajs`` at ``track_index_to_predict``, centre-agent frame): position (columns 0:2),
-velocity (``14+T:16+T``), heading (``sin, cos`` at ``12+T, 13+T``) and acceleration
-(``16+T:18+T``). If the last valid step is ``g`` steps before the current one, the
-extrapolation starts ``g`` steps earlier so the output still begins at ``t + dt``.
+(:func:`apekit.data.layout.centre_state`: ``obj_trajs`` at ``track_index_to_predict``,
+centre-agent frame): position, velocity, heading and acceleration. If the last valid step is
+``g`` steps before the current one, the extrapolation starts ``g`` steps earlier so the output
+still begins at ``t + dt``. The step length ``dt`` is the batch's (:func:`apekit.data.layout.dt_s`);
+a batch without a ``dt_s`` key uses the expert's ``dt_s`` (default 0.1 s).
+
+Construction: ``future_len``, ``num_modes``, ``dt_s``, ``hypotheses`` and optionally
+``geometry`` (an :class:`apekit.data.layout.BatchGeometry` or its dict): it sets ``future_len``
+and ``dt_s`` (an explicit keyword that contradicts it raises ``ValueError``) and is kept in
+``get_config()`` as plain numbers.
 
 Closed forms, vectorised over the batch, ``t_k = (k + g) · dt``, ``k = 1..F``:
 
@@ -25,10 +31,11 @@ with the listed prior probabilities renormalised over the first ``num_modes``.
 
 from __future__ import annotations
 
-from typing import Any, Dict
+from typing import Any, Dict, Mapping, Optional, Union
 
 import torch
 
+from apekit.data.layout import DEFAULT_DT_S, BatchGeometry, agent_columns_of, apply_geometry, centre_state, dt_s
 from apekit.hookspecs import hookimpl
 from apekit.interfaces import Prediction, RuleExpert
 from apekit.typing import Batch
@@ -44,50 +51,43 @@ SPEED_YAW_HYPOTHESES = (
 )
 
 
-def last_valid_state(batch: Batch) -> Dict[str, torch.Tensor]:
-    """The centre agent's last valid observed state.
+#: Valid steps back from the last valid one over which the yaw rate is measured.
+YAW_RATE_WINDOW_STEPS = 5
+
+
+def last_valid_state(batch: Batch, default_dt_s: float = DEFAULT_DT_S) -> Dict[str, torch.Tensor]:
+    """The centre agent's last valid observed state (:func:`apekit.data.layout.centre_state`).
 
     Returns a dict of ``pos`` ``[B, 2]`` m, ``vel`` ``[B, 2]`` m/s, ``acc`` ``[B, 2]`` m/s²,
     ``heading`` ``[B]`` rad, ``gap`` ``[B]`` steps between that state and the current step,
-    ``yaw_rate`` ``[B]`` rad/s and ``dt`` ``[B]`` s. An agent with no valid step gets zeros.
+    ``yaw_rate`` ``[B]`` rad/s (heading change from the first valid step of the last
+    :data:`YAW_RATE_WINDOW_STEPS` to the last valid one) and ``dt`` ``[B]`` s (the batch's
+    ``dt_s``, ``default_dt_s`` without it). An agent with no valid step gets zeros (``dt`` excepted).
     """
-    d = batch["input_dict"]
-    obj = d["obj_trajs"]
-    mask = d["obj_trajs_mask"]
-    B, _, T, _ = obj.shape
-    ar = torch.arange(B, device=obj.device)
-    idx = d["track_index_to_predict"].long()
-    valid = mask[ar, idx]  # [B, T] (small: no copy of the feature tensor)
+    st = centre_state(batch)
+    obj = batch["input_dict"]["obj_trajs"]
+    cols = agent_columns_of(obj)
+    B, T = st.step_valid.shape
+    dt = dt_s(batch, default=default_dt_s, dtype=obj.dtype, device=obj.device)
     steps = torch.arange(T, device=obj.device)
-    last = torch.where(valid, steps, -1).max(dim=1).values
-    any_valid = last >= 0
-    last_c = last.clamp(min=0)
-    state = obj[ar, idx, last_c]  # [B, C]: only the rows needed are gathered
-    if "dt_s" in d:
-        dt = d["dt_s"].to(obj.dtype).view(B)
-    else:
-        dt = torch.full((B,), 0.1, dtype=obj.dtype, device=obj.device)
-    heading = torch.atan2(state[:, 12 + T], state[:, 13 + T])
-    # Yaw rate from the first valid step of the last few and the last valid step.
-    window = 5
-    recent = valid & (steps[None, :] >= (last_c - window)[:, None]) & (steps[None, :] <= last_c[:, None])
+    last = st.step
+    recent = (st.step_valid & (steps[None, :] >= (last - YAW_RATE_WINDOW_STEPS)[:, None])
+              & (steps[None, :] <= last[:, None]))
     first_recent = torch.where(recent, steps, T).min(dim=1).values.clamp(max=T - 1)
-    h0 = obj[ar, idx, first_recent, 12 + T : 14 + T]
-    heading0 = torch.atan2(h0[:, 0], h0[:, 1])
-    dsteps = (last_c - first_recent).clamp(min=0).to(obj.dtype)
-    dh = torch.remainder(heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
+    row0 = obj[torch.arange(B, device=obj.device), st.index, first_recent]  # [B, C]: one row per sample
+    heading0 = torch.atan2(row0[:, cols.heading_sin], row0[:, cols.heading_cos])
+    dsteps = (last - first_recent).clamp(min=0).to(obj.dtype)
+    dh = torch.remainder(st.heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
     yaw_rate = torch.where(dsteps > 0, dh / (dsteps * dt).clamp(min=1e-6), torch.zeros_like(dh))
-    zero = ~any_valid
-    out = {
-        "pos": state[:, 0:2],
-        "vel": state[:, 14 + T : 16 + T],
-        "acc": state[:, 16 + T : 18 + T],
-        "heading": heading,
-        "gap": (T - 1 - last_c).to(obj.dtype),
-        "yaw_rate": yaw_rate,
+    return {
+        "pos": st.position,
+        "vel": st.velocity,
+        "acc": st.acceleration,
+        "heading": st.heading,
+        "gap": st.gap.to(obj.dtype),
+        "yaw_rate": yaw_rate.masked_fill(~st.valid, 0.0),
         "dt": dt,
     }
-    return {k: (v.masked_fill(zero.view(-1, *([1] * (v.dim() - 1))), 0.0) if k != "dt" else v) for k, v in out.items()}
 
 
 class _KinematicExpert(RuleExpert):
@@ -95,9 +95,17 @@ class _KinematicExpert(RuleExpert):
 
     name = ""
 
-    def __init__(self, *, future_len: int = 60, num_modes: int = 1, dt_s: float = 0.1,
-                 hypotheses: str = "replicate") -> None:
-        super().__init__(future_len=future_len, num_modes=num_modes, dt_s=dt_s)
+    def __init__(self, *, future_len: Optional[int] = None, num_modes: int = 1, dt_s: Optional[float] = None,
+                 hypotheses: str = "replicate",
+                 geometry: Union[BatchGeometry, Mapping[str, Any], None] = None) -> None:
+        geometry = BatchGeometry.coerce(geometry)
+        given = {k: v for k, v in (("future_len", future_len), ("dt_s", dt_s)) if v is not None}
+        if geometry is not None:
+            given = apply_geometry(given, {"future_len": geometry.future_len, "dt_s": geometry.dt_s},
+                                   owner=type(self).__name__)
+        super().__init__(future_len=given.get("future_len", 60), num_modes=num_modes,
+                         dt_s=given.get("dt_s", DEFAULT_DT_S))
+        self.geometry = geometry
         if self.future_len < 1 or self.num_modes < 1:
             raise ValueError("future_len and num_modes must be >= 1")
         if hypotheses not in ("replicate", "speed_yaw"):
@@ -107,7 +115,8 @@ class _KinematicExpert(RuleExpert):
         self.hypotheses = hypotheses
 
     def get_config(self) -> Dict[str, Any]:
-        return {**super().get_config(), "hypotheses": self.hypotheses}
+        return {**super().get_config(), "hypotheses": self.hypotheses,
+                "geometry": None if self.geometry is None else self.geometry.to_dict()}
 
     def _times(self, st: Dict[str, torch.Tensor]) -> torch.Tensor:
         """``[B, F]`` seconds from the last valid state to each future step."""
@@ -119,7 +128,7 @@ class _KinematicExpert(RuleExpert):
 
     def predict(self, batch: Batch) -> Prediction:
         with torch.no_grad():
-            st = last_valid_state(batch)
+            st = last_valid_state(batch, default_dt_s=self.dt_s)
             t = self._times(st)
             B = t.shape[0]
             if self.hypotheses == "replicate":

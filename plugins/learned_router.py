@@ -15,11 +15,14 @@ encoder — with
   accurate in the short term everywhere);
 - 3 dense layers of width ``width`` (256 by default) on the concatenation, to a scalar score.
 
-Loss (:func:`bradley_terry_loss`): ``−log σ(R(chosen) − R(rejected))`` over every ordered pair of
-candidates ranked by minADE_K against the ground truth, σ the logistic sigmoid. The paper's text
-calls σ a ReLU; with a ReLU the loss is flat (zero gradient) for every wrongly ordered pair
-(negative margin), which is exactly when the router must learn, so apekit uses the sigmoid of
-the Bradley–Terry / RLHF reward-model loss the paper cites.
+Objectives (``objective=``, ``pair_weighting=``):
+
+- ``"bradley_terry"`` (:func:`bradley_terry_loss`): ``−log σ(R(chosen) − R(rejected))`` over every
+  pair of candidates ranked by minADE_K, σ the logistic sigmoid (the paper's text says ReLU,
+  whose gradient is zero for every wrongly ordered pair). ``pair_weighting="uniform"`` is the
+  paper's loss; ``"regret"`` weights each pair by |minADE_a − minADE_b| (metres, normalised over
+  the minibatch), so the router learns most from the decisions that cost the most.
+- ``"regression"``: the score regresses ``−log(1 + minADE_K)`` (mean squared error).
 """
 
 from __future__ import annotations
@@ -41,13 +44,30 @@ def _mlp(i: int, h: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, o))
 
 
-def bradley_terry_loss(scores: torch.Tensor, ade: torch.Tensor) -> torch.Tensor:
-    """Mean ``−log σ(s_chosen − s_rejected)`` over all candidate pairs. ``scores``, ``ade``: ``[B, E]``."""
+OBJECTIVES = ("bradley_terry", "regression")
+PAIR_WEIGHTINGS = ("uniform", "regret")
+
+
+def bradley_terry_loss(scores: torch.Tensor, ade: torch.Tensor, pair_weighting: str = "uniform") -> torch.Tensor:
+    """``−log σ(s_chosen − s_rejected)`` over all candidate pairs, averaged uniformly or with
+    weights ``|ade_chosen − ade_rejected|`` (``pair_weighting="regret"``). ``scores``, ``ade``:
+    ``[B, E]`` (metres)."""
     b, chosen, rejected = preference_pairs(ade)
     if b.numel() == 0:
         return scores.sum() * 0.0
     margin = scores[b, chosen] - scores[b, rejected]
-    return F.softplus(-margin).mean()  # = −log σ(margin), numerically stable
+    per_pair = F.softplus(-margin)  # = −log σ(margin), numerically stable
+    if pair_weighting == "uniform":
+        return per_pair.mean()
+    if pair_weighting == "regret":
+        w = (ade[b, chosen] - ade[b, rejected]).abs().detach()
+        return (w * per_pair).sum() / w.sum().clamp(min=1e-6)
+    raise ValueError(f"pair_weighting must be one of {PAIR_WEIGHTINGS}, not {pair_weighting!r}")
+
+
+def regression_loss(scores: torch.Tensor, ade: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of ``scores`` ``[B, E]`` against ``−log(1 + ade)``."""
+    return F.mse_loss(scores, -torch.log1p(ade.clamp(min=0.0)))
 
 
 class LearnedRouter(Router):
@@ -62,6 +82,8 @@ class LearnedRouter(Router):
         width: width of the dense layers (paper: 256).
         num_traj_points: points kept per mode trajectory (evenly spaced, the last included).
         use_expert_embedding: add a learned embedding of the candidate slot.
+        objective: ``"bradley_terry"`` or ``"regression"`` (module docstring).
+        pair_weighting: ``"uniform"`` (the paper) or ``"regret"`` (Bradley–Terry only).
     """
 
     name = "learned"
@@ -69,12 +91,18 @@ class LearnedRouter(Router):
 
     def __init__(self, *, embedding_dim: int, future_len: int, num_modes: int = 6, num_experts: int = 2,
                  width: int = 256, num_traj_points: int = 16, use_expert_embedding: bool = True,
-                 compare_candidates: bool = False) -> None:
+                 compare_candidates: bool = False, objective: str = "bradley_terry",
+                 pair_weighting: str = "regret") -> None:
         super().__init__()
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
+        if pair_weighting not in PAIR_WEIGHTINGS:
+            raise ValueError(f"pair_weighting must be one of {PAIR_WEIGHTINGS}, not {pair_weighting!r}")
         self.config = dict(embedding_dim=int(embedding_dim), future_len=int(future_len), num_modes=int(num_modes),
                            num_experts=int(num_experts), width=int(width), num_traj_points=int(num_traj_points),
                            use_expert_embedding=bool(use_expert_embedding),
-                           compare_candidates=bool(compare_candidates))
+                           compare_candidates=bool(compare_candidates), objective=objective,
+                           pair_weighting=pair_weighting)
         n_pts = min(int(num_traj_points), int(future_len))
         idx = torch.linspace(0, future_len - 1, n_pts).round().long()
         self.register_buffer("point_index", idx, persistent=False)
@@ -119,8 +147,11 @@ class LearnedRouter(Router):
 
     def loss(self, center: torch.Tensor, trajectories: torch.Tensor, probabilities: torch.Tensor,
              min_ade: torch.Tensor) -> torch.Tensor:
-        """Bradley–Terry loss of one (replayed) minibatch."""
-        return bradley_terry_loss(self.score_from_embedding(center, trajectories, probabilities), min_ade)
+        """The configured objective on one (replayed) minibatch (module docstring)."""
+        scores = self.score_from_embedding(center, trajectories, probabilities)
+        if self.config["objective"] == "regression":
+            return regression_loss(scores, min_ade)
+        return bradley_terry_loss(scores, min_ade, self.config["pair_weighting"])
 
 
 @hookimpl

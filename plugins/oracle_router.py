@@ -61,8 +61,9 @@ class OracleRouter(Router):
         return candidate_min_ade(candidates, gt.to(candidates.trajectories), valid.to(candidates.trajectories.device))
 
     def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
-        """``[B, E]`` = ``−minADE_K`` (higher = better)."""
-        return -self.min_ade(batch, candidates)
+        """``[B, E]`` = ``−minADE_K`` (higher = better); 0 for every candidate of a sample with no
+        valid ground-truth step (nothing to rank: the tie goes to the rule expert)."""
+        return -torch.nan_to_num(self.min_ade(batch, candidates), nan=0.0)
 
     def select(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> RoutingDecision:
         """The lowest-minADE candidate; exact ties go to the later candidate (the rule expert)."""

@@ -14,7 +14,7 @@ from apekit.bench.ablations import horizon_curve, ood_mix_curve
 from apekit.bench.config import BenchConfig
 from apekit.bench.report import render, write_outputs
 from apekit.bench.runner import run_bench
-from apekit.checkpoint import load_ape, save_ape
+from apekit.routing.persistence import load_ape, save_ape
 
 TINY_MTR = {"variant": "small", "d_model": 32, "num_encoder_layers": 1, "num_decoder_layers": 1,
             "num_intention_points": 16, "num_attn_neighbors": 8}

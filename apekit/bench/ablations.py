@@ -6,12 +6,12 @@
   the OOD pool and the rest from the in-distribution pool, without replacement, ``repeats``
   times with a seeded generator; the curve is the mean (and standard deviation) over repeats.
 - :func:`horizon_curve`: Perf Gain vs prediction horizon ``h = 1..F`` steps (Fig. 4, right):
-  both predictions truncated to their first ``h`` steps. The router's decisions are the ones
-  made for the full horizon (APE routes once per sample).
+  both predictions and the ground truth cut to their first ``h`` steps. The router's decisions
+  are the ones made for the full horizon (APE routes once per sample).
 
-Perf Gain = 100 · (1 − metric(APE) / metric(deep expert)), per :func:`apekit.metrics.perf_gain`;
-metrics are per-sample minADE_K / minFDE_K (best mode per sample, UniTraj's convention) averaged
-over the samples.
+Perf Gain is :func:`apekit.metrics.perf_gain` of the mean per-sample minADE_K / minFDE_K
+(:func:`apekit.metrics.min_ade` / :func:`~apekit.metrics.min_fde`: UniTraj's convention, FDE at
+the last valid step) over the samples where both are defined.
 """
 
 from __future__ import annotations
@@ -21,16 +21,17 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from apekit.evaluation import Collected
-from apekit.metrics.displacement import min_ade, min_fde
+from apekit.metrics import min_ade, min_ade_fde_at_horizons, min_fde, perf_gain
 
 
-def _per_sample_errors(traj: np.ndarray, data: Collected) -> np.ndarray:
-    """``[N, K, F]`` L2 errors (metres) against the ground truth."""
-    return np.linalg.norm(traj - data.gt[:, None], axis=-1)
-
-
-def _gain(proposed: float, baseline: float) -> float:
-    return float(100.0 * (1.0 - proposed / baseline)) if baseline > 0 else float("nan")
+def _gains(proposed: np.ndarray, baseline: np.ndarray) -> np.ndarray:
+    """:func:`perf_gain` element-wise, NaN where it is undefined (a zero or NaN baseline)."""
+    p, b = np.asarray(proposed, np.float64), np.asarray(baseline, np.float64)
+    out = np.full(np.broadcast(p, b).shape, np.nan)
+    ok = np.isfinite(p) & np.isfinite(b) & (b != 0)
+    if ok.any():
+        out[ok] = perf_gain(np.broadcast_to(p, out.shape)[ok], np.broadcast_to(b, out.shape)[ok])
+    return out
 
 
 def _routed_and_deep(data: Collected, router: str, deep: str):
@@ -39,17 +40,20 @@ def _routed_and_deep(data: Collected, router: str, deep: str):
     return routed, deep_traj
 
 
+def _per_sample(data: Collected, router: str, deep: str) -> np.ndarray:
+    """``[n, 4]`` (routed minADE, routed minFDE, deep minADE, deep minFDE) of the samples with
+    a valid ground-truth step."""
+    routed, deep_traj = _routed_and_deep(data, router, deep)
+    cols = [f(t, data.gt, data.gt_valid) for t in (routed, deep_traj) for f in (min_ade, min_fde)]
+    m = np.stack(cols, axis=1)
+    return m[np.isfinite(m).all(axis=1)]
+
+
 def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep: str,
                   shares: Sequence[float] = tuple(np.linspace(0.0, 1.0, 11)), n: Optional[int] = None,
                   repeats: int = 5, seed: int = 0) -> List[Dict[str, float]]:
     """Rows ``{ood_share, gain_minADE, gain_minFDE, gain_minADE_std, gain_minFDE_std, n}``."""
-    per = {}
-    for key, data in (("id", id_data), ("ood", ood_data)):
-        routed, deep_traj = _routed_and_deep(data, router, deep)
-        ra, rf = min_ade(routed, data.gt, data.gt_valid), min_fde(routed, data.gt, data.gt_valid)
-        da, df = min_ade(deep_traj, data.gt, data.gt_valid), min_fde(deep_traj, data.gt, data.gt_valid)
-        ok = np.isfinite(ra) & np.isfinite(rf) & np.isfinite(da) & np.isfinite(df)
-        per[key] = np.stack([ra[ok], rf[ok], da[ok], df[ok]], axis=1)  # [n, 4]
+    per = {"id": _per_sample(id_data, router, deep), "ood": _per_sample(ood_data, router, deep)}
     size = int(n or min(len(per["id"]), len(per["ood"])))
     if size < 1:
         raise ValueError("ood_mix_curve needs samples in both pools")
@@ -58,13 +62,13 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
     for share in shares:
         n_ood = int(round(share * size))
         n_id = size - n_ood
-        gains = []
+        means = []
         for _ in range(repeats):
             pick_ood = per["ood"][rng.choice(len(per["ood"]), n_ood, replace=n_ood > len(per["ood"]))]
             pick_id = per["id"][rng.choice(len(per["id"]), n_id, replace=n_id > len(per["id"]))]
-            m = np.concatenate([pick_id, pick_ood], axis=0).mean(axis=0)
-            gains.append((_gain(m[0], m[2]), _gain(m[1], m[3])))
-        g = np.asarray(gains)
+            means.append(np.concatenate([pick_id, pick_ood], axis=0).mean(axis=0))
+        m = np.asarray(means)  # [repeats, 4]
+        g = _gains(m[:, :2], m[:, 2:])  # [repeats, (minADE, minFDE)]
         rows.append({"ood_share": float(share), "gain_minADE": float(g[:, 0].mean()), "gain_minFDE": float(g[:, 1].mean()),
                      "gain_minADE_std": float(g[:, 0].std()), "gain_minFDE_std": float(g[:, 1].std()), "n": size})
     return rows
@@ -72,31 +76,23 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
 
 def horizon_curve(data: Collected, *, router: str, deep: str, steps: Optional[Sequence[int]] = None) -> List[Dict[str, float]]:
     """Rows ``{horizon_steps, horizon_s, gain_minADE, gain_minFDE, n}`` for ``h`` in ``steps``
-    (default every step 1..F), vectorised over samples and horizons."""
+    (default every step 1..F); ``n`` counts the samples with a valid step among the first ``h``
+    (gains None where there is none, or the deep expert's error is 0)."""
     routed, deep_traj = _routed_and_deep(data, router, deep)
     F = data.gt.shape[1]
     steps = list(range(1, F + 1)) if steps is None else [int(h) for h in steps]
-    valid = data.gt_valid.astype(np.float64)  # [N, F]
-    out = {}
-    for key, traj in (("routed", routed), ("deep", deep_traj)):
-        err = _per_sample_errors(traj, data) * valid[:, None]  # [N, K, F]
-        csum = np.cumsum(err, axis=2)
-        ccount = np.cumsum(valid, axis=1)  # [N, F]
-        idx = np.asarray(steps) - 1
-        ade = csum[:, :, idx] / np.maximum(ccount[:, None, idx], 1.0)  # [N, K, H]
-        fde = err[:, :, idx]
-        out[key] = (ade.min(axis=1), fde.min(axis=1))  # [N, H]
-    rows = []
-    for j, h in enumerate(steps):
-        ok_ade = ccount[:, h - 1] > 0
-        ok_fde = data.gt_valid[:, h - 1]
-        rows.append({
-            "horizon_steps": h, "horizon_s": round(h * data.dt_s, 3),
-            "gain_minADE": _gain(out["routed"][0][ok_ade, j].mean(), out["deep"][0][ok_ade, j].mean()) if ok_ade.any() else None,
-            "gain_minFDE": _gain(out["routed"][1][ok_fde, j].mean(), out["deep"][1][ok_fde, j].mean()) if ok_fde.any() else None,
-            "n": int(ok_fde.sum()),
-        })
-    return rows
+    r_ade, r_fde = min_ade_fde_at_horizons(routed, data.gt, data.gt_valid, steps)  # [N, H]
+    d_ade, d_fde = min_ade_fde_at_horizons(deep_traj, data.gt, data.gt_valid, steps)
+    ok = np.isfinite(r_ade) & np.isfinite(d_ade)  # same samples for FDE: a valid step <= h
+    n = ok.sum(axis=0)
+
+    def mean(v: np.ndarray) -> np.ndarray:
+        return np.where(n > 0, np.where(ok, v, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
+
+    g_ade, g_fde = _gains(mean(r_ade), mean(d_ade)), _gains(mean(r_fde), mean(d_fde))
+    as_row = lambda g: float(g) if np.isfinite(g) else None  # noqa: E731
+    return [{"horizon_steps": h, "horizon_s": round(h * data.dt_s, 3), "gain_minADE": as_row(g_ade[j]),
+             "gain_minFDE": as_row(g_fde[j]), "n": int(n[j])} for j, h in enumerate(steps)]
 
 
 def plot_curve(rows: List[Dict[str, float]], x: str, ys: Sequence[str], path: str, *, title: str, xlabel: str) -> str:

@@ -15,6 +15,9 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="small data and few epochs (about 2 minutes)")
     p.add_argument("--epochs", type=int, help="training epochs")
     p.add_argument("--seed", type=int, help="global seed")
+    p.add_argument("--seeds", help="comma-separated seeds: run once per seed, report mean ± std and paired "
+                                   "95%% intervals (e.g. 0,1,2)")
+    p.add_argument("--device", choices=("cpu", "gpu", "auto"), help="Lightning accelerator for training (default cpu)")
     p.add_argument("--convention", choices=("waymo", "av2"), help="metric convention (default waymo)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
@@ -48,7 +51,7 @@ def add_bench_command(sub) -> None:
                     "embedded synthetic urban and highway domains, both ways.",
     )
     _add_run_args(p)
-    p.add_argument("--router", default="learned", help="routers: learned, bootstrap or both comma-separated")
+    p.add_argument("--router", default="learned,bootstrap", help="routers: learned, bootstrap or both comma-separated (default both)")
     p.add_argument("--both-ways", action="store_true", help="also train on the first --test and test on --train")
     p.set_defaults(func=run_bench_command)
 
@@ -68,6 +71,13 @@ def _config_from_args(args: argparse.Namespace, *, one_direction: bool = False):
     for key in ("epochs", "seed", "convention"):
         if getattr(args, key) is not None:
             changes[key] = getattr(args, key)
+    if args.seeds:
+        try:
+            changes["seeds"] = [int(x) for x in args.seeds.split(",") if x.strip()]
+        except ValueError as err:
+            raise ValueError(f"--seeds takes comma-separated integers, got {args.seeds!r}") from err
+    if args.device:
+        changes["accelerator"] = args.device
     bad = [r for r in changes["routers"] if r not in ("learned", "bootstrap")]
     if bad:
         raise ValueError(f"--router accepts learned and bootstrap, not {bad}")
@@ -83,14 +93,14 @@ def run_bench_command(args: argparse.Namespace) -> int:
     from apekit.bench.runner import run_bench
 
     cfg = _config_from_args(args)
-    result = run_bench(cfg, progress=not args.no_progress)
+    result = run_bench(cfg, progress=not args.no_progress, out_dir=args.out)
     print(render(result))
     for path in write_outputs(result, args.out):
         print(f"wrote {path}")
     if args.out:
         from pathlib import Path
 
-        from apekit.checkpoint import save_ape
+        from apekit.routing.persistence import save_ape
 
         for direction in result.directions:
             for deep, ape in direction.apes.items():
@@ -141,7 +151,7 @@ def run_viz_command(args: argparse.Namespace) -> int:
 
     from apekit.bench.runner import run_bench, split_domain
     from apekit.bench.viz import draw_cases
-    from apekit.checkpoint import load_ape
+    from apekit.routing.persistence import load_ape
     from apekit.data.config import builder_config
 
     cfg = _config_from_args(args, one_direction=True)

@@ -16,13 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
-#: Extra factory keywords of the built-in deep experts that depend on the batch geometry.
-#: ``{T}`` past_len, ``{N}`` max_num_agents, ``{R}`` max_num_roads, ``{P}`` points per polyline.
-GEOMETRY_KWARGS: Dict[str, Dict[str, str]] = {
-    "mtr": {"num_input_attr_agent": "18+T"},
-    "wayformer": {"past_len": "T", "max_num_agents": "N", "max_num_roads": "R", "max_points_per_lane": "P"},
-}
-
+from apekit.routing.config import TrainingConfig
 
 @dataclass
 class BenchConfig:
@@ -31,24 +25,34 @@ class BenchConfig:
     Attributes:
         experts: registry names; deep ones are trained, rule ones are not.
         routers: ``learned`` and/or ``bootstrap`` (the oracle is always reported).
+        support: novelty scores of the support-aware learned-router rows (``knn``, ``kin``,
+            ``bs``; :mod:`apekit.routing.novelty`); each is one ``APE (<deep>, learned+<name>)`` row.
+        support_quantile: their threshold, a quantile of the score on the source's validation split.
         train: training source (any path/spec the data layer reads); None = embedded default.
         test: test sources evaluated zero-shot.
         both_ways: also train on the (first) test source and test on the training source.
         builder_preset: :mod:`apekit.data.config` preset.
         synthetic_scenarios: scenarios drawn per synthetic domain.
         val_fraction, test_fraction: held-out shares of the training source, split by scenario.
-        epochs, batch_size, lr, router_lr, weight_decay, lr_step_epochs, lr_gamma: optimisation
-            (AdamW, lr halved every ``lr_step_epochs`` epochs as in the paper).
-        buffer_capacity: footprint buffer size.
+        epochs, batch_size: training length and per-step batch size.
+        training: Algorithm 1's hyper-parameters, the same :class:`~apekit.routing.config.TrainingConfig`
+            a user's ``fit_ape`` takes (its ``seed`` is set per trained model from ``seed``). The
+            bench's compute budget (6 epochs, not the paper's 30) overrides two defaults:
+            ``lr = router_lr = 1e-3`` (instead of 1e-4) and ``buffer_capacity = 20000``.
+        accelerator: Lightning accelerator for training (``"cpu"``, ``"gpu"``, ``"auto"``).
         bootstrap_members: deep experts per bootstrap router; bootstrap_quantile: its threshold.
         expert_config: per-expert factory keywords (merged over the defaults).
         convention: metric convention (``waymo`` or ``av2``); k: modes scored.
-        seed: global seed. workers: data-building processes. max_train_batches: cap per epoch.
+        seed: global seed. seeds: run the whole bench once per seed and report mean ± std (and
+            paired intervals); None = ``seed`` alone.
+        workers: data-building processes. max_train_batches: cap per epoch.
         router_config: extra keywords of the learned router (e.g. ``{"compare_candidates": true}``).
     """
 
     experts: Tuple[str, ...] = ("mtr", "constvel")
-    routers: Tuple[str, ...] = ("learned",)
+    routers: Tuple[str, ...] = ("learned", "bootstrap")
+    support: Tuple[str, ...] = ("knn", "kin", "bs")
+    support_quantile: float = 0.95
     train: Optional[str] = None
     test: Tuple[str, ...] = ()
     both_ways: bool = False
@@ -58,12 +62,9 @@ class BenchConfig:
     test_fraction: float = 0.2
     epochs: int = 6
     batch_size: int = 32
-    lr: float = 1e-3
-    router_lr: float = 1e-3
-    weight_decay: float = 0.01
-    lr_step_epochs: int = 2
-    lr_gamma: float = 0.5
-    buffer_capacity: int = 20000
+    training: TrainingConfig = field(default_factory=lambda: TrainingConfig(lr=1e-3, router_lr=1e-3,
+                                                                            buffer_capacity=20000))
+    accelerator: str = "cpu"
     bootstrap_members: int = 3
     bootstrap_quantile: float = 0.9
     expert_config: Dict[str, Dict[str, Any]] = field(default_factory=lambda: {
@@ -71,6 +72,7 @@ class BenchConfig:
     convention: str = "waymo"
     k: int = 6
     seed: int = 0
+    seeds: Optional[Tuple[int, ...]] = None
     workers: Optional[int] = None
     max_train_batches: Optional[int] = None
     router_config: Dict[str, Any] = field(default_factory=dict)
@@ -78,7 +80,7 @@ class BenchConfig:
     @staticmethod
     def quick() -> "BenchConfig":
         """The ``--quick`` sizes (about 2 minutes on 2 cores)."""
-        return BenchConfig(synthetic_scenarios=60, epochs=3,
+        return BenchConfig(synthetic_scenarios=60, epochs=3, bootstrap_members=2,
                            expert_config={"mtr": {"variant": "small", "d_model": 32, "num_decoder_layers": 1},
                                           "wayformer": {"variant": "small"}})
 
@@ -87,9 +89,11 @@ class BenchConfig:
         unknown = set(changes) - known
         if unknown:
             raise ValueError(f"unknown bench config field(s): {sorted(unknown)}; known: {sorted(known)}")
-        for key in ("experts", "routers", "test"):
+        for key in ("experts", "routers", "test", "support", "seeds"):
             if key in changes and changes[key] is not None:
                 changes[key] = tuple(changes[key])
+        if isinstance(changes.get("training"), dict):
+            changes["training"] = self.training.replace(**changes["training"])
         return dataclasses.replace(self, **changes)
 
     def with_file(self, path: str) -> "BenchConfig":
@@ -103,6 +107,7 @@ class BenchConfig:
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
-        for key in ("experts", "routers", "test"):
+        for key in ("experts", "routers", "test", "support"):
             d[key] = list(d[key])
+        d["seeds"] = None if self.seeds is None else list(self.seeds)
         return d

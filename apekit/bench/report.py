@@ -13,18 +13,18 @@ COLUMNS = ("method", "test", "train", "mAP", "minADE", "minFDE", "miss_rate", "g
 HEADERS = ("Method", "Test", "Train", "mAP", "minADE", "minFDE", "Miss Rate", "Gap closed")
 
 
-def _fmt(v: Any, key: str) -> str:
+def _fmt(v: Any, key: str, std: Any = None) -> str:
     if v is None:
-        return "–"
+        return "n/a" if key == "gap_closed_minADE" else "–"
     if key == "gap_closed_minADE":
-        return f"{100 * v:.0f}%"
+        return f"{100 * v:.0f}%" + ("" if std is None else f" ± {100 * std:.0f}")
     if isinstance(v, float):
-        return f"{v:.3f}"
+        return f"{v:.3f}" + ("" if std is None else f" ± {std:.3f}")
     return str(v)
 
 
 def table_lines(rows: List[Dict[str, Any]], markdown: bool = False) -> List[str]:
-    cells = [[_fmt(r.get(k), k) for k in COLUMNS] for r in rows]
+    cells = [[_fmt(r.get(k), k, r.get(f"{k}_std")) for k in COLUMNS] for r in rows]
     if markdown:
         out = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
         return out + ["| " + " | ".join(c) + " |" for c in cells]
@@ -37,8 +37,19 @@ def render(result: BenchResult) -> str:
     conv = {r["convention"] for r in result.rows}
     head = (f"APE cross-domain table (metrics: {', '.join(sorted(conv))} convention, K={result.config['k']}; "
             f"'Gap closed' = share of the gap between the best single expert and the oracle, in mean per-sample minADE_K, that the APE row closes)")
+    seeds = result.meta.get("seeds", [result.config.get("seed")])
+    if len(seeds) > 1:
+        head += f"; mean ± std over seeds {seeds}"
+    head += "; a '–' gap closed row is a single expert, 'n/a' a gap within 2 standard errors"
     lines = [head] + table_lines(result.rows)
     lines.append("")
+    intervals = result.meta.get("intervals", [])
+    if intervals:
+        lines.append("paired bootstrap 95% interval of APE − best single expert, per-sample minADE_K (m; < 0: APE better):")
+        for iv in intervals:
+            lines.append(f"  {iv['router']} ({iv['deep_expert']}, train {iv['train']} → test {iv['test']}): "
+                         f"{iv['ape_minus_best_minADE']:+.3f} [{iv['ci95_low']:+.3f}, {iv['ci95_high']:+.3f}]")
+        lines.append("")
     for d in result.diagnostics:
         share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["share_routed"].items())
         oracle = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["oracle_share"].items())
@@ -48,7 +59,9 @@ def render(result: BenchResult) -> str:
                      f"AUROC {'–' if auroc is None else f'{auroc:.3f}'}; "
                      f"routed: {share}; oracle: {oracle}")
     m = result.meta
-    lines.append("samples (train/val/test): " + "; ".join(f"{k} {v['train']}/{v['val']}/{v['test']}" for k, v in m["samples"].items()))
+    lines.append("samples (train/val/test/all): " + "; ".join(
+        f"{k} {v['train']}/{v['val']}/{v['test']}/{v.get('all', '?')}" for k, v in m["samples"].items())
+        + " (in distribution the test split is scored, zero-shot all samples)")
     lines.append(f"wall time {m['seconds']} s; versions {m['versions']}")
     return "\n".join(lines)
 
@@ -59,7 +72,8 @@ def write_outputs(result: BenchResult, out_dir: Optional[str]) -> List[Path]:
         return []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    payload = {"rows": result.rows, "diagnostics": result.diagnostics, "config": result.config, "meta": result.meta}
+    payload = {"rows": result.rows, "per_seed": result.per_seed, "diagnostics": result.diagnostics,
+               "config": result.config, "meta": result.meta}
     (out / "results.json").write_text(json.dumps(payload, indent=2))
     with open(out / "results.csv", "w", newline="") as f:
         keys = sorted({k for r in result.rows for k in r}, key=lambda k: (COLUMNS + (k,)).index(k))

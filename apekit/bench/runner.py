@@ -2,7 +2,7 @@
 embedded synthetic domains.
 
 For each direction (a source domain): every deep expert is trained on the source's training
-split with the learned router concurrently (Algorithm 1, :class:`~apekit.ensemble.ConcurrentTrainer`);
+split with the learned router concurrently (Algorithm 1, through :func:`apekit.training.fit_ape`, the path a user trains on);
 the bootstrap router's extra members are trained likewise without a router and its threshold is
 calibrated on the source's validation split. Every domain's held-out *test* split is then
 evaluated: the source's in distribution, the others zero-shot. Each domain is split by
@@ -11,24 +11,28 @@ scenario (``val_fraction`` / ``test_fraction``) with the run's seed.
 
 from __future__ import annotations
 
-import math
 import platform
+import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
-from apekit.bench.config import GEOMETRY_KWARGS, BenchConfig
-from apekit.data.build import load_or_build
+from apekit.bench.config import BenchConfig
+from apekit.bench.seeds import aggregate_rows, paired_interval, per_sample_difference
+from apekit.data.cache_build import load_or_build
 from apekit.data.config import BuilderConfig, builder_config
 from apekit.data.dataset import SampleDataset
-from apekit.ensemble import APE, ConcurrentTrainer
+from apekit.data.layout import BatchGeometry
+from apekit.routing.ensemble import APE
+from apekit.routing.mixing import mix_candidates
+from apekit.routing.novelty import SupportAwareRouter, make_novelty
 from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
-from apekit.routing.buffer import FootprintBuffer
 from apekit.routing.diagnostics import routing_diagnostics
 
 
@@ -41,6 +45,11 @@ class Domain:
     train: SampleDataset
     val: SampleDataset
     test: SampleDataset
+    all: Optional[SampleDataset] = None
+
+    def __post_init__(self) -> None:
+        if self.all is None:
+            self.all = self.test
 
 
 @dataclass
@@ -65,6 +74,7 @@ class BenchResult:
     meta: Dict[str, Any] = field(default_factory=dict)
     diagnostics: List[Dict[str, Any]] = field(default_factory=list)
     directions: List[DirectionResult] = field(default_factory=list)
+    per_seed: List[List[Dict[str, Any]]] = field(default_factory=list)
 
 
 def _progress(it, total, desc, enabled=True):
@@ -97,17 +107,12 @@ def split_domain(source: str, builder: BuilderConfig, cfg: BenchConfig, *, progr
     mask = lambda scenes: np.isin(np.arange(store.num_scenes), scenes)  # noqa: E731
     full = SampleDataset(store)
     sub = lambda scenes: full.subset(store.subset_scenes(mask(scenes)))  # noqa: E731
-    return Domain(domain_name(source), source, sub(train_s), sub(val_s if val_s.size else test_s), sub(test_s))
+    return Domain(domain_name(source), source, sub(train_s), sub(val_s if val_s.size else test_s), sub(test_s), full)
 
 
 def _expert_kwargs(name: str, builder: BuilderConfig, cfg: BenchConfig) -> Dict[str, Any]:
-    env = {"T": builder.past_len, "N": builder.max_num_agents, "R": builder.max_num_roads,
-           "P": builder.num_points_per_polyline}
-    kw: Dict[str, Any] = {"future_len": builder.future_len}
-    for key, expr in GEOMETRY_KWARGS.get(name, {}).items():
-        kw[key] = sum(int(env.get(t, t)) for t in expr.split("+"))
-    kw.update(cfg.expert_config.get(name, {}))
-    return kw
+    """Factory keywords: the batch geometry of the builder preset, then ``cfg.expert_config``."""
+    return {"geometry": BatchGeometry.from_builder(builder), **cfg.expert_config.get(name, {})}
 
 
 def _make_expert(name: str, builder: BuilderConfig, cfg: BenchConfig, seed: int):
@@ -115,43 +120,29 @@ def _make_expert(name: str, builder: BuilderConfig, cfg: BenchConfig, seed: int)
     return create_expert(name, **_expert_kwargs(name, builder, cfg))
 
 
-def _batches(ds: SampleDataset, batch_size: int, *, shuffle: bool, seed: int, limit: Optional[int] = None):
-    loader = ds.loader(batch_size=batch_size, shuffle=shuffle, seed=seed)
-    for i, b in enumerate(loader):
-        if limit is not None and i >= limit:
-            break
-        yield b
+def _batches(ds: SampleDataset, batch_size: int, *, shuffle: bool = False, seed: int = 0):
+    yield from ds.loader(batch_size=batch_size, shuffle=shuffle, seed=seed)
 
 
-def train_ape(ape: APE, domain: Domain, cfg: BenchConfig, *, seed: int, desc: str, progress: bool = True) -> List[Dict[str, float]]:
-    """Algorithm 1 for ``cfg.epochs`` epochs on the domain's training split."""
-    torch.manual_seed(seed)
-    deep_params = [p for e in ape.deep_experts for p in e.parameters()]
-    for e in ape.deep_experts:
-        e.fit_data_priors(_batches(domain.train, 256, shuffle=False, seed=seed))
-    opt = torch.optim.AdamW(deep_params, lr=cfg.lr, weight_decay=cfg.weight_decay) if deep_params else None
-    router = ape.router
-    ropt = (torch.optim.AdamW(router.parameters(), lr=cfg.router_lr, weight_decay=cfg.weight_decay)
-            if router.trainable else None)
-    scheds = [torch.optim.lr_scheduler.StepLR(o, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
-              for o in (opt, ropt) if o is not None]
-    trainer = ConcurrentTrainer(ape, opt, ropt, buffer=FootprintBuffer(cfg.buffer_capacity), seed=seed)
-    ape.train()
-    history = []
-    n_batches = math.ceil(len(domain.train) / cfg.batch_size)
-    if cfg.max_train_batches:
-        n_batches = min(n_batches, cfg.max_train_batches)
-    for epoch in range(cfg.epochs):
-        sums: Dict[str, float] = {}
-        it = _batches(domain.train, cfg.batch_size, shuffle=True, seed=seed * 1000 + epoch, limit=cfg.max_train_batches)
-        for batch in _progress(it, n_batches, f"{desc} epoch {epoch + 1}/{cfg.epochs}", progress):
-            for k, v in trainer.step(batch).items():
-                sums[k] = sums.get(k, 0.0) + v
-        for s in scheds:
-            s.step()
-        history.append({k: v / max(n_batches, 1) for k, v in sums.items()})
+def train_ape(ape: APE, domain: Domain, cfg: BenchConfig, *, seed: int, desc: str, progress: bool = True,
+              out_dir: Optional[Path] = None) -> List[Dict[str, float]]:
+    """Algorithm 1 for ``cfg.epochs`` epochs on the domain's training split, through
+    :func:`apekit.training.fit_ape` (Lightning) with ``cfg.training`` seeded by ``seed``: the
+    same training a user runs. Checkpoints go to ``out_dir`` (a temporary directory if None).
+    Returns the per-epoch training history."""
+    from apekit.training import fit_ape
+
+    config = cfg.training.replace(seed=seed)
+    limit = {"limit_train_batches": cfg.max_train_batches} if cfg.max_train_batches else {}
+    with tempfile.TemporaryDirectory(prefix="apekit-bench-") as tmp:
+        target = Path(out_dir) if out_dir is not None else Path(tmp)
+        if progress:
+            print(desc, flush=True)
+        module = fit_ape(ape, domain.train, None, config=config, max_epochs=cfg.epochs, batch_size=cfg.batch_size,
+                         out_dir=target, resume=False, enable_progress_bar=progress, logger=out_dir is not None,
+                         save_epoch_files=False, accelerator=cfg.accelerator, trainer_kwargs=limit)
     ape.eval()
-    return history
+    return module.history
 
 
 def _metrics_row(method: str, test: str, train: str, pred, probs, data: Collected, cfg: BenchConfig) -> Dict[str, Any]:
@@ -162,59 +153,97 @@ def _metrics_row(method: str, test: str, train: str, pred, probs, data: Collecte
 
 
 def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderConfig, cfg: BenchConfig,
-                  *, progress: bool = True) -> DirectionResult:
-    """Train on ``source`` and evaluate on every domain's test split."""
+                  *, progress: bool = True, out_dir: Optional[Path] = None) -> DirectionResult:
+    """Train on ``source``; evaluate on its test split (in distribution) and on *all* samples of
+    every other domain (zero-shot)."""
     deep_names = [n for n in cfg.experts if isinstance(_make_expert(n, builder, cfg, 0), DeepExpert)]
     rule_names = [n for n in cfg.experts if n not in deep_names]
     if not deep_names or not rule_names:
         raise ValueError(f"bench needs at least one deep and one rule expert, got {list(cfg.experts)}")
-    rows: List[Dict[str, Any]] = []
-    diags: List[Dict[str, Any]] = []
     tests = [source] + [t for t in targets if t.name != source.name]
-    result = DirectionResult(source.name, rows, diags, test_sets={t.name: t.test for t in tests})
+    result = DirectionResult(source.name, [], [], test_sets={t.name: _scored_split(t, source) for t in tests})
     for d_i, deep_name in enumerate(deep_names):
         seed = cfg.seed + 101 * d_i
         deep = _make_expert(deep_name, builder, cfg, seed)
         rules = [_make_expert(r, builder, cfg, seed) for r in rule_names]
-        E = 1 + len(rules)
         router = create_router("learned", embedding_dim=deep.embedding_dim, future_len=builder.future_len,
-                               num_modes=max(cfg.k, 1), num_experts=E, **cfg.router_config)
+                               num_modes=max(cfg.k, 1), num_experts=1 + len(rules), **cfg.router_config)
         ape = APE([deep] + rules, router)
-        train_ape(ape, source, cfg, seed=seed, desc=f"train {deep_name}+router on {source.name}", progress=progress)
-        routers: Dict[str, Any] = {}
-        if "learned" in cfg.routers:
-            routers["learned"] = router
-        if "bootstrap" in cfg.routers:
-            routers["bootstrap"] = _bootstrap_router(deep, deep_name, rules, source, builder, cfg, seed, progress)
-        routers["oracle"] = create_router("oracle")
+        train_dir = None if out_dir is None else Path(out_dir) / f"train-{deep_name}-{source.name}"
+        train_ape(ape, source, cfg, seed=seed, desc=f"train {deep_name}+router on {source.name}", progress=progress,
+                  out_dir=train_dir)
+        bootstrap = (_bootstrap_router(deep, deep_name, rules, source, builder, cfg, seed, progress)
+                     if "bootstrap" in cfg.routers or "bs" in cfg.support else None)
+        routers = build_routers(ape, source, cfg, bootstrap)
         result.apes[deep_name] = ape
         for test in tests:
-            data = collect(ape, _batches(test.test, 64, shuffle=False, seed=0), routers=routers)
+            data = collect(ape, _batches(result.test_sets[test.name], 64), routers=routers)
             result.collected[(deep_name, test.name)] = data
-            in_d = test.name == source.name
-            label = f"{deep_name} ({'in-distribution' if in_d else 'zero-shot'})"
-            row_deep = _metrics_row(label, test.name, source.name, *data.candidate(deep_name), data, cfg)
-            rows.append(row_deep)
-            singles = [row_deep]
-            for r in rule_names:
-                row = _metrics_row(r, test.name, source.name, *data.candidate(r), data, cfg)
-                if d_i == 0:
-                    rows.append(row)
-                singles.append(row)
-            oracle_row = _metrics_row(f"Oracle ({deep_name})", test.name, source.name, *data.routed("oracle"), data, cfg)
-            for rname in [r for r in ("bootstrap", "learned") if r in routers]:
-                label = f"APE ({deep_name}-bs)" if rname == "bootstrap" else f"APE ({deep_name})"
-                row = _metrics_row(label, test.name, source.name, *data.routed(rname), data, cfg)
-                diag = _diagnostics(rname, deep_name, test.name, source.name, data)
-                # Gap closed on per-sample minADE_K (the oracle's own ranking), so that the
-                # oracle is by construction no worse than any single expert.
-                row["gap_closed_minADE"] = diag["gap_closed"]
-                rows.append(row)
-                diags.append(diag)
-            rows.append(oracle_row)
+            _add_rows(result, data, deep_name, rule_names, test.name, source.name, cfg, list(routers),
+                      with_rules=d_i == 0)
     if len(deep_names) > 1 and "learned" in cfg.routers:
         _run_all_deep(source, tests, deep_names, rule_names, builder, cfg, result, progress)
     return result
+
+
+def _scored_split(domain: Domain, source: Domain) -> SampleDataset:
+    """The source's held-out test split; every sample of a zero-shot domain."""
+    return domain.test if domain.name == source.name else domain.all
+
+
+def build_routers(ape: APE, source: Domain, cfg: BenchConfig, bootstrap) -> Dict[str, Any]:
+    """Every router the table reports, in row order: ``bootstrap``, ``learned``, the
+    support-aware ``learned+<novelty>`` variants (calibrated on the source's validation split),
+    and the ``oracle``."""
+    routers: Dict[str, Any] = {}
+    if "bootstrap" in cfg.routers:
+        routers["bootstrap"] = bootstrap
+    learned = ape.router
+    if "learned" in cfg.routers:
+        routers["learned"] = learned
+        deep = ape.primary
+        encode = deep.encode
+        with torch.no_grad():
+            for name in cfg.support:
+                novelty = make_novelty(name, bootstrap)
+                novelty.fit(encode, _batches(source.train, 256))
+                guarded = SupportAwareRouter(learned, novelty, quantile=cfg.support_quantile)
+                guarded.calibrate(encode, _batches(source.val, 256))
+                routers[guarded.name] = guarded
+    routers["oracle"] = create_router("oracle")
+    return routers
+
+
+def _label(router: str, deep: str) -> str:
+    if router == "bootstrap":
+        return f"APE ({deep}-bs)"
+    if router == "learned":
+        return f"APE ({deep})"
+    return f"APE ({deep}, {router})"
+
+
+def _add_rows(result: DirectionResult, data: Collected, deep_name: str, rule_names: Sequence[str], test: str,
+              train: str, cfg: BenchConfig, router_names: Sequence[str], *, with_rules: bool) -> None:
+    in_d = test == train
+    rows = result.rows
+    rows.append(_metrics_row(f"{deep_name} ({'in-distribution' if in_d else 'zero-shot'})", test, train,
+                             *data.candidate(deep_name), data, cfg))
+    if with_rules:
+        rows.extend(_metrics_row(r, test, train, *data.candidate(r), data, cfg) for r in rule_names)
+    for rname in [r for r in router_names if r != "oracle"]:
+        row = _metrics_row(_label(rname, deep_name), test, train, *data.routed(rname), data, cfg)
+        diag = _diagnostics(rname, deep_name, test, train, data)
+        row["gap_closed_minADE"] = diag["gap_closed"]
+        row["router"] = rname
+        rows.append(row)
+        result.diagnostics.append(diag)
+    if "learned" in router_names:
+        mixed = mix_candidates(data.candidates_tensor(), torch.from_numpy(data.scores["learned"]), cfg.k)
+        row = _metrics_row(f"APE ({deep_name}, mix)", test, train, mixed.trajectories.numpy(),
+                           mixed.probabilities.numpy(), data, cfg)
+        row["router"] = "mix"
+        rows.append(row)
+    rows.append(_metrics_row(f"Oracle ({deep_name})", test, train, *data.routed("oracle"), data, cfg))
 
 
 def _run_all_deep(source: Domain, tests, deep_names, rule_names, builder, cfg: BenchConfig,
@@ -232,7 +261,7 @@ def _run_all_deep(source: Domain, tests, deep_names, rule_names, builder, cfg: B
     result.apes["all"] = ape
     routers = {"learned": router, "oracle": create_router("oracle")}
     for test in tests:
-        data = collect(ape, _batches(test.test, 64, shuffle=False, seed=0), routers=routers)
+        data = collect(ape, _batches(result.test_sets[test.name], 64), routers=routers)
         result.collected[("all", test.name)] = data
         row = _metrics_row("APE (all)", test.name, source.name, *data.routed("learned"), data, cfg)
         diag = _diagnostics("learned", "all", test.name, source.name, data)
@@ -256,21 +285,55 @@ def _bootstrap_router(deep, deep_name, rules, source: Domain, builder, cfg: Benc
         ape_m = APE([member] + rules, create_router("oracle"))
         train_ape(ape_m, source, cfg, seed=seed + m, desc=f"train {deep_name} member {m + 1} on {source.name}",
                   progress=progress)
+        member.eval()
         members.append(member)
     router = create_router("bootstrap", members=members, quantile=cfg.bootstrap_quantile)
-    router.fit_threshold(_batches(source.val, 64, shuffle=False, seed=0))
+    router.fit_threshold(_batches(source.val, 64))
     return router
 
 
-def run_bench(cfg: BenchConfig, *, progress: bool = True) -> BenchResult:
-    """The whole benchmark: build/split the domains, train per direction, evaluate, table rows."""
-    t0 = time.perf_counter()
+def run_bench(cfg: BenchConfig, *, progress: bool = True, out_dir: Optional[str] = None) -> BenchResult:
+    """The whole benchmark for every seed of ``cfg.seeds`` (default: ``cfg.seed`` alone): build
+    and split the domains, train per direction, evaluate. With several seeds the rows are
+    mean ± std over seeds (:func:`apekit.bench.seeds.aggregate_rows`) and ``meta["intervals"]``
+    holds each APE row's paired bootstrap interval of (APE − best single expert) minADE_K."""
     from apekit.registry import get_registry
 
     for name in cfg.experts:  # fail on a typo before any data is built
         get_registry().get("expert", name)
     for name in cfg.routers:
         get_registry().get("router", name)
+    t0 = time.perf_counter()
+    seeds = list(cfg.seeds) if cfg.seeds else [cfg.seed]
+    runs = []
+    for s in seeds:
+        sub = None if out_dir is None else (Path(out_dir) / f"seed-{s}" if len(seeds) > 1 else Path(out_dir))
+        runs.append(_run_seed(cfg.replace(seed=s, seeds=None), progress=progress, out_dir=sub))
+    rows = aggregate_rows([r.rows for r in runs]) if len(runs) > 1 else runs[0].rows
+    meta = dict(runs[0].meta, seconds=round(time.perf_counter() - t0, 1), seeds=seeds,
+                intervals=_intervals(runs))
+    return BenchResult(rows=rows, config=cfg.to_dict(), meta=meta,
+                       diagnostics=[g for r in runs for g in r.diagnostics], directions=runs[-1].directions,
+                       per_seed=[r.rows for r in runs])
+
+
+def _intervals(runs: Sequence[BenchResult]) -> List[Dict[str, Any]]:
+    """Per APE row (router, deep expert, test, train): the paired interval over all seeds."""
+    out = []
+    for run_dirs in zip(*[r.directions for r in runs]):
+        source = run_dirs[0].source
+        for key in run_dirs[0].collected:
+            deep, test = key
+            routers = [n for n in run_dirs[0].collected[key].choices if n != "oracle"]
+            for router in routers:
+                diffs = [per_sample_difference(d.collected[key], router) for d in run_dirs]
+                mean, low, high = paired_interval(diffs)
+                out.append({"router": router, "deep_expert": deep, "test": test, "train": source,
+                            "ape_minus_best_minADE": mean, "ci95_low": low, "ci95_high": high})
+    return out
+
+
+def _run_seed(cfg: BenchConfig, *, progress: bool, out_dir: Optional[Path]) -> BenchResult:
     torch.manual_seed(cfg.seed)
     builder = builder_config(cfg.builder_preset)
     if cfg.train is None:
@@ -281,20 +344,19 @@ def run_bench(cfg: BenchConfig, *, progress: bool = True) -> BenchResult:
         sources = [cfg.train] + list(cfg.test)
         both = cfg.both_ways
     domains = [split_domain(s, builder, cfg, progress=progress) for s in sources]
-    directions = [run_direction(domains[0], domains[1:], builder, cfg, progress=progress)]
+    directions = [run_direction(domains[0], domains[1:], builder, cfg, progress=progress, out_dir=out_dir)]
     if both and len(domains) > 1:
-        directions.append(run_direction(domains[1], [domains[0]], builder, cfg, progress=progress))
-    rows = [r for d in directions for r in d.rows]
-    diags = [g for d in directions for g in d.diagnostics]
+        directions.append(run_direction(domains[1], [domains[0]], builder, cfg, progress=progress, out_dir=out_dir))
     meta = {
-        "seconds": round(time.perf_counter() - t0, 1),
         "sources": sources,
-        "samples": {d.name: {"train": len(d.train), "val": len(d.val), "test": len(d.test)} for d in domains},
+        "samples": {d.name: {"train": len(d.train), "val": len(d.val), "test": len(d.test), "all": len(d.all)}
+                    for d in domains},
         "builder": builder.to_dict(),
         "versions": _versions(),
         "torch_threads": torch.get_num_threads(),
     }
-    return BenchResult(rows=rows, config=cfg.to_dict(), meta=meta, diagnostics=diags, directions=directions)
+    return BenchResult(rows=[r for d in directions for r in d.rows], config=cfg.to_dict(), meta=meta,
+                       diagnostics=[g for d in directions for g in d.diagnostics], directions=directions)
 
 
 def _versions() -> Dict[str, str]:

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from apekit.data.dataset import SampleDataset
-from apekit.ensemble import APE
+from apekit.routing.ensemble import APE
 from apekit.routing.ranking import candidate_min_ade, ground_truth, oracle_choice
 
 COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink")

@@ -9,7 +9,10 @@ The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (l
 
 - ``center_gt_trajs_mask`` is bool (UniTraj: float32); ``center_gt_final_valid_idx`` is float32
   as in UniTraj, ``-1`` when no future step is valid.
-- The timestamp column (``11 + T``) is seconds since the first history step of the window.
+- The timestamp column (:attr:`~apekit.data.layout.AgentColumns.timestamp`) is seconds since the
+  first history step of the window.
+
+Every column is written through the named layout of :mod:`apekit.data.layout`.
 - ``dt_s`` ``[B]`` float32 is an apekit addition: the step length of the sample.
 """
 
@@ -21,8 +24,9 @@ import numpy as np
 import torch
 
 from apekit.data.config import BuilderConfig
+from apekit.data.layout import FUTURE, MAP, WORLD, agent_columns
 from apekit.data.memory import reuse_freed_memory
-from apekit.data.schema import NUM_MAP_FEATURE_TYPES, ObjectType
+from apekit.data.schema import ObjectType
 from apekit.data.store import SampleStore
 
 
@@ -50,53 +54,58 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     rows_cl = np.where(agent_ok, rows, 0)
     flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
             + t_cl[:, None, :])
-    win = np.asarray(a["track_states"][flat.reshape(-1)]).reshape(B, N, T + F, 10)
-    valid = (win[..., 9] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
+    win = np.asarray(a["track_states"][flat.reshape(-1)]).reshape(B, N, T + F, WORLD.dim)
+    valid = (win[..., WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
 
     center_world = win[:, 0, T - 1].copy()  # [B, 10] the centre agent at the current step
-    cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (0, 1, 2, 6))
+    cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (WORLD.x, WORLD.y, WORLD.z, WORLD.heading))
     cos, sin = np.cos(ch), np.sin(ch)
-    lx, ly = _rotate(win[..., 0] - cx, win[..., 1] - cy, cos, sin)
-    lvx, lvy = _rotate(win[..., 7], win[..., 8], cos, sin)
-    lz = win[..., 2] - cz
-    lh = win[..., 6] - ch
+    lx, ly = _rotate(win[..., WORLD.x] - cx, win[..., WORLD.y] - cy, cos, sin)
+    lvx, lvy = _rotate(win[..., WORLD.vx], win[..., WORLD.vy], cos, sin)
+    lz = win[..., WORLD.z] - cz
+    lh = win[..., WORLD.heading] - ch
     vmask = valid.astype(np.float32)
 
     # ---- past features [B, N, T, 18 + T]
+    c = agent_columns(T)
     pv = vmask[:, :, :T]
-    obj = np.zeros((B, N, T, 18 + T), np.float32)
-    obj[..., 0] = lx[:, :, :T]
-    obj[..., 1] = ly[:, :, :T]
+    obj = np.zeros((B, N, T, c.dim), np.float32)
+    obj[..., c.x] = lx[:, :, :T]
+    obj[..., c.y] = ly[:, :, :T]
     if not cfg.zero_masked_attributes:
-        obj[..., 2] = lz[:, :, :T]
-        obj[..., 3:6] = win[:, :, :T, 3:6]
+        obj[..., c.z] = lz[:, :, :T]
+        obj[..., c.size] = win[:, :, :T, WORLD.size]
     otype = a["track_object_type"][a["scene_track_offset"][scn][:, None] + rows_cl]  # [B, N]
-    for col, code in ((6, ObjectType.VEHICLE), (7, ObjectType.PEDESTRIAN), (8, ObjectType.CYCLIST)):
+    for col, code in ((c.vehicle, ObjectType.VEHICLE), (c.pedestrian, ObjectType.PEDESTRIAN),
+                      (c.cyclist, ObjectType.CYCLIST)):
         obj[..., col] = (otype == int(code))[:, :, None]
-    obj[:, 0, :, 9] = 1.0
-    obj[..., 10] = (rows == a["scene_sdc_row"][scn][:, None])[:, :, None]
-    obj[..., 11 : 11 + T] = np.eye(T, dtype=np.float32)
-    obj[..., 11 + T] = np.arange(T, dtype=np.float32) * cfg.dt_s
-    obj[..., 12 + T] = np.sin(lh[:, :, :T])
-    obj[..., 13 + T] = np.cos(lh[:, :, :T])
-    obj[..., 14 + T] = lvx[:, :, :T]
-    obj[..., 15 + T] = lvy[:, :, :T]
+    obj[:, 0, :, c.is_centre] = 1.0
+    obj[..., c.is_sdc] = (rows == a["scene_sdc_row"][scn][:, None])[:, :, None]
+    obj[..., c.time_onehot] = np.eye(T, dtype=np.float32)
+    obj[..., c.timestamp] = np.arange(T, dtype=np.float32) * cfg.dt_s
+    obj[..., c.heading_sin] = np.sin(lh[:, :, :T])
+    obj[..., c.heading_cos] = np.cos(lh[:, :, :T])
+    obj[..., c.vx] = lvx[:, :, :T]
+    obj[..., c.vy] = lvy[:, :, :T]
     acc_x = np.diff(lvx[:, :, :T], axis=2, prepend=lvx[:, :, :1]) / cfg.dt_s
     acc_y = np.diff(lvy[:, :, :T], axis=2, prepend=lvy[:, :, :1]) / cfg.dt_s
     # Acceleration Δv/dt only where this and the previous step are valid (else 0).
     both = pv * np.concatenate([pv[:, :, :1] * 0, pv[:, :, :-1]], axis=2)
-    obj[..., 16 + T] = acc_x * both
-    obj[..., 17 + T] = acc_y * both
+    obj[..., c.ax] = acc_x * both
+    obj[..., c.ay] = acc_y * both
     obj *= pv[..., None]
     past_mask = valid[:, :, :T]
-    pos = np.stack([lx[:, :, :T], ly[:, :, :T], lz[:, :, :T]], axis=-1) * pv[..., None]
+    pos = np.stack([lx[:, :, :T], ly[:, :, :T], lz[:, :, :T]], axis=-1) * pv[..., None]  # x, y, z
     has_past = past_mask.any(axis=2)
     last_t = T - 1 - np.argmax(past_mask[:, :, ::-1], axis=2)
     last_pos = np.take_along_axis(pos, last_t[:, :, None, None], axis=2)[:, :, 0] * has_past[..., None]
 
     # ---- futures
     fv = vmask[:, :, T:]
-    fut = np.stack([lx[:, :, T:], ly[:, :, T:], lvx[:, :, T:], lvy[:, :, T:]], axis=-1) * fv[..., None]
+    fut = np.empty((B, N, F, FUTURE.dim), np.float32)
+    fut[..., FUTURE.x], fut[..., FUTURE.y] = lx[:, :, T:], ly[:, :, T:]
+    fut[..., FUTURE.vx], fut[..., FUTURE.vy] = lvx[:, :, T:], lvy[:, :, T:]
+    fut *= fv[..., None]
     fut_mask = valid[:, :, T:]
     gt_mask = fut_mask[:, 0]
     any_gt = gt_mask.any(axis=1)
@@ -112,9 +121,9 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     P = a["segment_points"].shape[1]
     pmask = np.asarray(a["segment_valid"][seg]).reshape(B, R, P) & road_ok[..., None]
     rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
-    ch0, sh0 = np.cos(center_world[:, 6]), np.sin(center_world[:, 6])
+    ch0, sh0 = np.cos(center_world[:, WORLD.heading]), np.sin(center_world[:, WORLD.heading])
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
-    origin = center_world[:, None, 0:3]
+    origin = center_world[:, None, WORLD.position]
     pts = np.asarray(a["segment_points"][seg]).reshape(B, R * P, 3)
     local = np.matmul(pts - origin, rot).reshape(B, R, P, 3)
     prev0 = np.matmul(np.asarray(a["segment_prev"][seg]).reshape(B, R, 3) - origin, rot)
@@ -128,13 +137,13 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     dx, dy, dz = direction[..., 0], direction[..., 1], direction[..., 2]
     norm = np.sqrt(dx * dx + dy * dy + dz * dz)[..., None]
     direction /= np.where(norm > 1e-6, norm, np.inf)
-    mp = np.zeros((B, R, P, 9 + NUM_MAP_FEATURE_TYPES), np.float32)
-    mp[..., 0:3] = local
-    mp[..., 3:6] = direction
-    mp[..., 6:9] = prev
+    mp = np.zeros((B, R, P, MAP.dim), np.float32)
+    mp[..., MAP.position] = local
+    mp[..., MAP.direction] = direction
+    mp[..., MAP.prev_position] = prev
     stype = a["segment_type"][seg].reshape(B, R).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
-    mp.reshape(-1, mp.shape[-1])[flat_valid, 9 + np.repeat(stype.reshape(-1), P)[flat_valid]] = 1.0
+    mp.reshape(-1, mp.shape[-1])[flat_valid, MAP.type_offset + np.repeat(stype.reshape(-1), P)[flat_valid]] = 1.0
     # Mean of the valid points = the stored world-frame segment centre, rotated.
     mcenter = np.matmul(np.asarray(a["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
 

@@ -58,9 +58,9 @@ def load_dataset(path: Union[str, Sequence[str]], config: Union[BuilderConfig, s
                  **kwargs: Any) -> SampleDataset:
     """Build (or open the cache of) the samples of ``path`` and wrap them in a dataset.
 
-    Keyword arguments go to :func:`apekit.data.build.load_or_build` (``cache_dir``,
+    Keyword arguments go to :func:`apekit.data.cache_build.load_or_build` (``cache_dir``,
     ``rebuild``, ``workers``, ``on_error``, ``report``, ``progress``).
     """
-    from apekit.data.build import load_or_build
+    from apekit.data.cache_build import load_or_build
 
     return SampleDataset(load_or_build(path, config, **kwargs))

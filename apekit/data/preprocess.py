@@ -10,6 +10,9 @@ Two vectorised steps, both once per scenario:
   point before each segment's first point (for UniTraj's "previous point" columns) and the
   segment type. Features stay separate (no joining across features), so no segment spans a gap
   between two features.
+
+Both build on apekit's one arc-length resampler (:func:`resample_by_spacing`,
+:func:`resample_polylines`), which the AV2 reader also uses for its lane centre lines.
 """
 
 from __future__ import annotations
@@ -19,10 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from apekit.data.schema import MapFeatures, Scenario
-from apekit.typing import NDArrayBool, NDArrayFloat32, NDArrayInt
-
-TRACK_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy", "valid")
-
+from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
 
 @dataclass(frozen=True)
 class MapSegments:
@@ -97,55 +97,107 @@ def pack_tracks(scenario: Scenario, dt_s: float) -> tuple[NDArrayFloat32, int]:
     return packed, current
 
 
-def _resample_features(mf: MapFeatures, spacing_m: float):
-    """Resample every feature at ``spacing_m`` by arc length, vectorised over all features.
+def arclength(points: NDArrayFloat, offsets: NDArrayInt, dims: int = 2) -> tuple[NDArrayFloat, NDArrayInt]:
+    """Arc length of every point from the start of its own polyline.
 
-    Returns flat points ``[Q, 3]``, each point's feature index ``[Q]`` and the new offsets.
+    Args:
+        points: ``[P, D]`` concatenated polylines (metres).
+        offsets: ``[N + 1]`` polyline starts (empty polylines allowed).
+        dims: how many leading coordinates the length is measured in (2: ground plane).
+
+    Returns:
+        ``arc [P]`` metres and ``seg [P]`` the polyline each point belongs to.
     """
-    pts = mf.points_m
-    m_count = mf.num_features
-    lengths_pts = np.diff(mf.offsets)
-    feat_of_pt = np.repeat(np.arange(m_count), lengths_pts)
-    step = np.zeros(len(pts))
-    if len(pts) > 1:
-        d = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
-        same = feat_of_pt[1:] == feat_of_pt[:-1]
-        step[1:] = np.where(same, d, 0.0)
+    lengths = np.diff(offsets)
+    seg = np.repeat(np.arange(lengths.size), lengths)
+    step = np.zeros(len(points))
+    if len(points) > 1:
+        d = np.linalg.norm(np.diff(points[:, :dims], axis=0), axis=1)
+        step[1:] = np.where(seg[1:] == seg[:-1], d, 0.0)  # no length across polyline joins
     cum = np.cumsum(step)
-    start_cum = cum[mf.offsets[:-1].clip(max=max(len(pts) - 1, 0))] if len(pts) else np.zeros(m_count)
-    arc = cum - np.repeat(start_cum, lengths_pts)  # arc length within each feature
-    total = np.zeros(m_count)
-    nonempty = lengths_pts > 0
-    total[nonempty] = arc[mf.offsets[1:][nonempty] - 1]
+    start = cum[offsets[:-1].clip(max=max(len(points) - 1, 0))] if len(points) else np.zeros(lengths.size)
+    return cum - np.repeat(start, lengths), seg
+
+
+def _interpolate_at(points, offsets, arc, seg, target_seg, target_s) -> NDArrayFloat:
+    """``[Q, D]`` points at arc length ``target_s[q]`` along polyline ``target_seg[q]``.
+
+    Vectorised over all polylines: polyline ``m`` is laid on ``[m * big, m * big + length_m]``
+    of one monotone coordinate, so a single ``searchsorted`` finds every target's neighbours.
+    """
+    if len(target_s) == 0:
+        return np.zeros((0, points.shape[1]))
+    big = float(arc.max() + 1.0) if arc.size else 1.0
+    g_src = arc + seg * big
+    g_new = target_s + target_seg * big
+    hi = np.clip(np.searchsorted(g_src, g_new, side="left"), 0, max(len(points) - 1, 0))
+    hi = np.maximum(hi, offsets[target_seg])  # stay within the polyline
+    lo = np.maximum(hi - 1, offsets[target_seg])
+    span = g_src[hi] - g_src[lo]
+    w = np.where(span > 1e-9, (g_new - g_src[lo]) / np.where(span > 1e-9, span, 1.0), 0.0)
+    w = w.clip(0.0, 1.0)
+    return points[lo] + (points[hi] - points[lo]) * w[:, None]
+
+
+def _totals(arc: NDArrayFloat, offsets: NDArrayInt) -> NDArrayFloat:
+    """``[N]`` length of every polyline (0 for an empty one)."""
+    lengths = np.diff(offsets)
+    total = np.zeros(lengths.size)
+    nonempty = lengths > 0
+    total[nonempty] = arc[offsets[1:][nonempty] - 1]
+    return total
+
+
+def resample_by_spacing(points: NDArrayFloat, offsets: NDArrayInt, spacing_m: float, dims: int = 2):
+    """Resample every polyline at ``spacing_m`` by arc length, plus its exact end point.
+
+    Returns:
+        ``([Q, D] points, [Q] polyline of each point, [N + 1] new offsets)``; an empty polyline
+        stays empty.
+    """
+    arc, seg = arclength(points, offsets, dims)
+    total = _totals(arc, offsets)
+    nonempty = np.diff(offsets) > 0
     n_new = np.where(nonempty, np.floor(total / spacing_m).astype(np.int64) + 1, 0)
     # One extra point for the exact end when the last sample falls short of it.
     end_gap = total - (n_new - 1) * spacing_m
     n_new = n_new + ((end_gap > 1e-6 * spacing_m) & nonempty)
     new_off = np.concatenate([[0], np.cumsum(n_new)])
-    q = int(new_off[-1])
-    feat_new = np.repeat(np.arange(m_count), n_new)
-    k = np.arange(q) - np.repeat(new_off[:-1], n_new)
-    target = np.minimum(k * spacing_m, total[feat_new])
-    # Global monotone arc coordinate: feature m lives in [m * BIG, m * BIG + total_m].
-    big = float(total.max() + 1.0) if m_count else 1.0
-    g_src = arc + feat_of_pt * big
-    g_new = target + feat_new * big
-    hi = np.searchsorted(g_src, g_new, side="left")
-    hi = np.clip(hi, 0, max(len(pts) - 1, 0))
-    hi = np.maximum(hi, mf.offsets[feat_new])  # stay within the feature
-    lo = np.maximum(hi - 1, mf.offsets[feat_new])
-    span = g_src[hi] - g_src[lo]
-    w = np.where(span > 1e-9, (g_new - g_src[lo]) / np.where(span > 1e-9, span, 1.0), 0.0)
-    w = w.clip(0.0, 1.0)
-    out = pts[lo] + (pts[hi] - pts[lo]) * w[:, None] if q else np.zeros((0, 3))
-    return out, feat_new, new_off
+    seg_new = np.repeat(np.arange(n_new.size), n_new)
+    k = np.arange(int(new_off[-1])) - np.repeat(new_off[:-1], n_new)
+    target = np.minimum(k * spacing_m, total[seg_new])
+    return _interpolate_at(points, offsets, arc, seg, seg_new, target), seg_new, new_off
+
+
+def resample_polylines(
+    points: NDArrayFloat, offsets: NDArrayInt, counts: NDArrayInt, dims: int = 2
+) -> NDArrayFloat:
+    """Resample polyline ``i`` to ``counts[i]`` points evenly spaced in arc length.
+
+    Args:
+        points: ``[P, D]`` concatenated polylines, each with at least 2 points.
+        offsets: ``[N + 1]`` polyline starts in ``points``.
+        counts: ``[N]`` points wanted per polyline, each at least 2.
+        dims: how many leading coordinates the arc length is measured in.
+
+    Returns:
+        ``[sum(counts), D]`` resampled points, polyline after polyline, from the first point
+        to the last; a zero-length polyline stays at its point.
+    """
+    arc, seg = arclength(points, offsets, dims)
+    total = _totals(arc, offsets)
+    counts = np.asarray(counts, dtype=np.int64)
+    seg_new = np.repeat(np.arange(counts.size), counts)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    frac = (np.arange(seg_new.size) - start[seg_new]) / (counts[seg_new] - 1)
+    return _interpolate_at(points, offsets, arc, seg, seg_new, frac * total[seg_new])
 
 
 def split_polylines(mf: MapFeatures, num_points: int, spacing_m: float) -> MapSegments:
     """Resample features at ``spacing_m`` and cut them into segments of ``num_points`` points."""
     if mf.num_features == 0 or len(mf.points_m) == 0:
         return MapSegments.empty(num_points)
-    pts, feat_of_pt, off = _resample_features(mf, spacing_m)
+    pts, _, off = resample_by_spacing(mf.points_m, mf.offsets, spacing_m)
     n_per_feat = np.diff(off)
     # Previous point of every resampled point (itself at a feature's first point).
     prev = np.empty_like(pts)

@@ -1,31 +1,15 @@
 """An allow-listed unpickler for ScenarioNet files.
 
 Unpickling calls whatever global a pickle names, so an untrusted ``.pkl`` can run arbitrary
-code. :func:`safe_load` resolves only the globals ScenarioNet scenario, summary and mapping
-files need and refuses every other one with :class:`~apekit.errors.UnsafePickleError` *before*
-anything is called.
+code. :func:`load_pickle_safely` (a file) and :func:`loads_pickle_safely` (bytes) resolve only
+the globals ScenarioNet scenario, summary and mapping files need (:data:`ALLOWED_GLOBALS`:
+numpy's array, dtype and scalar reconstructors under both ``numpy.core`` and numpy 2's
+``numpy._core`` names, a latin-1-only ``_codecs.encode``, ``collections.defaultdict`` and the
+plain builtin value and container types) and refuse every other one with
+:class:`~apekit.errors.UnsafePickleError` *before* anything is called. Old ``numpy.core`` names
+are mapped straight onto the running numpy's functions, so no module is imported by name.
 
-The allow-list (``module.name``), and why each entry is there:
-
-* ``numpy.core.multiarray._reconstruct`` / ``numpy._core.multiarray._reconstruct`` and
-  ``numpy.ndarray``, ``numpy.dtype``: how numpy pickles arrays (protocols 0-4); ``numpy._core``
-  is numpy 2's name for ``numpy.core``.
-* ``numpy.core.numeric._frombuffer`` / ``numpy._core.numeric._frombuffer``: how numpy pickles
-  arrays under protocol 5 (an array built from a byte buffer).
-* ``numpy.core.multiarray.scalar`` / ``numpy._core.multiarray.scalar``: numpy scalars
-  (``np.float32(1.0)`` stored in metadata).
-* ``_codecs.encode``: how protocols 0-2 store ``bytes`` (and so array buffers); only the
-  ``latin1`` codec those pickles use is accepted, through a wrapper.
-* ``collections.defaultdict`` and ``builtins.int``: ScenarioNet's ``number_summary`` holds a
-  ``defaultdict(int)``.
-* ``builtins.float``, ``builtins.bool``, ``builtins.str``, ``builtins.complex``,
-  ``builtins.bytes``, ``builtins.bytearray``, ``builtins.list``, ``builtins.tuple``,
-  ``builtins.dict``, ``builtins.set``, ``builtins.frozenset``: plain value and container
-  constructors (``defaultdict(list)``, sets and empty ``bytes`` under protocols 0-2); they
-  build data and execute nothing.
-
-Old ``numpy.core`` names are mapped straight onto the running numpy's functions, so no module
-is imported by name and numpy 2 emits no deprecation warning.
+Why each entry is on the list: ``docs/data.md`` (Safe unpickling).
 """
 
 from __future__ import annotations
@@ -127,7 +111,7 @@ class SafeUnpickler(pickle.Unpickler):
         )
 
 
-def safe_loads(data: bytes, *, source: str = "<bytes>") -> Any:
+def loads_pickle_safely(data: bytes, *, source: str = "<bytes>") -> Any:
     """Unpickle ``data`` with :class:`SafeUnpickler`; errors name ``source``."""
     try:
         return SafeUnpickler(io.BytesIO(data), source=source).load()
@@ -150,7 +134,7 @@ def safe_loads(data: bytes, *, source: str = "<bytes>") -> Any:
         ) from err
 
 
-def safe_load(path: PathLike) -> Any:
+def load_pickle_safely(path: PathLike) -> Any:
     """Read and unpickle the file at ``path`` allowing only :data:`ALLOWED_GLOBALS`.
 
     Raises:
@@ -163,4 +147,4 @@ def safe_load(path: PathLike) -> Any:
     except OSError as err:
         reason = f"{type(err).__name__}: {err.strerror or err}"
         raise CorruptFileError(f"cannot open ({reason})", file=source) from err
-    return safe_loads(data, source=source)
+    return loads_pickle_safely(data, source=source)

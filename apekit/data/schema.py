@@ -279,61 +279,9 @@ class Scenario:
         Returns ``self`` so readers can end with ``return Scenario(...).validate()``.
         """
         loc = dict(file=self.source, record=self.scenario_id)
-        tr = self.tracks
-        a, t = tr.valid.shape if tr.valid.ndim == 2 else (-1, -1)
-        if tr.valid.ndim != 2 or t != self.num_steps:
-            raise InvalidValueError(
-                f"tracks.valid has shape {tr.valid.shape}, expected [A, {self.num_steps}]",
-                field="tracks.valid", **loc,
-            )
-        expected = {
-            "position_m": (a, t, 3),
-            "heading_rad": (a, t),
-            "velocity_mps": (a, t, 2),
-            "size_m": (a, t, 3),
-        }
-        for name, shape in expected.items():
-            arr = getattr(tr, name)
-            if arr.shape != shape:
-                raise InvalidValueError(
-                    f"tracks.{name} has shape {arr.shape}, expected {list(shape)}",
-                    field=f"tracks.{name}", **loc,
-                )
-        if len(tr.track_id) != a or tr.object_type.shape != (a,):
-            raise InvalidValueError(
-                "tracks.track_id / object_type length differs from the number of tracks",
-                field="tracks.track_id", **loc,
-            )
-        for name in expected:
-            arr = getattr(tr, name)
-            mask = tr.valid if arr.ndim == 2 else tr.valid[..., None]
-            bad = ~np.isfinite(arr) & mask
-            if bad.any():
-                row = int(np.argwhere(bad)[0][0])
-                raise InvalidValueError(
-                    f"non-finite value at a valid step of track {tr.track_id[row]!r}",
-                    field=f"tracks.{tr.track_id[row]}.{name}", **loc,
-                )
-        empty = ~tr.valid.any(axis=1)
-        if empty.any():
-            row = int(np.flatnonzero(empty)[0])
-            raise EmptyTrackError(
-                f"track {tr.track_id[row]!r} has no valid step",
-                field=f"tracks.{tr.track_id[row]}.valid", **loc,
-            )
-        mf = self.map_features
-        if not np.isfinite(mf.points_m).all():
-            seg = int(np.searchsorted(mf.offsets, np.argwhere(~np.isfinite(mf.points_m))[0][0], "right") - 1)
-            raise InvalidValueError(
-                "non-finite map point", field=f"map_features.{mf.feature_id[seg]}.polyline", **loc
-            )
-        bad_types = ~np.isin(mf.feature_type, np.arange(NUM_MAP_FEATURE_TYPES))
-        if bad_types.any():
-            m = int(np.flatnonzero(bad_types)[0])
-            raise UnknownMapFeatureError(
-                f"unknown map feature type code {int(mf.feature_type[m])}",
-                field=f"map_features.{mf.feature_id[m]}.type", **loc,
-            )
+        _check_tracks(self.tracks, self.num_steps, loc)
+        _check_map(self.map_features, loc)
+        a = self.tracks.num_tracks
         if self.tracks_to_predict.size and (
             self.tracks_to_predict.min() < 0 or self.tracks_to_predict.max() >= a
         ):
@@ -344,3 +292,64 @@ class Scenario:
                 field="current_index", **loc,
             )
         return self
+
+
+def _check_tracks(tr: Tracks, num_steps: int, loc: Dict[str, str]) -> None:
+    """Track array shapes, finite values at valid steps, no track without a valid step."""
+    a, t = tr.valid.shape if tr.valid.ndim == 2 else (-1, -1)
+    if tr.valid.ndim != 2 or t != num_steps:
+        raise InvalidValueError(
+            f"tracks.valid has shape {tr.valid.shape}, expected [A, {num_steps}]",
+            field="tracks.valid", **loc,
+        )
+    expected = {
+        "position_m": (a, t, 3),
+        "heading_rad": (a, t),
+        "velocity_mps": (a, t, 2),
+        "size_m": (a, t, 3),
+    }
+    for name, shape in expected.items():
+        arr = getattr(tr, name)
+        if arr.shape != shape:
+            raise InvalidValueError(
+                f"tracks.{name} has shape {arr.shape}, expected {list(shape)}",
+                field=f"tracks.{name}", **loc,
+            )
+    if len(tr.track_id) != a or tr.object_type.shape != (a,):
+        raise InvalidValueError(
+            "tracks.track_id / object_type length differs from the number of tracks",
+            field="tracks.track_id", **loc,
+        )
+    for name in expected:
+        arr = getattr(tr, name)
+        mask = tr.valid if arr.ndim == 2 else tr.valid[..., None]
+        bad = ~np.isfinite(arr) & mask
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise InvalidValueError(
+                f"non-finite value at a valid step of track {tr.track_id[row]!r}",
+                field=f"tracks.{tr.track_id[row]}.{name}", **loc,
+            )
+    empty = ~tr.valid.any(axis=1)
+    if empty.any():
+        row = int(np.flatnonzero(empty)[0])
+        raise EmptyTrackError(
+            f"track {tr.track_id[row]!r} has no valid step",
+            field=f"tracks.{tr.track_id[row]}.valid", **loc,
+        )
+
+
+def _check_map(mf: MapFeatures, loc: Dict[str, str]) -> None:
+    """Finite map points and known feature type codes."""
+    if not np.isfinite(mf.points_m).all():
+        seg = int(np.searchsorted(mf.offsets, np.argwhere(~np.isfinite(mf.points_m))[0][0], "right") - 1)
+        raise InvalidValueError(
+            "non-finite map point", field=f"map_features.{mf.feature_id[seg]}.polyline", **loc
+        )
+    bad_types = ~np.isin(mf.feature_type, np.arange(NUM_MAP_FEATURE_TYPES))
+    if bad_types.any():
+        m = int(np.flatnonzero(bad_types)[0])
+        raise UnknownMapFeatureError(
+            f"unknown map feature type code {int(mf.feature_type[m])}",
+            field=f"map_features.{mf.feature_id[m]}.type", **loc,
+        )

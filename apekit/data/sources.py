@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Tuple, Type
+from typing import Dict, Iterator, List, Tuple, Type
 
 from apekit.data.schema import Scenario
 from apekit.errors import DataError, UnknownSourceError
@@ -69,12 +69,6 @@ def _load_builtins() -> None:
         for mod in _BUILTIN_READER_MODULES:
             importlib.import_module(mod)
         _loaded_builtins = True
-
-
-def list_sources() -> List[str]:
-    """Names of the registered readers, in detection order."""
-    _load_builtins()
-    return list(_SOURCES)
 
 
 def get_source(name: str) -> Type[ScenarioSource]:
@@ -155,6 +149,3 @@ def iter_scenarios(
                 report.add(item, err)
             continue
         yield from scenarios
-
-
-ReaderFn = Callable[[str], Iterator[Scenario]]

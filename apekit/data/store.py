@@ -21,7 +21,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from apekit.data.builder import SceneRecord
+from apekit.data.scene_record import SceneRecord
 from apekit.errors import CacheError
 
 FORMAT_VERSION = 1

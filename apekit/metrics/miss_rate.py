@@ -17,23 +17,21 @@ from typing import Any, Dict, Tuple
 import numpy as np
 
 from apekit.errors import InvalidValueError
-from apekit.metrics.displacement import (
+from apekit.metrics.av2 import av2_metric, select_av2
+from apekit.metrics.inputs import (
     DEFAULT_DT_S,
-    MetricValue,
     TrajectoryInputs,
-    WaymoPrepared,
     as_float_array,
-    av2_metric,
     check_convention,
     check_finite_where,
     check_k,
     check_shape,
+    check_velocity,
     object_type_index,
-    prepare_waymo,
-    select_av2,
     validate_inputs,
-    waymo_metric,
 )
+from apekit.metrics.result import MetricValue
+from apekit.metrics.waymo import WaymoPrepared, prepare_waymo, waymo_metric
 from apekit.typing import NDArrayBool, NDArrayFloat
 
 #: Waymo's (lateral, longitudinal) miss thresholds in metres per measurement time (seconds).
@@ -105,14 +103,7 @@ def validate_miss_box_inputs(
     h = as_float_array(gt_heading, "gt_heading")
     check_shape(h, (N, F), "gt_heading", "[N, F]")
     check_finite_where(h, inputs.valid, "gt_heading")
-    v = as_float_array(current_velocity, "current_velocity")
-    if v.ndim != 2 or v.shape[0] != N or v.shape[1] < 2:
-        raise InvalidValueError(
-            f"current_velocity must have shape [N, 2] = [{N}, 2], got {list(v.shape)}",
-            field="current_velocity",
-        )
-    v = v[:, :2]
-    check_finite_where(v, np.ones(N, dtype=bool), "current_velocity")
+    v = check_velocity(current_velocity, N)
     return h, np.hypot(v[:, 0], v[:, 1]).astype(np.float64)
 
 

@@ -22,27 +22,28 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 import numpy as np
 
 from apekit.errors import InvalidValueError
-from apekit.metrics.displacement import (
+from apekit.metrics.av2 import av2_metric, select_av2
+from apekit.metrics.inputs import (
     DEFAULT_DT_S,
-    MetricValue,
-    av2_metric,
+    TrajectoryInputs,
     check_convention,
     check_k,
     object_type_index,
-    prepare_waymo,
-    select_av2,
     validate_inputs,
-    waymo_ade_fde,
-    waymo_metric,
 )
-from apekit.metrics.map_ap import check_trajectory_type, waymo_map_from_hits
+from apekit.metrics.map_ap import map_from_hits, trajectory_codes
 from apekit.metrics.miss_rate import (
     AV2_MISS_THRESHOLD_M,
     validate_miss_box_inputs,
     waymo_hits,
     waymo_miss_per_sample,
 )
-from apekit.metrics.trajectory_type import classify_trajectory, map_bucket
+from apekit.metrics.result import MetricValue
+from apekit.metrics.waymo import WaymoPrepared, prepare_waymo, waymo_ade_fde, waymo_metric
+from apekit.typing import NDArrayInt
+
+#: The fields of :class:`MetricResult`, in order.
+METRIC_NAMES: Tuple[str, ...] = ("minADE", "minFDE", "miss_rate", "mAP", "soft_mAP", "brier_minFDE")
 
 
 @dataclass(frozen=True)
@@ -97,23 +98,56 @@ class MetricResult:
         }
 
 
+def _displacement_metrics(
+    convention: str, inputs: TrajectoryInputs, prep: Optional[WaymoPrepared], type_idx: NDArrayInt,
+    k: int, dt_s: float,
+) -> Tuple[Dict[str, MetricValue], Tuple[str, ...]]:
+    """minADE, minFDE (and for av2 miss rate, brier-minFDE) of ``convention``, with notes."""
+    if convention == "waymo":
+        ade, fde = waymo_ade_fde(prep)
+        metrics = {"minADE": waymo_metric("minADE", ade, type_idx, prep.steps),
+                   "minFDE": waymo_metric("minFDE", fde, type_idx, prep.steps)}
+        return metrics, ("brier_minFDE: not a Waymo metric (use convention='av2')",)
+    sel = select_av2(inputs, k)
+    F = inputs.future_len
+    missed = np.where(sel.final_valid, (sel.min_fde > AV2_MISS_THRESHOLD_M).astype(np.float64), np.nan)
+    metrics = {"minADE": av2_metric("minADE", sel.min_ade, sel, dt_s, F),
+               "minFDE": av2_metric("minFDE", sel.min_fde, sel, dt_s, F),
+               "miss_rate": av2_metric("miss_rate", missed, sel, dt_s, F),
+               "brier_minFDE": av2_metric("brier_minFDE", sel.brier_min_fde, sel, dt_s, F)}
+    return metrics, ()
+
+
+def _box_metrics(
+    convention: str, inputs: TrajectoryInputs, prep: WaymoPrepared, type_idx: NDArrayInt,
+    gt_heading: Any, current_velocity: Any, trajectory_type: Any, classify: Dict[str, Any],
+) -> Tuple[Dict[str, MetricValue], Tuple[str, ...]]:
+    """Waymo's miss rate (waymo only), mAP and Soft mAP from one hit test, with notes."""
+    heading, speed = validate_miss_box_inputs(inputs, gt_heading, current_velocity)
+    hits = waymo_hits(prep, heading, speed)
+    metrics: Dict[str, MetricValue] = {}
+    if convention == "waymo":
+        per_sample = waymo_miss_per_sample(prep, hits)
+        metrics["miss_rate"] = waymo_metric("miss_rate", per_sample, type_idx, prep.steps)
+    codes = trajectory_codes(inputs, heading, current_velocity, trajectory_type, **classify)
+    metrics["mAP"], metrics["soft_mAP"] = map_from_hits(prep, hits, codes, type_idx)
+    if convention == "waymo":
+        return metrics, ()
+    times = ", ".join(f"{t:g}" for t in prep.steps.measurement_times_s) or "none"
+    return metrics, (f"mAP, soft_mAP: Waymo's definition (AV2 defines none), at {times} s",)
+
+
+def _missing_box_note(convention: str, gt_heading: Any, current_velocity: Any) -> str:
+    missing = [n for n, v in (("gt_heading", gt_heading), ("current_velocity", current_velocity)) if v is None]
+    what = "mAP, soft_mAP" if convention == "av2" else "miss_rate, mAP, soft_mAP"
+    return f"{what}: not computed, Waymo's miss box needs {' and '.join(missing)}"
+
+
 def evaluate(
-    pred: Any,
-    probs: Any,
-    gt: Any,
-    gt_valid: Any = None,
-    *,
-    convention: str = "waymo",
-    k: int = 6,
-    gt_heading: Any = None,
-    current_velocity: Any = None,
-    object_type: Any = None,
-    trajectory_type: Any = None,
-    current_xy: Any = None,
-    current_heading: Any = None,
-    gt_velocity: Any = None,
-    type_rules: str = "current",
-    dt_s: float = DEFAULT_DT_S,
+    pred: Any, probs: Any, gt: Any, gt_valid: Any = None, *, convention: str = "waymo", k: int = 6,
+    gt_heading: Any = None, current_velocity: Any = None, object_type: Any = None,
+    trajectory_type: Any = None, current_xy: Any = None, current_heading: Any = None,
+    gt_velocity: Any = None, type_rules: str = "current", dt_s: float = DEFAULT_DT_S,
 ) -> MetricResult:
     """Every metric of ``convention`` for ``N`` samples.
 
@@ -121,8 +155,7 @@ def evaluate(
         pred: ``[N, K, F, 2]`` predicted x, y (metres; extra columns ignored).
         probs: ``[N, K]`` confidences (AV2: probabilities in [0, 1], renormalised after top-K).
         gt: ``[N, F, 2]`` ground-truth x, y (metres; extra columns ignored), same frame.
-        gt_valid: ``[N, F]`` validity (None: all valid).
-        convention: ``"waymo"`` or ``"av2"``.
+        gt_valid: ``[N, F]`` validity (None: all valid). convention: ``"waymo"`` or ``"av2"``.
         k: modes kept.
         gt_heading: ``[N, F]`` ground-truth headings (radians) for Waymo's box.
         current_velocity: ``[N, 2]`` current velocity (m/s) for the speed scale.
@@ -140,82 +173,25 @@ def evaluate(
     check_convention(convention)
     k = check_k(k)
     inputs = validate_inputs(pred, probs, gt, gt_valid)
-    N = inputs.num_samples
-    type_idx, _ = object_type_index(object_type, N)
+    type_idx, _ = object_type_index(object_type, inputs.num_samples)
     have_box = gt_heading is not None and current_velocity is not None
-    metrics: Dict[str, MetricValue] = {}
-    notes: Tuple[str, ...] = ()
-
-    prep = None
-    if convention == "waymo" or have_box:
-        prep = prepare_waymo(inputs, k, dt_s)
-    if convention == "waymo":
-        ade, fde = waymo_ade_fde(prep)
-        metrics["minADE"] = waymo_metric("minADE", ade, type_idx, prep.steps)
-        metrics["minFDE"] = waymo_metric("minFDE", fde, type_idx, prep.steps)
-        notes += ("brier_minFDE: not a Waymo metric (use convention='av2')",)
-        times = prep.steps.measurement_times_s
-    else:
-        sel = select_av2(inputs, k)
-        F = inputs.future_len
-        metrics["minADE"] = av2_metric("minADE", sel.min_ade, sel, dt_s, F)
-        metrics["minFDE"] = av2_metric("minFDE", sel.min_fde, sel, dt_s, F)
-        missed = np.where(sel.final_valid, (sel.min_fde > AV2_MISS_THRESHOLD_M).astype(np.float64), np.nan)
-        metrics["miss_rate"] = av2_metric("miss_rate", missed, sel, dt_s, F)
-        metrics["brier_minFDE"] = av2_metric("brier_minFDE", sel.brier_min_fde, sel, dt_s, F)
-        times = metrics["minADE"].measurement_times_s
-
+    prep = prepare_waymo(inputs, k, dt_s) if convention == "waymo" or have_box else None
+    metrics, notes = _displacement_metrics(convention, inputs, prep, type_idx, k, dt_s)
     if have_box:
-        heading, speed = validate_miss_box_inputs(inputs, gt_heading, current_velocity)
-        hits = waymo_hits(prep, heading, speed)
-        if convention == "waymo":
-            metrics["miss_rate"] = waymo_metric(
-                "miss_rate", waymo_miss_per_sample(prep, hits), type_idx, prep.steps
-            )
-        if trajectory_type is None:
-            codes = classify_trajectory(
-                inputs.gt, inputs.valid, heading, current_velocity, current_xy=current_xy,
-                current_heading=current_heading, gt_velocity=gt_velocity, rules=type_rules,
-                dt_s=dt_s,
-            )
-        else:
-            codes = check_trajectory_type(trajectory_type, N)
-        measured = prep.valid[:, prep.steps.measurement_points]
-        m, sm = waymo_map_from_hits(
-            prep.confidences, hits, measured, map_bucket(codes), type_idx, prep.steps
-        )
-        metrics["mAP"], metrics["soft_mAP"] = m, sm
-        if convention == "av2":
-            times_map = ", ".join(f"{t:g}" for t in prep.steps.measurement_times_s) or "none"
-            notes += (f"mAP, soft_mAP: Waymo's definition (AV2 defines none), at {times_map} s",)
+        classify = dict(current_xy=current_xy, current_heading=current_heading,
+                        gt_velocity=gt_velocity, rules=type_rules, dt_s=dt_s)
+        box, box_notes = _box_metrics(convention, inputs, prep, type_idx, gt_heading,
+                                      current_velocity, trajectory_type, classify)
+        metrics.update(box)
+        notes += box_notes
     else:
-        given = (("gt_heading", gt_heading), ("current_velocity", current_velocity))
-        missing = [n for n, v in given if v is None]
-        what = "mAP, soft_mAP" if convention == "av2" else "miss_rate, mAP, soft_mAP"
-        notes += (f"{what}: not computed, Waymo's miss box needs {' and '.join(missing)}",)
-
-    for name in ("minADE", "minFDE", "miss_rate", "mAP", "soft_mAP", "brier_minFDE"):
-        if name in metrics:
-            notes += tuple(f"{name}: {n}" for n in metrics[name].notes)
-
-    def val(name: str) -> Optional[float]:
-        return metrics[name].value if name in metrics else None
-
+        notes += (_missing_box_note(convention, gt_heading, current_velocity),)
+    notes += tuple(f"{name}: {n}" for name in METRIC_NAMES if name in metrics for n in metrics[name].notes)
+    values = {name: metrics[name].value if name in metrics else None for name in METRIC_NAMES}
     return MetricResult(
-        convention=convention,
-        k=k,
-        minADE=val("minADE"),
-        minFDE=val("minFDE"),
-        miss_rate=val("miss_rate"),
-        mAP=val("mAP"),
-        soft_mAP=val("soft_mAP"),
-        brier_minFDE=val("brier_minFDE"),
-        num_samples=N,
-        num_modes=inputs.num_modes,
-        counts={name: m.count for name, m in metrics.items()},
-        measurement_times_s=times,
-        notes=notes,
-        metrics=metrics,
+        convention=convention, k=k, **values, num_samples=inputs.num_samples,
+        num_modes=inputs.num_modes, counts={name: m.count for name, m in metrics.items()},
+        measurement_times_s=metrics["minADE"].measurement_times_s, notes=notes, metrics=metrics,
     )
 
 

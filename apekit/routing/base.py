@@ -125,5 +125,16 @@ class Router(nn.Module, abc.ABC):
         pred.expert = f"ape:{self.name}"
         return RoutingDecision(choice=choice, scores=scores, prediction=pred)
 
+    def loss(self, center: torch.Tensor, trajectories: torch.Tensor, probabilities: torch.Tensor,
+             min_ade: torch.Tensor) -> torch.Tensor:
+        """Training loss of one minibatch of footprints (trainable routers implement it).
+
+        Args:
+            center: ``[B, D]`` scene embeddings (detached).
+            trajectories: ``[B, E, K, F, 2]`` candidates (metres); probabilities ``[B, E, K]``.
+            min_ade: ``[B, E]`` each candidate's minADE_K against the ground truth (metres).
+        """
+        raise NotImplementedError(f"router {self.name!r} is not trainable and has no loss")
+
     def get_config(self) -> dict:
         return dict(getattr(self, "config", {}))

@@ -12,21 +12,28 @@ Policies (``policy=``):
   uniform sample of *all* footprints, early bad predictions and late good ones alike.
 - ``"fifo"``: a ring buffer of the most recent ``capacity`` samples.
 
-Randomness comes from the ``torch.Generator`` passed in, so a seeded run is reproducible and a
-resumed run can restore it (:meth:`state_dict`).
+Storage is CPU memory; replayed minibatches are moved to :attr:`FootprintBuffer.device` (the
+router's). Randomness comes from the ``torch.Generator`` passed in, so a seeded run is
+reproducible and a resumed run can restore it (:meth:`state_dict`).
 """
 
 from __future__ import annotations
 
-from typing import Dict
+from typing import Any, Dict, Union
 
 import torch
 
 
 class FootprintBuffer:
-    """Bounded replay buffer of (features, candidates, minADE) per sample."""
+    """Bounded replay buffer of (features, candidates, minADE) per sample.
 
-    def __init__(self, capacity: int = 10000, policy: str = "reservoir") -> None:
+    Attributes:
+        device: where :meth:`sample` puts the replayed minibatch (default CPU; the training
+            loop sets it to the router's device).
+    """
+
+    def __init__(self, capacity: int = 10000, policy: str = "reservoir",
+                 device: Union[str, torch.device] = "cpu") -> None:
         if capacity < 1:
             raise ValueError("FootprintBuffer capacity must be >= 1")
         if policy not in ("reservoir", "fifo"):
@@ -34,6 +41,7 @@ class FootprintBuffer:
         self.capacity = int(capacity)
         self.policy = policy
         self.seen = 0  # samples ever added
+        self.device = torch.device(device)
         self._data: Dict[str, torch.Tensor] = {}
 
     def __len__(self) -> int:
@@ -72,7 +80,7 @@ class FootprintBuffer:
         if size == 0:
             raise ValueError("the footprint buffer is empty")
         idx = torch.randint(0, size, (batch_size,), generator=generator)
-        return {k: v[idx] for k, v in self._data.items()}
+        return {k: v[idx].to(self.device) for k, v in self._data.items()}
 
     def state_dict(self) -> Dict[str, object]:
         size = len(self)
@@ -87,3 +95,8 @@ class FootprintBuffer:
             self._allocate({k: v for k, v in data.items()})
             for k, v in data.items():
                 self._data[k][: v.shape[0]] = v
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        # unpickled in a spawned process: own copies (torch's pickler would share the memory)
+        self.__dict__.update(state)
+        self._data = {k: v.clone() for k, v in self._data.items()}

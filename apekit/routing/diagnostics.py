@@ -19,7 +19,7 @@ Conventions (as in APE): candidate 0 is the deep expert, the *last* candidate th
   for E = 2 exactly "the oracle picks the rule expert"), by ``sklearn.metrics.roc_auc_score``;
   None when only one class is present.
 - Gap closed: :func:`gap_closed` of the mean minADE of the best single expert, of APE (the
-  routed candidate) and of the oracle.
+  routed candidate) and of the oracle; n/a when the gap is within :func:`gap_noise`.
 """
 
 from __future__ import annotations
@@ -79,15 +79,25 @@ def routing_shares(choice: NDArrayInt, names: Sequence[str]) -> Dict[str, float]
     return {n: float(c) / total for n, c in zip(names, counts)}
 
 
-def gap_closed(best_single: float, ape: float, oracle: float) -> Optional[float]:
+def gap_closed(best_single: float, ape: float, oracle: float, noise: float = 0.0) -> Optional[float]:
     """``(best_single − ape) / (best_single − oracle)``: the share of the gap between the best
     single expert and the oracle that APE closes (1 = oracle-level, 0 = no better than the best
-    single expert, negative = worse). None when ``best_single == oracle`` (no gap to close)."""
+    single expert, negative = worse). None (n/a) when the gap is not larger than ``noise``
+    (metres; e.g. :func:`gap_noise`) or is zero."""
     best_single, ape, oracle = float(best_single), float(ape), float(oracle)
     gap = best_single - oracle
-    if gap == 0.0 or abs(gap) <= 1e-12 * max(abs(best_single), abs(oracle)):
+    if gap == 0.0 or abs(gap) <= max(float(noise), 1e-12 * max(abs(best_single), abs(oracle))):
         return None
     return (best_single - ape) / gap
+
+
+def gap_noise(best_single_ade: np.ndarray, oracle_ade: np.ndarray) -> float:
+    """Two standard errors (metres) of the mean per-sample gap ``best_single − oracle``: a
+    gap below this is within sampling noise and "gap closed" is not reported."""
+    d = np.asarray(best_single_ade, dtype=np.float64) - np.asarray(oracle_ade, dtype=np.float64)
+    if d.size < 2:
+        return float("inf")
+    return float(2.0 * d.std(ddof=1) / np.sqrt(d.size))
 
 
 @dataclass
@@ -139,7 +149,8 @@ def _diagnose(ade: np.ndarray, choice: np.ndarray, scores: np.ndarray, names: Se
         per_expert = ade.mean(axis=0)
         routed = float(ade[rows, choice].mean())
         best = float(ade[rows, oracle].mean())
-        closed = gap_closed(float(per_expert.min()), routed, best)
+        noise = gap_noise(ade[:, int(per_expert.argmin())], ade[rows, oracle])
+        closed = gap_closed(float(per_expert.min()), routed, best, noise)
         mean_ade = {n: float(a) for n, a in zip(names, per_expert)}
     else:
         routed = best = closed = None

@@ -1,32 +1,41 @@
-"""Ranking candidates against the ground truth (torch, differentiable-free, batched).
+"""Ranking candidates against the ground truth (torch, batched, no gradient needed).
 
-A candidate's quality is its minADE_K: the smallest, over its K modes, of the mean L2 error
-over the valid ground-truth steps (UniTraj's training-log convention). Exact ties are broken
-towards the *later* candidate, where apekit puts rule experts (APE orders candidates deep
-first, rules after), as ``../shared/specs/ape-method.md`` settles.
+A candidate's quality is its minADE_K (or minFDE_K): the smallest over its K modes, computed by
+:mod:`apekit.metrics.torch_displacement` (definitions there: errors over the valid ground-truth
+steps, FDE at the last valid step, **NaN for a sample with no valid step**). Candidates are
+ranked by :mod:`apekit.metrics.ties`: strictly lower wins, exact ties go to the *later*
+candidate, where apekit puts rule experts (``../shared/specs/ape-method.md``), NaN is worst.
 """
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 
+from apekit.metrics import torch_displacement as tdisp
+from apekit.metrics.ties import beats, best_index
 from apekit.routing.base import Candidates
 from apekit.typing import Batch
 
 
 def candidate_min_ade(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:
-    """``[B, E]`` minADE_K (metres) of each candidate.
+    """``[B, E]`` minADE_K (metres) of each candidate; NaN for a sample with no valid step.
 
     Args:
-        gt_xy: ``[B, F, 2]`` ground-truth future, centre-agent frame.
-        gt_valid: ``[B, F]`` bool. A sample with no valid step gets 0 for every candidate.
+        candidates: ``trajectories`` ``[B, E, K, F, 2]``.
+        gt_xy: ``[B, F, 2]`` ground-truth future, same frame (centre-agent).
+        gt_valid: ``[B, F]`` bool (or 0/1).
     """
-    err = (candidates.trajectories - gt_xy[:, None, None]).norm(dim=-1)  # [B, E, K, F]
-    w = gt_valid[:, None, None].to(err.dtype)
-    ade = (err * w).sum(-1) / w.sum(-1).clamp(min=1.0)  # [B, E, K]
-    return ade.min(dim=-1).values
+    return tdisp.min_ade(candidates.trajectories, gt_xy[:, None], gt_valid[:, None])
+
+
+def candidate_min_fde(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:
+    """``[B, E]`` minFDE_K (metres) at each sample's last valid step; NaN where there is none.
+
+    Same arguments as :func:`candidate_min_ade`.
+    """
+    return tdisp.min_fde(candidates.trajectories, gt_xy[:, None], gt_valid[:, None])
 
 
 def ground_truth(batch: Batch) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -36,26 +45,29 @@ def ground_truth(batch: Batch) -> Tuple[torch.Tensor, torch.Tensor]:
 
 
 def oracle_choice(ade: torch.Tensor) -> torch.Tensor:
-    """``[B]`` index of the best candidate; ties go to the later candidate."""
-    E = ade.shape[1]
-    flipped = torch.flip(ade, dims=[1]).argmin(dim=1)
-    return E - 1 - flipped
+    """``[B]`` index of the best candidate by ``ade`` ``[B, E]`` (:func:`~apekit.metrics.ties.best_index`:
+    ties go to the later candidate; a sample whose values are all NaN gets the last one)."""
+    return best_index(ade)
 
 
-def preference_pairs(ade: torch.Tensor, valid_sample: torch.Tensor | None = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """All ordered pairs per sample: ``(sample [P], chosen [P], rejected [P])``.
+def preference_pairs(
+    ade: torch.Tensor, valid_sample: Optional[torch.Tensor] = None
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All candidate pairs per sample: ``(sample [P], chosen [P], rejected [P])``.
 
-    For every unordered pair (i < j) the lower minADE is chosen; on exact ties the later
-    candidate j (the rule expert) is chosen.
+    For every pair i < j, i is chosen iff it :func:`~apekit.metrics.ties.beats` j (strictly
+    lower ``ade``), else j (the later candidate, e.g. the rule expert, wins exact ties): the
+    comparison behind :func:`oracle_choice`. Pairs with a NaN value carry no preference and are
+    left out, as are samples where ``valid_sample`` ``[B]`` is False.
     """
     B, E = ade.shape
     ii, jj = torch.triu_indices(E, E, offset=1, device=ade.device)
     a_i, a_j = ade[:, ii], ade[:, jj]  # [B, npairs]
-    i_better = a_i < a_j
-    chosen = torch.where(i_better, ii, jj)
-    rejected = torch.where(i_better, jj, ii)
+    i_wins = beats(a_i, a_j)
+    chosen = torch.where(i_wins, ii, jj)
+    rejected = torch.where(i_wins, jj, ii)
     samples = torch.arange(B, device=ade.device)[:, None].expand_as(chosen)
-    keep = torch.ones_like(chosen, dtype=torch.bool)
+    keep = ~(torch.isnan(a_i) | torch.isnan(a_j))
     if valid_sample is not None:
-        keep &= valid_sample[:, None]
+        keep &= valid_sample.to(torch.bool)[:, None]
     return samples[keep], chosen[keep], rejected[keep]

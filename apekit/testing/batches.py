@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import numpy as np
 import torch
 
+from apekit.data.layout import DEFAULT_DT_S, FUTURE, MAP, WORLD, BatchGeometry, agent_columns
+from apekit.data.schema import MapFeatureType
 from apekit.typing import Batch
 
 
@@ -20,53 +22,61 @@ def random_batch(
     num_points: int = 20,
     seed: int = 0,
     valid_fraction: float = 0.9,
+    geometry: Optional[BatchGeometry] = None,
 ) -> Batch:
     """A batch of random but well-formed samples (centre agent at index 0, moving along +x).
 
-    Shapes follow ``../shared/specs/unitraj-batch.md``: ``obj_trajs`` ``[B, N, T, 18 + T]``,
-    ``map_polylines`` ``[B, R, P, 29]``, ``center_gt_trajs`` ``[B, F, 4]`` and so on.
+    Shapes follow ``../shared/specs/unitraj-batch.md`` (:data:`apekit.data.layout.BATCH_SPEC`):
+    ``obj_trajs`` ``[B, N, T, 18 + T]``, ``map_polylines`` ``[B, R, P, 29]``, ``center_gt_trajs``
+    ``[B, F, 4]`` and so on. ``geometry`` (a :class:`~apekit.data.layout.BatchGeometry`), when
+    given, sets N, T, F, R, P and the step length instead of the keywords (default step 0.1 s).
     """
     rng = np.random.default_rng(seed)
     B, N, T, F, R, P = batch_size, num_agents, past_len, future_len, num_roads, num_points
-    dt = 0.1
+    dt = DEFAULT_DT_S
+    if geometry is not None:
+        g = BatchGeometry.coerce(geometry)
+        N, T, F, R, P, dt = (g.max_num_agents, g.past_len, g.future_len, g.max_num_roads,
+                             g.num_points_per_polyline, g.dt_s)
+    c = agent_columns(T)
     speed = rng.uniform(0.0, 15.0, size=(B, N, 1))
     t_past = (np.arange(T) - (T - 1)) * dt
     pos = np.zeros((B, N, T, 3), np.float32)
-    pos[..., 0] = speed * t_past + rng.normal(0, 20, size=(B, N, 1)) * (np.arange(N) > 0)[None, :, None]
-    pos[..., 1] = rng.normal(0, 10, size=(B, N, 1)) * (np.arange(N) > 0)[None, :, None]
+    pos[..., c.x] = speed * t_past + rng.normal(0, 20, size=(B, N, 1)) * (np.arange(N) > 0)[None, :, None]
+    pos[..., c.y] = rng.normal(0, 10, size=(B, N, 1)) * (np.arange(N) > 0)[None, :, None]
     mask = rng.random((B, N, T)) < valid_fraction
     mask[:, 0, :] = True
-    feats = np.zeros((B, N, T, 18 + T), np.float32)
-    feats[..., 0:3] = pos
-    feats[..., 3:6] = [4.5, 2.0, 1.6]
-    feats[..., 6] = 1.0
-    feats[:, 0, :, 9] = 1.0
-    feats[..., 11 : 11 + T] = np.eye(T, dtype=np.float32)[None, None]
-    feats[..., 11 + T] = t_past - t_past[0]
-    feats[..., 12 + T] = 0.0
-    feats[..., 13 + T] = 1.0
-    feats[..., 14 + T] = speed
+    feats = np.zeros((B, N, T, c.dim), np.float32)
+    feats[..., c.position] = pos
+    feats[..., c.size] = [4.5, 2.0, 1.6]
+    feats[..., c.vehicle] = 1.0
+    feats[:, 0, :, c.is_centre] = 1.0
+    feats[..., c.time_onehot] = np.eye(T, dtype=np.float32)[None, None]
+    feats[..., c.timestamp] = t_past - t_past[0]
+    feats[..., c.heading_sin] = 0.0
+    feats[..., c.heading_cos] = 1.0
+    feats[..., c.vx] = speed
     feats *= mask[..., None]
     t_fut = np.arange(1, F + 1) * dt
-    fut = np.zeros((B, N, F, 4), np.float32)
-    fut[..., 0] = pos[:, :, -1:, 0] + speed * t_fut
-    fut[..., 1] = pos[:, :, -1:, 1]
-    fut[..., 2] = speed
+    fut = np.zeros((B, N, F, FUTURE.dim), np.float32)
+    fut[..., FUTURE.x] = pos[:, :, -1:, c.x] + speed * t_fut
+    fut[..., FUTURE.y] = pos[:, :, -1:, c.y]
+    fut[..., FUTURE.vx] = speed
     fut_mask = np.ones((B, N, F), bool)
-    roads = np.zeros((B, R, P, 29), np.float32)
+    roads = np.zeros((B, R, P, MAP.dim), np.float32)
     xs = rng.uniform(-50, 50, size=(B, R, 1)) + np.arange(P) * 1.0
-    roads[..., 0] = xs
-    roads[..., 1] = rng.uniform(-30, 30, size=(B, R, 1))
-    roads[..., 3] = 1.0
-    roads[..., 6] = xs - 1.0
-    roads[..., 7] = roads[..., 1]
-    roads[..., 9 + 2] = 1.0
+    roads[..., MAP.x] = xs
+    roads[..., MAP.y] = rng.uniform(-30, 30, size=(B, R, 1))
+    roads[..., MAP.direction_x] = 1.0
+    roads[..., MAP.prev_x] = xs - 1.0
+    roads[..., MAP.prev_y] = roads[..., MAP.y]
+    roads[..., MAP.type_column(MapFeatureType.LANE_SURFACE_STREET)] = 1.0
     road_mask = rng.random((B, R, P)) < valid_fraction
     roads *= road_mask[..., None]
-    center_world = np.zeros((B, 10), np.float32)
-    center_world[:, 3:6] = [4.5, 2.0, 1.6]
-    center_world[:, 7] = speed[:, 0, 0]
-    center_world[:, 9] = 1.0
+    center_world = np.zeros((B, WORLD.dim), np.float32)
+    center_world[:, WORLD.size] = [4.5, 2.0, 1.6]
+    center_world[:, WORLD.vx] = speed[:, 0, 0]
+    center_world[:, WORLD.valid] = 1.0
     d: Dict[str, Any] = {
         "obj_trajs": torch.from_numpy(feats),
         "obj_trajs_mask": torch.from_numpy(mask),
@@ -82,10 +92,10 @@ def random_batch(
         "center_gt_trajs": torch.from_numpy(fut[:, 0].copy()),
         "center_gt_trajs_mask": torch.ones(B, F, dtype=torch.bool),
         "center_gt_final_valid_idx": torch.full((B,), float(F - 1)),
-        "center_gt_trajs_src": torch.zeros(B, T + F, 10),
+        "center_gt_trajs_src": torch.zeros(B, T + F, WORLD.dim),
         "map_polylines": torch.from_numpy(roads),
         "map_polylines_mask": torch.from_numpy(road_mask),
-        "map_polylines_center": torch.from_numpy(roads[..., :3].mean(axis=2)),
+        "map_polylines_center": torch.from_numpy(roads[..., MAP.position].mean(axis=2)),
         "scenario_id": [f"scn{i}" for i in range(B)],
         "dataset_name": ["random"] * B,
         "kalman_difficulty": torch.zeros(B, 3),

@@ -14,20 +14,17 @@ from typing import Callable, Dict, List
 
 import torch
 
+from apekit.data.layout import WORLD, expert_past_len
 from apekit.interfaces import DeepExpert, Expert, Prediction
 from apekit.testing.batches import random_batch
 
 
 def _batch(expert: Expert, B: int = 3, seed: int = 0, **kw):
+    """A random batch with the expert's horizon F and history T (from its config, through
+    :func:`apekit.data.layout.expert_past_len`; 11 when it has none) and small N, R, P."""
     F = int(getattr(expert, "future_len", None) or expert.config.get("future_len", 60))
-    cfg = getattr(expert, "config", {}) or {}
-    if "past_len" in cfg:
-        past = int(cfg["past_len"])
-    elif "num_input_attr_agent" in cfg:  # UniTraj's key: 18 + past_len agent columns
-        past = int(cfg["num_input_attr_agent"]) - 18
-    else:
-        past = 11
-    kw.setdefault("past_len", past)
+    past = expert_past_len(expert)
+    kw.setdefault("past_len", 11 if past is None else past)
     return random_batch(B, future_len=F, seed=seed, **kw)
 
 
@@ -109,9 +106,9 @@ def check_rigid_motion_consistency(expert: Expert) -> None:
     p0 = _predict(expert, b)
     d = b["input_dict"]
     d["center_objects_world"] = d["center_objects_world"].clone()
-    d["center_objects_world"][:, 0] += 1234.5
-    d["center_objects_world"][:, 1] -= 321.0
-    d["center_objects_world"][:, 6] += 0.7
+    d["center_objects_world"][:, WORLD.x] += 1234.5
+    d["center_objects_world"][:, WORLD.y] -= 321.0
+    d["center_objects_world"][:, WORLD.heading] += 0.7
     d["map_center"] = d["map_center"] + 100.0
     d["center_gt_trajs_src"] = d["center_gt_trajs_src"] + 50.0
     p1 = _predict(expert, b)
@@ -124,7 +121,7 @@ def check_save_load_round_trip(expert: Expert) -> None:
     rebuild an identical model through the registry."""
     if not isinstance(expert, DeepExpert):
         return
-    from apekit.checkpoint import expert_from_state, expert_state
+    from apekit.serialization import expert_from_state, expert_state
 
     buf = io.BytesIO()
     torch.save(expert_state(expert), buf)

@@ -9,7 +9,7 @@ the launched processes (a ``LightningDataModule``), once the rank and world size
 Lightning's own distributed-sampler injection is off (``use_distributed_sampler=False``).
 
 Trainer: ``deterministic=True`` (restored to its previous value afterwards),
-``num_sanity_val_steps=0``, checkpoints by :class:`~apekit.training.checkpointing.APECheckpoint`
+``num_sanity_val_steps=0``, checkpoints by :class:`~apekit.training.checkpoint_callback.APECheckpoint`
 only (it is a Lightning ``Checkpoint``, so ``enable_checkpointing=True`` means "use it" and no
 default ``ModelCheckpoint`` is added), a ``CSVLogger`` under ``out_dir/logs`` unless
 ``logger=False``. ``resume=True`` continues from ``out_dir/last.ckpt`` when it exists.
@@ -40,11 +40,12 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import Dataset
 
-from apekit.checkpoint import safe_load
 from apekit.data.collate import collate
-from apekit.ensemble import APE
-from apekit.training.checkpointing import LAST, APECheckpoint
-from apekit.training.lightning_module import APELightningModule, TrainingConfig
+from apekit.routing.config import TrainingConfig
+from apekit.routing.ensemble import APE
+from apekit.serialization import safe_load
+from apekit.training.checkpoint_callback import LAST, APECheckpoint
+from apekit.training.lightning_module import APELightningModule
 from apekit.training.sampler import ResumableDataLoader, make_sampler
 
 _DDP_START = {"ddp": "popen", "ddp_spawn": "spawn", "ddp_fork": "fork", "ddp_notebook": "fork"}

@@ -1,140 +1,37 @@
 """APE training on PyTorch Lightning: Algorithm 1 with manual optimisation.
 
-:class:`APELightningModule` holds an :class:`~apekit.ensemble.APE` (deep expert(s), rule
-experts, router) and a :class:`~apekit.routing.buffer.FootprintBuffer`, and runs
-:class:`~apekit.ensemble.ConcurrentTrainer`'s step on every training batch: predictions, the
-deep update, ranking + buffer push, the router update on a replayed minibatch. Two AdamW
-optimisers (deep experts, router), each with a ``StepLR`` stepped once per epoch here (manual
-optimisation does not step schedulers).
-
-Determinism. Every training step first seeds the global RNG from ``(seed, step, rank)`` (the
-deep model's dropout); the buffer's own generator (reservoir slots, replay minibatches) is
-saved in the checkpoint with the buffer, the step counter, the epoch's running sums and the
-history. With :class:`~apekit.training.sampler.ResumableDataLoader`, ``deterministic=True``
-and the same thread count, a run interrupted and resumed from its checkpoint ends with
-bit-identical weights.
-
-DDP. Gradients are averaged over ranks explicitly, one ``all_reduce`` per optimiser step over
-a flat buffer of that optimiser's gradients (a ``has-gradient`` flag per parameter rides
-along, so a parameter no rank touched keeps ``grad=None`` exactly as in one process). DDP's
-own reducer is bypassed on purpose: Algorithm 1 runs two backward passes over disjoint
-parameter sets per batch, which the reducer (one backward per forward) cannot express. Each
-rank keeps its own footprint buffer (of its shard's footprints); checkpoints store every
-rank's buffer and generator. Validation metrics are sums and counts reduced over ranks, so
-2 processes give the 1-process numbers (the shards partition the data exactly).
-
-Checkpoint payload (``checkpoint["apekit"]``), plain containers and tensors only
-(``torch.load(..., weights_only=True)`` reads it): format, :class:`TrainingConfig` as a dict,
-the experts' and router's registry names and configurations (:func:`load_ape_module` rebuilds
-the ensemble from them), the step counter, the history, and per rank the buffer, the generator
-state (``uint8`` tensor) and the epoch's running sums.
+:class:`APELightningModule` holds an :class:`~apekit.routing.ensemble.APE` and runs
+:class:`~apekit.routing.concurrent.ConcurrentTrainer`'s step on every training batch, with two
+AdamW optimisers (deep experts, router) and a ``StepLR`` each, stepped once per epoch. Every
+step seeds the global RNG from ``(seed, step, rank)``; checkpoints carry the buffer, its
+generator, the step counter, the running sums and the history, so a resumed run ends with
+bit-identical weights. DDP averages gradients by hand (one ``all_reduce`` per optimiser step).
+Details: ``docs/training.md``.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
-import numbers
 import os
-from dataclasses import dataclass
+from functools import partial
 from typing import Any, Dict, List, Optional, Sequence, Union
 
-import numpy as np
 import pytorch_lightning as pl
 import torch
 
-from apekit.ensemble import APE, APEOutput, ConcurrentTrainer
 from apekit.errors import CheckpointError
-from apekit.routing.base import Candidates
-from apekit.routing.buffer import FootprintBuffer
-from apekit.routing.ranking import candidate_min_ade, ground_truth, oracle_choice
-from apekit.training.sampler import mix_seed
+from apekit.routing.concurrent import ConcurrentTrainer, OptimizerStep
+from apekit.routing.config import TrainingConfig
+from apekit.routing.ensemble import APE, APEOutput
+from apekit.routing.persistence import TRAINING_FORMAT as CHECKPOINT_FORMAT
+from apekit.routing.persistence import ape_from_spec, ape_spec, plain
+from apekit.routing.ranking import candidate_min_ade, candidate_min_fde, ground_truth, oracle_choice
+from apekit.seeding import SEED_STEP, mix_seed
 from apekit.typing import Batch
 
-CHECKPOINT_FORMAT = "apekit-lightning/1"
-_SEED_BUFFER, _SEED_STEP = 1, 2
 
-
-# --------------------------------------------------------------------------- configuration
-@dataclass
-class TrainingConfig:
-    """Hyper-parameters of APE training (the paper's defaults).
-
-    Attributes:
-        lr: AdamW learning rate of the deep experts (paper: 1e-4).
-        router_lr: AdamW learning rate of the router (None: ``lr``).
-        weight_decay: AdamW weight decay of both optimisers.
-        lr_step_epochs: ``StepLR`` step size in epochs (paper: halve every 2 epochs).
-        lr_gamma: ``StepLR`` factor (paper: 0.5).
-        router_batch_size: replayed samples per router update (None: the training batch size).
-        router_updates_per_step: router updates after each deep update.
-        buffer_capacity: footprint buffer size (samples).
-        buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
-        grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
-        seed: seeds the per-step RNG, the buffer's generator and (in :func:`fit_ape`) the
-            sampler.
-    """
-
-    lr: float = 1e-4
-    router_lr: Optional[float] = None
-    weight_decay: float = 0.01
-    lr_step_epochs: int = 2
-    lr_gamma: float = 0.5
-    router_batch_size: Optional[int] = None
-    router_updates_per_step: int = 1
-    buffer_capacity: int = 10000
-    buffer_policy: str = "reservoir"
-    grad_clip: Optional[float] = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("lr", "weight_decay", "lr_gamma"):
-            v = getattr(self, name)
-            if not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"TrainingConfig.{name} must be a finite number >= 0, got {v!r}")
-        if self.router_lr is not None and (not math.isfinite(self.router_lr) or self.router_lr < 0):
-            raise ValueError(f"TrainingConfig.router_lr must be >= 0 or None, got {self.router_lr!r}")
-        for name in ("lr_step_epochs", "router_updates_per_step", "buffer_capacity"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.router_batch_size is not None and int(self.router_batch_size) < 1:
-            raise ValueError(f"TrainingConfig.router_batch_size must be >= 1 or None, got {self.router_batch_size!r}")
-        if self.buffer_policy not in ("reservoir", "fifo"):
-            raise ValueError(f"TrainingConfig.buffer_policy must be 'reservoir' or 'fifo', not {self.buffer_policy!r}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ValueError(f"TrainingConfig.grad_clip must be > 0 or None, got {self.grad_clip!r}")
-
-    @property
-    def effective_router_lr(self) -> float:
-        return float(self.lr if self.router_lr is None else self.router_lr)
-
-    def to_dict(self) -> Dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Dict[str, Any]) -> "TrainingConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown TrainingConfig field(s): {sorted(unknown)}")
-        return cls(**d)
-
-
-# --------------------------------------------------------------------------- metrics (torch)
-def candidate_min_fde(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:
-    """``[B, E]`` minFDE_K (metres): per candidate, the smallest over its K modes of the L2 error
-    at the sample's last valid ground-truth step. ``gt_xy`` ``[B, F, 2]``, ``gt_valid`` ``[B, F]``
-    bool; a sample with no valid step gets the error at step 0 (callers mask it out)."""
-    F = gt_valid.shape[1]
-    steps = torch.arange(F, device=gt_valid.device)
-    last = torch.where(gt_valid, steps, torch.zeros_like(steps)).amax(dim=1)  # [B]
-    ar = torch.arange(gt_xy.shape[0], device=gt_xy.device)
-    end_gt = gt_xy[ar, last]  # [B, 2]
-    end_pred = candidates.trajectories[ar, :, :, last]  # [B, E, K, 2]
-    return (end_pred - end_gt[:, None, None]).norm(dim=-1).min(dim=-1).values
-
-
+# --------------------------------------------------------------------------- validation metrics (torch)
 def sample_metrics(out: APEOutput, batch: Batch) -> Dict[str, torch.Tensor]:
     """Per-sample metrics of one batch (all ``[B]`` unless noted).
 
@@ -159,75 +56,7 @@ def sample_metrics(out: APEOutput, batch: Batch) -> Dict[str, torch.Tensor]:
     }
 
 
-# --------------------------------------------------------------------------- ensemble spec
-def _plain(x: Any, where: str = "config") -> Any:
-    """``x`` as plain Python containers/scalars (what ``weights_only=True`` unpickles)."""
-    if x is None or isinstance(x, (bool, int, float, str)):
-        return x
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return float(x)
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().tolist()
-    if isinstance(x, (list, tuple)):
-        return [_plain(v, where) for v in x]
-    if isinstance(x, dict):
-        return {str(k): _plain(v, f"{where}.{k}") for k, v in x.items()}
-    raise TypeError(f"{where}: {type(x).__name__} cannot be stored in a weights-only checkpoint")
-
-
-def ape_spec(ape: APE) -> Dict[str, Any]:
-    """Registry names and configurations of an ensemble's experts (in APE order) and router."""
-    experts = list(ape.deep_experts) + list(ape.rule_experts)
-    return {
-        "experts": [{"name": e.name, "config": _plain(dict(e.get_config()), f"expert {e.name}")} for e in experts],
-        "router": {"name": ape.router.name, "config": _plain(ape.router.get_config(), f"router {ape.router.name}")},
-    }
-
-
-def ape_from_spec(spec: Dict[str, Any], *, source: str = "<memory>") -> APE:
-    """Rebuild an ensemble from :func:`ape_spec` through the plugin registry."""
-    from apekit.registry import create_expert, create_router
-
-    try:
-        experts = [create_expert(e["name"], **e["config"]) for e in spec["experts"]]
-        router = create_router(spec["router"]["name"], **spec["router"]["config"])
-    except Exception as err:  # noqa: BLE001 - registry/plugins raise many kinds
-        raise CheckpointError(f"{source}: cannot rebuild the ensemble from its configuration: "
-                              f"{type(err).__name__}: {err}") from err
-    return APE(experts, router)
-
-
-# --------------------------------------------------------------------------- optimiser step
-class _SyncedStep:
-    """The optimiser interface ConcurrentTrainer uses (``zero_grad`` / ``step``) over a Lightning
-    optimiser: ``step`` averages gradients over DDP ranks, clips, then steps (which also
-    advances Lightning's ``global_step``)."""
-
-    def __init__(self, optimizer: Any, module: "APELightningModule", grad_clip: Optional[float]) -> None:
-        self.optimizer = optimizer
-        self.module = module
-        self.grad_clip = grad_clip
-        raw = getattr(optimizer, "optimizer", optimizer)
-        self.params = [p for g in raw.param_groups for p in g["params"]]
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        self.optimizer.zero_grad(set_to_none=set_to_none)
-
-    def step(self) -> None:
-        trainer = self.module._trainer
-        if trainer is not None and trainer.world_size > 1 and torch.distributed.is_initialized():
-            average_gradients(self.params, trainer.world_size)
-        if self.grad_clip is not None:
-            grads = [p for p in self.params if p.grad is not None]
-            if grads:
-                torch.nn.utils.clip_grad_norm_(grads, self.grad_clip)
-        self.optimizer.step()
-
-
+# --------------------------------------------------------------------------- DDP gradients
 def average_gradients(params: Sequence[torch.nn.Parameter], world_size: int) -> None:
     """Average ``params``' gradients over the default process group in one ``all_reduce``.
 
@@ -256,21 +85,6 @@ def average_gradients(params: Sequence[torch.nn.Parameter], world_size: int) -> 
         offset += n
 
 
-class ReplayBuffer(FootprintBuffer):
-    """A :class:`FootprintBuffer` kept in CPU memory whose replayed minibatches are moved to
-    ``device`` (the router's, e.g. a GPU); same state dict."""
-
-    device = torch.device("cpu")
-
-    def sample(self, batch_size: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
-        return {k: v.to(self.device) for k, v in super().sample(batch_size, generator).items()}
-
-    def __setstate__(self, state: Dict[str, Any]) -> None:
-        # unpickled in a spawned process: own copies (torch's pickler would share the memory)
-        self.__dict__.update(state)
-        self._data = {k: v.clone() for k, v in self._data.items()}
-
-
 # --------------------------------------------------------------------------- the module
 class APELightningModule(pl.LightningModule):
     """Algorithm 1 as a LightningModule (see the module docstring).
@@ -297,15 +111,8 @@ class APELightningModule(pl.LightningModule):
         self.automatic_optimization = False
         self.ape = ape
         self.config = config or TrainingConfig()
-        self.buffer = ReplayBuffer(self.config.buffer_capacity, self.config.buffer_policy)
-        self.core = ConcurrentTrainer(
-            ape, None, None, buffer=self.buffer, router_batch_size=self.config.router_batch_size,
-            router_updates_per_step=self.config.router_updates_per_step,
-            seed=mix_seed(self.config.seed, _SEED_BUFFER, 0),
-        )
-        # ConcurrentTrainer does `buffer or FootprintBuffer()`: an empty buffer is falsy (len 0),
-        # so hand it over explicitly.
-        self.core.buffer = self.buffer
+        self.core = ConcurrentTrainer(ape, self.config)
+        self.buffer = self.core.buffer
         self.steps_done = 0
         self.history: List[Dict[str, float]] = []
         self.val_history: List[Dict[str, float]] = []
@@ -325,8 +132,9 @@ class APELightningModule(pl.LightningModule):
         # through shared memory and fails to rebuild here): ship the state as bytes instead.
         state = super().__getstate__()
         core = copy.copy(state["core"])
-        state["_generator_state"] = bytes(core.generator.get_state().numpy().tobytes())
-        core.generator = None
+        core.router_trainer = copy.copy(core.router_trainer)
+        state["_generator_state"] = bytes(core.router_trainer.generator.get_state().numpy().tobytes())
+        core.router_trainer.generator = None
         state["core"] = core
         return state
 
@@ -339,7 +147,7 @@ class APELightningModule(pl.LightningModule):
         if blob is not None:
             gen = torch.Generator()
             gen.set_state(torch.frombuffer(bytearray(blob), dtype=torch.uint8).clone())
-            self.core.generator = gen
+            self.core.router_trainer.generator = gen
 
     # ------------------------------------------------------------------ setup
     def forward(self, batch: Batch) -> APEOutput:
@@ -348,7 +156,22 @@ class APELightningModule(pl.LightningModule):
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.steps_done == 0:
             # a fresh run: each rank draws its own buffer randomness (restoring overrides this)
-            self.core.generator.manual_seed(mix_seed(self.config.seed, _SEED_BUFFER, self.global_rank))
+            self.core.router_trainer.reseed(self.global_rank)
+
+    def on_fit_start(self) -> None:
+        # a fresh run (not a resume): data priors from the whole training set, identical on every rank
+        if self.steps_done > 0 or self._trainer is None:
+            return
+        data = getattr(self.trainer, "datamodule", None)
+        dataset = getattr(data, "train_dataset", None)
+        if dataset is None or not len(self.ape.deep_experts):
+            return
+        from torch.utils.data import DataLoader
+
+        from apekit.data.collate import collate
+
+        for expert in self.ape.deep_experts:
+            expert.fit_data_priors(DataLoader(dataset, batch_size=256, shuffle=False, collate_fn=collate))
 
     def configure_optimizers(self):
         cfg = self.config
@@ -390,12 +213,12 @@ class APELightningModule(pl.LightningModule):
 
     def training_step(self, batch: Batch, batch_idx: int) -> None:
         self.in_training_step = True  # stays True if the step raises: its state is then unsafe to save
-        torch.manual_seed(mix_seed(self.config.seed, _SEED_STEP, self.steps_done, self.global_rank))
+        torch.manual_seed(mix_seed(self.config.seed, SEED_STEP, self.steps_done, self.global_rank))
         self.buffer.device = self.device
         opts = self._optimizers_by_role()
-        clip = self.config.grad_clip
-        self.core.deep_optimizer = _SyncedStep(opts["deep"], self, clip) if "deep" in opts else None
-        self.core.router_optimizer = _SyncedStep(opts["router"], self, clip) if "router" in opts else None
+        step = partial(OptimizerStep, grad_clip=self.config.grad_clip, before_step=self._average_gradients)
+        self.core.deep_optimizer = step(opts["deep"]) if "deep" in opts else None
+        self.core.router_trainer.optimizer = step(opts["router"]) if "router" in opts else None
         logs = self.core.step(batch)
         bad = {k: v for k, v in logs.items() if not math.isfinite(v)}
         if bad:
@@ -435,6 +258,11 @@ class APELightningModule(pl.LightningModule):
         self.log_dict(logged, on_step=False, on_epoch=True, sync_dist=True)
         for sched in self._schedulers():
             sched.step()
+
+    def _average_gradients(self, params: Sequence[torch.nn.Parameter]) -> None:
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1 and torch.distributed.is_initialized():
+            average_gradients(params, trainer.world_size)
 
     def _reduce_sum(self, t: torch.Tensor) -> torch.Tensor:
         trainer = self._trainer
@@ -489,7 +317,7 @@ class APELightningModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ checkpoints
     def _rank_state(self) -> Dict[str, Any]:
-        return {"buffer": self.buffer.state_dict(), "generator": self.core.generator.get_state(),
+        return {**self.core.router_trainer.state_dict(),
                 "train_sums": self._train_sums.clone()}
 
     def _gather_objects(self, obj: Any) -> List[Any]:
@@ -507,8 +335,8 @@ class APELightningModule(pl.LightningModule):
             "config": self.config.to_dict(),
             "spec": ape_spec(self.ape),
             "steps_done": int(self.steps_done),
-            "history": _plain(self.history, "history"),
-            "val_history": _plain(self.val_history, "val_history"),
+            "history": plain(self.history, "history"),
+            "val_history": plain(self.val_history, "val_history"),
             "ranks": self._gather_objects(self._rank_state()),
         }
 
@@ -519,8 +347,7 @@ class APELightningModule(pl.LightningModule):
             raise CheckpointError(f"{source} has no apekit training state ({CHECKPOINT_FORMAT})")
         ranks = state["ranks"]
         mine = ranks[self.global_rank % len(ranks)]
-        self.buffer.load_state_dict(mine["buffer"])
-        self.core.generator.set_state(mine["generator"].to(torch.uint8).cpu())
+        self.core.router_trainer.load_state_dict(mine)
         sums = mine["train_sums"]
         if sums.shape == self._train_sums.shape:
             self._train_sums = sums.clone().to(torch.float64)
@@ -542,7 +369,7 @@ def load_ape_module(path: Union[str, os.PathLike], *, config: Optional[TrainingC
     ``weights_only=True``. The ensemble is rebuilt from the stored registry names and
     configurations unless ``ape`` is given; the training config is the stored one unless
     ``config`` is given. Buffer, generator, step counter and history are restored too."""
-    from apekit.checkpoint import safe_load
+    from apekit.serialization import safe_load
 
     ckpt = safe_load(path)
     state = ckpt.get("apekit") if isinstance(ckpt, dict) else None
@@ -558,5 +385,4 @@ def load_ape_module(path: Union[str, os.PathLike], *, config: Optional[TrainingC
     return module
 
 
-__all__ = ["TrainingConfig", "APELightningModule", "load_ape_module", "ape_spec", "ape_from_spec",
-           "candidate_min_fde", "sample_metrics", "average_gradients", "CHECKPOINT_FORMAT"]
+__all__ = ["APELightningModule", "load_ape_module", "sample_metrics", "average_gradients", "CHECKPOINT_FORMAT"]

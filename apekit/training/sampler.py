@@ -23,17 +23,7 @@ from typing import Any, Dict, Iterator, Optional
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-_MIX = 0x9E3779B97F4A7C15  # 2**64 / golden ratio: spreads consecutive seeds apart
-_MASK = (1 << 63) - 1
-
-
-def mix_seed(*parts: int) -> int:
-    """A non-negative 63-bit seed from integers (order matters), e.g. ``mix_seed(seed, epoch)``."""
-    h = 0x2545F4914F6CDD1D
-    for p in parts:
-        h = ((h ^ (int(p) & _MASK)) * _MIX + 0x632BE59BD9B4E019) & _MASK
-        h ^= h >> 29
-    return h
+from apekit.seeding import mix_seed
 
 
 class EpochSeededSampler(Sampler[int]):

@@ -14,6 +14,8 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from apekit.data.layout import XY, agent_columns, agent_feature_dim, dt_s
+
 from .layers import (
     LocalAttentionPattern,
     PolylineEncoder,
@@ -26,31 +28,28 @@ from .layers import (
 
 __all__ = ["EncodedScene", "LocalEncoderLayer", "MTREncoder", "constant_velocity_rollout"]
 
-#: Step length assumed when a batch has no ``dt_s`` (UniTraj's 10 Hz).
-DEFAULT_DT_S = 0.1
-
 
 def constant_velocity_rollout(
     d: Mapping[str, Any], agent_pos: torch.Tensor, agent_valid: torch.Tensor, future_len: int
 ) -> torch.Tensor:
     """[B, N, F, 4] x, y, vx, vy of every agent moving on at its last observed velocity.
 
-    The velocity is ``obj_trajs[..., 14+T:16+T]`` at the agent's last valid step (the UniTraj
-    layout, used only when ``obj_trajs`` has 18 + T columns; otherwise the velocity is zero); the
-    step length is the batch's ``dt_s`` [B] when present, else :data:`DEFAULT_DT_S`. Invalid agents
-    get zeros. This is the prior the dense-future head predicts a residual from.
+    The velocity is ``obj_trajs``' velocity columns (:class:`apekit.data.layout.AgentColumns`)
+    at the agent's last valid step (used only when ``obj_trajs`` has 18 + T columns; otherwise
+    the velocity is zero); the step length is :func:`apekit.data.layout.dt_s` (the batch's
+    ``dt_s`` [B], 0.1 s without it). Invalid agents get zeros. This is the prior the dense-future
+    head predicts a residual from.
     """
     obj = d["obj_trajs"]
     mask = d["obj_trajs_mask"].bool()
     B, N, T, C = obj.shape
     vel = obj.new_zeros(B, N, 2)
-    if C == 18 + T:
+    if C == agent_feature_dim(T):
         steps = torch.arange(1, T + 1, device=obj.device)
         last = (mask.long() * steps).argmax(dim=-1)  # [B, N]
-        vel = obj[..., 14 + T : 16 + T].gather(2, last[:, :, None, None].expand(B, N, 1, 2)).squeeze(2)
+        vel = obj[..., agent_columns(T).velocity].gather(2, last[:, :, None, None].expand(B, N, 1, 2)).squeeze(2)
     vel = torch.where(agent_valid[..., None], vel, 0.0)
-    dt = d.get("dt_s")
-    dt = obj.new_full((B,), DEFAULT_DT_S) if dt is None else torch.as_tensor(dt, dtype=obj.dtype, device=obj.device)
+    dt = dt_s(d, dtype=obj.dtype, device=obj.device)
     t = torch.arange(1, future_len + 1, device=obj.device, dtype=obj.dtype)[None, :] * dt.reshape(-1, 1)  # [B, F]
     xy = torch.where(agent_valid[..., None], agent_pos, 0.0)[:, :, None, :] + vel[:, :, None, :] * t[:, None, :, None]
     return torch.cat([xy, vel[:, :, None, :].expand(B, N, future_len, 2)], dim=-1)
@@ -210,8 +209,8 @@ class MTREncoder(nn.Module):
         agent_tok, agent_valid = self.agent_encoder(agent_in, obj_mask)
         map_tok, map_valid = self.map_encoder(roads, road_mask)
         # Positions of padding slots may be anything (even NaN): pin them to the origin.
-        agent_pos = torch.where(agent_valid[..., None], d["obj_trajs_last_pos"][..., :2].to(obj.dtype), 0.0)
-        map_pos = torch.where(map_valid[..., None], d["map_polylines_center"][..., :2].to(obj.dtype), 0.0)
+        agent_pos = torch.where(agent_valid[..., None], d["obj_trajs_last_pos"][..., XY].to(obj.dtype), 0.0)
+        map_pos = torch.where(map_valid[..., None], d["map_polylines_center"][..., XY].to(obj.dtype), 0.0)
 
         x = torch.cat([agent_tok, map_tok], dim=1)  # [B, S, D]
         pos = torch.cat([agent_pos, map_pos], dim=1)

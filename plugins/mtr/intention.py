@@ -14,6 +14,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from apekit.data.layout import DEFAULT_DT_S, FUTURE
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.typing import NDArrayFloat32
 
@@ -27,7 +28,7 @@ DEFAULT_HALF_FAN_DEG = 60.0
 _GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
-def default_intention_points(k: int = 64, future_len: int = 60, dt_s: float = 0.1) -> NDArrayFloat32:
+def default_intention_points(k: int = 64, future_len: int = 60, dt_s: float = DEFAULT_DT_S) -> NDArrayFloat32:
     """A deterministic fan of ``k`` endpoints [k, 2] for a horizon of ``future_len · dt_s`` s.
 
     Point 0 is the origin (standing still). The other ``k − 1`` lie on ``n_r`` rings of
@@ -113,7 +114,7 @@ def endpoints_from_batches(batches: Iterable[Mapping[str, Any]]) -> NDArrayFloat
                 record=f"batch {n}",
                 field="center_gt_trajs",
             )
-        out.append(gt[valid[:, -1], -1, 0:2])
+        out.append(gt[valid[:, -1], -1, FUTURE.xy])
     if not out:
         return np.zeros((0, 2), np.float32)
     return np.concatenate(out, axis=0)

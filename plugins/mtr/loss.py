@@ -19,6 +19,8 @@ from typing import Dict, Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
+from apekit.data.layout import FUTURE
+
 __all__ = ["gmm_nll", "positive_queries", "last_valid_index", "mtr_loss"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -45,7 +47,7 @@ def positive_queries(gt: torch.Tensor, gt_mask: torch.Tensor, intention_points: 
     """Index [B] of the intention point [Q, 2] nearest each ground-truth endpoint (``gt`` [B, F, ≥2]
     at its last valid step of ``gt_mask`` [B, F])."""
     B = gt.shape[0]
-    end = gt[torch.arange(B, device=gt.device), last_valid_index(gt_mask), 0:2]  # [B, 2]
+    end = gt[torch.arange(B, device=gt.device), last_valid_index(gt_mask), FUTURE.xy]  # [B, 2]
     d = torch.cdist(end[:, None, :], intention_points.to(end.dtype)[None].expand(B, -1, -1)).squeeze(1)
     return d.argmin(dim=-1)
 
@@ -88,7 +90,7 @@ def mtr_loss(
     gmm_terms, cls_terms = [], []
     for layer in layers:
         pos_gmm = layer["gmm"][rows, positive]  # [B, F, 5]
-        nll = gmm_nll(pos_gmm, gt[..., 0:2])  # [B, F]
+        nll = gmm_nll(pos_gmm, gt[..., FUTURE.xy])  # [B, F]
         per_sample = torch.where(gt_mask, nll, 0.0).sum(-1) / gt_mask.sum(-1).clamp(min=1)
         gmm_terms.append(_masked_mean(per_sample, has_gt))
         ce = F.cross_entropy(layer["logits"], positive, reduction="none")

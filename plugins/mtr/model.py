@@ -29,16 +29,26 @@ map_mlp_channels          CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP                
 map_mlp_layers            CONTEXT_ENCODER.NUM_LAYER_IN_MLP_MAP                         3      5
 map_pre_mlp_layers        CONTEXT_ENCODER.NUM_LAYER_IN_PRE_MLP_MAP                     1      3
 activation_checkpointing  none (apekit: recompute activations in backward)             True   True
+geometry                  none (apekit: the BatchGeometry it was built for, or None)   None   None
 variant                   none (the preset the rest was resolved from)                 small  paper
 ========================  ===========================================================  =====  =====
+
+Geometry: ``create_mtr(..., geometry=BatchGeometry)`` (:class:`apekit.data.layout.BatchGeometry`,
+e.g. ``BatchGeometry.from_builder(builder_config)``) sets ``num_input_attr_agent`` (18 + past_len),
+``num_input_attr_map`` (29) and ``future_len`` from the batches' geometry; those keywords may
+still be given explicitly (without a geometry, or agreeing with it: a contradiction raises
+``ValueError``). ``config["geometry"]`` keeps it as a dict of plain numbers (None without one),
+so ``create_mtr(**model.config)`` rebuilds it; :attr:`MTRExpert.geometry` reads it back.
 
 The paper preset is UniTraj's ``MTR.yaml`` with the MTR paper's 16 attention neighbours
 (UniTraj ships 7), all 29 map columns (UniTraj's yaml says 9) and the APE paper's 8 s horizon;
 the agent input projection is the 3-layer MLP of width 256 the APE paper states. ``intention_points``
-defaults to :func:`~.intention.default_intention_points` (a documented fan) until
-:meth:`MTRExpert.set_intention_points` installs k-means centres
-(:func:`~.intention.fit_intention_points`). They live in the ``intention_points`` buffer
-(saved in the state dict) and in ``config["intention_points"]``.
+defaults to :func:`~.intention.default_intention_points` (a documented fan, over a horizon of
+``future_len`` steps of the geometry's ``dt_s``, 0.1 s without a geometry) until
+:meth:`MTRExpert.fit_data_priors` (k-means on the training batches' ground-truth endpoints, what
+MTR does; called by apekit's training before the first step) or
+:meth:`MTRExpert.set_intention_points` installs other centres. They live in the
+``intention_points`` buffer (saved in the state dict) and in ``config["intention_points"]``.
 
 Differences from UniTraj's MTR, on purpose:
 
@@ -65,18 +75,19 @@ are in ``prediction.extras["layers"]`` (what the loss uses).
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, Mapping
+from typing import Any, Dict, Iterable, Mapping, Optional, Union
 
 import numpy as np
 import torch
 
+from apekit.data.layout import DEFAULT_DT_S, BatchGeometry, apply_geometry
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
 from apekit.typing import Batch
 
 from .decoder import MTRDecoder, nms_select
 from .encoder import EncodedScene, MTREncoder
-from .intention import default_intention_points
+from .intention import default_intention_points, endpoints_from_batches, fit_intention_points
 from .loss import mtr_loss
 
 __all__ = ["PRESETS", "MTRExpert", "create_mtr", "resolve_config"]
@@ -137,13 +148,24 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
     """The full, validated, JSON-able configuration of ``variant`` with ``overrides`` applied.
 
     ``num_modes`` is accepted as an alias of ``num_motion_modes`` and both are in the result.
+    ``geometry`` (a :class:`~apekit.data.layout.BatchGeometry`, its dict or None) sets
+    ``num_input_attr_agent``, ``num_input_attr_map`` and ``future_len`` (module docstring) and is
+    stored as a dict of plain numbers.
 
     Raises:
-        ValueError: unknown variant, unknown key (named), or an inconsistent value.
+        ValueError: unknown variant, unknown key (named), an inconsistent value, or a keyword
+            that contradicts ``geometry``.
     """
     if variant not in PRESETS:
         raise ValueError(f"unknown MTR variant {variant!r}; choose one of {sorted(PRESETS)}")
     overrides = dict(overrides or {})
+    geometry = BatchGeometry.coerce(overrides.pop("geometry", None))
+    if geometry is not None:
+        overrides = apply_geometry(overrides, {
+            "num_input_attr_agent": geometry.agent_feature_dim,
+            "num_input_attr_map": geometry.map_feature_dim,
+            "future_len": geometry.future_len,
+        }, owner="MTR")
     cfg = copy.deepcopy(PRESETS[variant])
     if "num_modes" in overrides:
         alias = overrides.pop("num_modes")
@@ -152,7 +174,8 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
         overrides.setdefault("num_motion_modes", alias)
     for key, value in overrides.items():
         if key not in cfg:
-            raise ValueError(f"unknown MTR config key {key!r}; known keys: {sorted(cfg) + ['num_modes', 'variant']}")
+            raise ValueError(
+                f"unknown MTR config key {key!r}; known keys: {sorted(cfg) + ['geometry', 'num_modes', 'variant']}")
         cfg[key] = value
     for key in _INT_KEYS:
         value = cfg[key]
@@ -183,11 +206,13 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
             f"map_pre_mlp_layers={cfg['map_pre_mlp_layers']} must be < map_mlp_layers={cfg['map_mlp_layers']}"
         )
     if cfg["intention_points"] is None:
-        points = default_intention_points(cfg["num_intention_points"], cfg["future_len"])
+        dt = DEFAULT_DT_S if geometry is None else geometry.dt_s
+        points = default_intention_points(cfg["num_intention_points"], cfg["future_len"], dt)
     else:
         points = _check_points(cfg["intention_points"], cfg["num_intention_points"])
     cfg["intention_points"] = points.astype(np.float32).tolist()
     cfg["num_modes"] = cfg["num_motion_modes"]
+    cfg["geometry"] = None if geometry is None else geometry.to_dict()
     cfg["variant"] = variant
     return cfg
 
@@ -219,9 +244,10 @@ class MTRExpert(DeepExpert):
 
     name = "mtr"
 
-    def __init__(self, variant: str = "small", **overrides: Any) -> None:
+    def __init__(self, variant: str = "small", *, geometry: Union[BatchGeometry, Mapping[str, Any], None] = None,
+                 **overrides: Any) -> None:
         super().__init__()
-        cfg = resolve_config(variant, overrides)
+        cfg = resolve_config(variant, {**overrides, "geometry": geometry})
         self.config = cfg
         self.future_len = cfg["future_len"]
         self.num_modes = cfg["num_motion_modes"]
@@ -253,7 +279,39 @@ class MTRExpert(DeepExpert):
         self.register_buffer("intention_points", torch.tensor(cfg["intention_points"], dtype=torch.float32))
         self.register_load_state_dict_post_hook(_sync_intention_config)
 
+    @property
+    def geometry(self) -> Optional[BatchGeometry]:
+        """The :class:`~apekit.data.layout.BatchGeometry` it was built for (None if not given)."""
+        return BatchGeometry.coerce(self.config.get("geometry"))
+
     # ------------------------------------------------------------------ intention points
+    def fit_data_priors(self, batches: Iterable[Mapping[str, Any]], *, seed: int = 0) -> "MTRExpert":
+        """Fit the intention points on training data, as MTR does: k-means
+        (:func:`~.intention.fit_intention_points`: scikit-learn ``KMeans(n_clusters=
+        num_intention_points, random_state=seed, n_init=10)``, centres sorted by x then y) over
+        the centre agents' ground-truth endpoints in the centre frame
+        (:func:`~.intention.endpoints_from_batches`: ``center_gt_trajs`` at the last future step,
+        samples whose last step is invalid skipped) of every batch in ``batches`` (one pass).
+        Deterministic for the same batches and ``seed``. Installs them with
+        :meth:`set_intention_points` (buffer and ``config``) and returns ``self``.
+
+        Fewer distinct endpoints than intention points: the centres are padded deterministically
+        (see :func:`~.intention.fit_intention_points`).
+
+        Raises:
+            InvalidValueError: no batch has a sample with a valid endpoint.
+            MissingFieldError: a batch lacks ``center_gt_trajs`` / ``center_gt_trajs_mask``.
+        """
+        if isinstance(batches, Mapping):
+            batches = [batches]
+        endpoints = endpoints_from_batches(batches)
+        if endpoints.shape[0] == 0:
+            raise InvalidValueError(
+                "MTR.fit_data_priors found no sample whose last future step is valid: no endpoint to "
+                "fit intention points on", field="center_gt_trajs_mask")
+        return self.set_intention_points(
+            fit_intention_points(endpoints, k=self.config["num_intention_points"], seed=seed))
+
     def set_intention_points(self, points: Any) -> "MTRExpert":
         """Install intention points [num_intention_points, 2] (metres), e.g. from
         :func:`~.intention.fit_intention_points`; updates the buffer and ``config``."""
@@ -333,7 +391,8 @@ class MTRExpert(DeepExpert):
         if obj.dim() != 4 or obj.shape[-1] != self.config["num_input_attr_agent"]:
             raise InvalidValueError(
                 f"obj_trajs has shape {list(obj.shape)}; the model expects [B, N, T, "
-                f"{self.config['num_input_attr_agent']}] (set num_input_attr_agent = 18 + past_len)",
+                f"{self.config['num_input_attr_agent']}] (build it with geometry=BatchGeometry.from_batch(batch), "
+                f"or num_input_attr_agent = 18 + past_len)",
                 field="input_dict.obj_trajs",
             )
         if roads.dim() != 4 or roads.shape[-1] != self.config["num_input_attr_map"]:
@@ -357,8 +416,10 @@ def _sync_intention_config(module: MTRExpert, incompatible_keys: Any) -> None:
     module.config["intention_points"] = module.intention_points.detach().cpu().numpy().astype(np.float32).tolist()
 
 
-def create_mtr(variant: str = "small", **overrides: Any) -> MTRExpert:
+def create_mtr(variant: str = "small", *, geometry: Union[BatchGeometry, Mapping[str, Any], None] = None,
+               **overrides: Any) -> MTRExpert:
     """The MTR expert of preset ``variant`` ("small" trains on 2 CPU cores, "paper" is MTR's
     configuration with an 80-step horizon), with ``overrides`` applied (unknown keys raise
-    ValueError). ``create_mtr(**model.config)`` rebuilds the same architecture."""
-    return MTRExpert(variant=variant, **overrides)
+    ValueError); ``geometry=BatchGeometry`` sets the batch-dependent sizes (module docstring).
+    ``create_mtr(**model.config)`` rebuilds the same architecture."""
+    return MTRExpert(variant=variant, geometry=geometry, **overrides)

@@ -72,8 +72,16 @@ key                        UniTraj
 ``factorized_time_agent``  — (apekit: the paper's factorised encoder stage)
 ``num_factorized_layers``  — (apekit: time-then-agent block pairs)
 ``input_mlp_layers``       — (UniTraj: 1 linear layer; the paper: a 3-layer MLP)
+``geometry``               — (apekit: the ``BatchGeometry`` it was built for, or None)
 ``variant``                — (apekit: ``small``, ``paper`` or ``unitraj``)
 =========================  ============================================================
+
+Geometry: ``create_wayformer(..., geometry=BatchGeometry)`` (:class:`apekit.data.layout.BatchGeometry`,
+e.g. ``BatchGeometry.from_builder(builder_config)``) sets ``past_len``, ``max_num_agents``,
+``max_num_roads``, ``max_points_per_lane`` (P), ``num_map_feature`` (29) and ``future_len``; those
+keywords may still be given explicitly (without a geometry, or agreeing with it: a contradiction
+raises ``ValueError``). ``config["geometry"]`` keeps it as a dict of plain numbers (None
+without one), so ``create_wayformer(**model.config)`` rebuilds it.
 
 Inputs smaller than the configured maxima work (embedding tables are sliced); larger ones
 raise :class:`~apekit.errors.InvalidValueError` (a ``ValueError``) naming the config key.
@@ -82,12 +90,22 @@ raise :class:`~apekit.errors.InvalidValueError` (a ``ValueError``) naming the co
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, Final
+from typing import Any, Dict, Final, Mapping, Optional, Union
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from apekit.data.layout import (
+    AGENT_STATIC_DIM,
+    FUTURE,
+    BatchGeometry,
+    agent_columns_of,
+    agent_feature_dim,
+    apply_geometry,
+    centre_state,
+    dt_s,
+)
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
 from apekit.typing import Batch
@@ -99,7 +117,7 @@ LOG_STD_MAX: Final = 5.0
 #: Range of the per-mode speed factors of the constant-velocity anchors (slowest, fastest).
 MODE_SPEED_FACTORS: Final = (0.3, 1.3)
 RHO_LIMIT: Final = 0.5
-NUM_AGENT_STATIC_FEATURES: Final = 18  # obj_trajs columns besides the T time-step one-hot
+NUM_AGENT_STATIC_FEATURES: Final = AGENT_STATIC_DIM  # obj_trajs columns besides the T time-step one-hot
 
 _COMMON: Final[Dict[str, Any]] = {
     "num_modes": 6,
@@ -170,16 +188,29 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
     """The full, validated configuration of a variant with ``overrides`` applied.
 
     ``d_model`` is accepted as an alias of ``hidden_size`` (both end up in the result).
+    ``geometry`` (a :class:`~apekit.data.layout.BatchGeometry`, its dict or None) sets the
+    batch-dependent sizes (module docstring) and is stored as a dict of plain numbers.
 
     Raises:
         ValueError: unknown variant, unknown key, a non-integer or non-positive size,
             ``num_queries_dec < num_modes``, ``hidden_size`` not divisible by ``tx_num_heads``,
-            ``dropout`` outside ``[0, 1)``, or ``d_model`` ≠ ``hidden_size``.
+            ``dropout`` outside ``[0, 1)``, ``d_model`` ≠ ``hidden_size``, or a keyword that
+            contradicts ``geometry``.
     """
     if variant not in VARIANTS:
         raise ValueError(f"unknown Wayformer variant {variant!r}; choose one of {sorted(VARIANTS)}")
     cfg = copy.deepcopy(VARIANTS[variant])
     overrides = dict(overrides)
+    geometry = BatchGeometry.coerce(overrides.pop("geometry", None))
+    if geometry is not None:
+        overrides = apply_geometry(overrides, {
+            "past_len": geometry.past_len,
+            "max_num_agents": geometry.max_num_agents,
+            "max_num_roads": geometry.max_num_roads,
+            "max_points_per_lane": geometry.num_points_per_polyline,
+            "num_map_feature": geometry.map_feature_dim,
+            "future_len": geometry.future_len,
+        }, owner="Wayformer")
     if "d_model" in overrides:
         d_model = overrides.pop("d_model")
         if "hidden_size" in overrides and overrides["hidden_size"] != d_model:
@@ -191,7 +222,7 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
     for key, value in overrides.items():
         if key not in cfg:
             raise ValueError(
-                f"unknown Wayformer config key {key!r}; valid keys: {sorted(cfg) + ['d_model']}"
+                f"unknown Wayformer config key {key!r}; valid keys: {sorted(cfg) + ['d_model', 'geometry']}"
             )
         cfg[key] = value
     for key in _INT_KEYS:
@@ -215,22 +246,21 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
         )
     cfg["variant"] = variant
     cfg["d_model"] = cfg["hidden_size"]
+    cfg["geometry"] = None if geometry is None else geometry.to_dict()
     return cfg
 
 
 def _constant_velocity_anchor(batch: Batch, future_len: int, dtype: torch.dtype) -> torch.Tensor:
     """``[B, F, 2]`` constant-velocity rollout of the centre agent from its current step
-    (position columns 0:2, velocity ``14+T:16+T`` of ``obj_trajs``; zeros if invalid there)."""
-    obj = _field(batch, "obj_trajs")
-    mask = _field(batch, "obj_trajs_mask")
-    b, _, t, _ = obj.shape
-    idx = _field(batch, "track_index_to_predict").long().to(obj.device)
-    ar = torch.arange(b, device=obj.device)
-    now = obj[ar, idx, t - 1] * mask[ar, idx, t - 1, None].to(obj.dtype)
-    d = batch["input_dict"]
-    dt = d["dt_s"].to(obj.device, obj.dtype).view(b) if "dt_s" in d else torch.full((b,), 0.1, device=obj.device, dtype=obj.dtype)
+    (:func:`apekit.data.layout.centre_state` ``at="current"``: position and velocity, zeros if
+    invalid there; step length :func:`apekit.data.layout.dt_s`)."""
+    for key in ("obj_trajs", "obj_trajs_mask", "track_index_to_predict"):
+        _field(batch, key)
+    now = centre_state(batch, at="current")
+    obj = batch["input_dict"]["obj_trajs"]
+    dt = dt_s(batch, dtype=obj.dtype, device=obj.device)
     steps = torch.arange(1, future_len + 1, device=obj.device, dtype=obj.dtype)
-    return (now[:, None, 0:2] + now[:, None, 14 + t : 16 + t] * (steps[None, :, None] * dt[:, None, None])).to(dtype)
+    return (now.position[:, None] + now.velocity[:, None] * (steps[None, :, None] * dt[:, None, None])).to(dtype)
 
 
 def _field(batch: Batch, key: str) -> torch.Tensor:
@@ -249,9 +279,10 @@ class WayformerExpert(DeepExpert):
 
     name = "wayformer"
 
-    def __init__(self, variant: str = "small", **overrides: Any) -> None:
+    def __init__(self, variant: str = "small", *, geometry: Union[BatchGeometry, Mapping[str, Any], None] = None,
+                 **overrides: Any) -> None:
         super().__init__()
-        cfg = resolve_config(variant, **overrides)
+        cfg = resolve_config(variant, geometry=geometry, **overrides)
         self.config: Dict[str, Any] = cfg
         d = cfg["hidden_size"]
         heads, ffn, drop = cfg["tx_num_heads"], cfg["tx_hidden_size"], cfg["dropout"]
@@ -296,10 +327,15 @@ class WayformerExpert(DeepExpert):
         self.traj_head = nn.Linear(d, self.future_len * 5)
         self.logit_head = nn.Linear(d, 1)
 
+    @property
+    def geometry(self) -> Optional[BatchGeometry]:
+        """The :class:`~apekit.data.layout.BatchGeometry` it was built for (None if not given)."""
+        return BatchGeometry.coerce(self.config.get("geometry"))
+
     # ------------------------------------------------------------------ inputs
     def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor) -> None:
         cfg = self.config
-        if trajs.dim() != 4 or trajs.shape[-1] != NUM_AGENT_STATIC_FEATURES + trajs.shape[2]:
+        if trajs.dim() != 4 or trajs.shape[-1] != agent_feature_dim(trajs.shape[2]):
             raise InvalidValueError(
                 f"expected [B, N, T, 18+T], got {tuple(trajs.shape)}", field="obj_trajs"
             )
@@ -334,7 +370,8 @@ class WayformerExpert(DeepExpert):
                 f"expected [B={b}] indices in [0, {n}), got {center.tolist()}",
                 field="track_index_to_predict",
             )
-        feats = torch.cat([trajs[..., :11], trajs[..., 11 + t :]], dim=-1)  # [B, N, T, 18]
+        before_time, after_time = agent_columns_of(trajs).static
+        feats = torch.cat([trajs[..., before_time], trajs[..., after_time]], dim=-1)  # [B, N, T, 18]
         center_feats = torch.take_along_dim(feats, center.view(b, 1, 1, 1), dim=1)
         is_center = torch.arange(n, device=ref.device)[None, :] == center[:, None]  # [B, N]
         x = torch.where(
@@ -449,7 +486,7 @@ def gmm_min_ade_loss(
     if gmm is None or logits is None:
         raise ValueError("the Wayformer loss needs Prediction.gmm and Prediction.logits")
     b, k, f, _ = gmm.shape
-    gt = gt_trajs[..., :2].to(device=gmm.device, dtype=gmm.dtype)
+    gt = gt_trajs[..., FUTURE.xy].to(device=gmm.device, dtype=gmm.dtype)
     if gt.shape[:2] != (b, f):
         raise InvalidValueError(
             f"expected [B={b}, F={f}, 4] (F = future_len), got {tuple(gt_trajs.shape)}",
@@ -477,13 +514,15 @@ def gmm_min_ade_loss(
     return {"loss": loss_nll + loss_cls, "loss_nll": loss_nll, "loss_cls": loss_cls}
 
 
-def create_wayformer(variant: str = "small", **overrides: Any) -> WayformerExpert:
+def create_wayformer(variant: str = "small", *, geometry: Union[BatchGeometry, Mapping[str, Any], None] = None,
+                     **overrides: Any) -> WayformerExpert:
     """Factory: the ``small`` (CPU-trainable), ``paper`` or ``unitraj`` Wayformer.
 
-    Unknown override keys raise ``ValueError`` naming the key. ``create_wayformer(**config)``
-    with a stored ``expert.config`` rebuilds the same architecture.
+    ``geometry=BatchGeometry`` sets the batch-dependent sizes (module docstring). Unknown
+    override keys raise ``ValueError`` naming the key. ``create_wayformer(**config)`` with a
+    stored ``expert.config`` rebuilds the same architecture.
     """
-    return WayformerExpert(variant, **overrides)
+    return WayformerExpert(variant, geometry=geometry, **overrides)
 
 
 def count_parameters(model: nn.Module) -> int:

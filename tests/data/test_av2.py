@@ -16,11 +16,11 @@ import pytest
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
+from apekit.data.preprocess import resample_polylines  # noqa: E402
 from apekit.data.readers.av2 import (  # noqa: E402
     AV2Source,
     lane_centerlines,
     load_av2_scenario,
-    resample_polylines,
 )
 from apekit.data.schema import MapFeatureType, ObjectType  # noqa: E402
 from apekit.errors import (  # noqa: E402

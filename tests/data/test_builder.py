@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from apekit.data.batch import BATCH_SPEC, validate_batch
-from apekit.data.build import build_store, cache_key, load_or_build
-from apekit.data.builder import build_scene
+from apekit.data.cache_build import build_store, cache_key, load_or_build
+from apekit.data.scene_record import build_scene
 from apekit.data.collate import assemble_batch
 from apekit.data.config import builder_config
 from apekit.data.dataset import SampleDataset, load_dataset
@@ -215,7 +215,7 @@ def test_cache_round_trip_no_pickle_and_rebuild(shared_data, tmp_path, monkeypat
     files = {p.suffix for p in cached[0].iterdir()}
     assert files == {".npy", ".json"}
     assert json.loads((cached[0] / "manifest.json").read_text())["format_version"] == 1
-    import apekit.data.build as build_mod
+    import apekit.data.cache_build as build_mod
 
     def boom(*a, **k):
         raise AssertionError("should have loaded from cache")

@@ -22,7 +22,7 @@ from apekit.data.readers.scenarionet import (
     ScenarioNetSource,
     load_scenarionet_scenario,
 )
-from apekit.data.safe_pickle import safe_load, safe_loads
+from apekit.data.safe_pickle import load_pickle_safely, loads_pickle_safely
 from apekit.data.schema import MapFeatureType, ObjectType
 from apekit.errors import (
     CorruptFileError,
@@ -90,7 +90,7 @@ def _write(path: Path, obj, protocol: int = pickle.DEFAULT_PROTOCOL) -> Path:
 
 @pytest.fixture(scope="module")
 def waymo_raw(shared_data):
-    return safe_load(shared_data / WAYMO)
+    return load_pickle_safely(shared_data / WAYMO)
 
 
 @pytest.fixture
@@ -156,7 +156,7 @@ def test_nuscenes_details(shared_data):
 
 
 def test_list_polylines_are_read(shared_data):
-    raw = safe_load(shared_data / BOSTON_0103)
+    raw = load_pickle_safely(shared_data / BOSTON_0103)
     line_id, lane_id = "01b16519-6765-407b-983c-588475dfa4fe", "086f2165-d55e-420b-848f-6dada7302c97"
     assert isinstance(raw["map_features"][line_id]["polyline"], list)  # the case under test
     assert isinstance(raw["map_features"][lane_id]["polyline"], list)
@@ -204,7 +204,7 @@ def test_waymo_details(shared_data, waymo_raw):
 
 def test_safe_load_matches_plain_pickle(shared_data):
     path = shared_data / WAYMO
-    ours = safe_load(path)
+    ours = load_pickle_safely(path)
     with open(path, "rb") as fh:
         plain = pickle.load(fh)  # trusted shared test file
     assert ours.keys() == plain.keys()
@@ -308,7 +308,7 @@ def test_forbidden_global_is_refused_and_not_executed(tmp_path, protocol):
     _assert_names(exc.value, str(bad), f"{os.system.__module__}.system")
     assert not marker.exists()
     with pytest.raises(UnsafePickleError) as exc:
-        safe_loads(pickle.dumps(_CallsEval(), protocol=protocol), source="mem")
+        loads_pickle_safely(pickle.dumps(_CallsEval(), protocol=protocol), source="mem")
     _assert_names(exc.value, ("__builtin__" if protocol < 3 else "builtins") + ".eval", "mem")
 
 
@@ -452,7 +452,7 @@ def test_safe_loads_round_trips_scenarionet_values(protocol):
     }
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        out = safe_loads(pickle.dumps(obj, protocol=protocol))
+        out = loads_pickle_safely(pickle.dumps(obj, protocol=protocol))
     np.testing.assert_array_equal(out["a"], obj["a"])
     assert out["a"].dtype == np.float32
     np.testing.assert_array_equal(out["b"], obj["b"])
@@ -470,7 +470,7 @@ def test_numpy1_and_numpy2_module_paths_both_load():
     for variant in (data, data.replace(new, old)):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
-            np.testing.assert_array_equal(safe_loads(variant), [0.0, 1.0, 2.0])
+            np.testing.assert_array_equal(loads_pickle_safely(variant), [0.0, 1.0, 2.0])
 
 
 # ----------------------------------------------------------------------------- directories
@@ -478,7 +478,7 @@ def test_numpy1_and_numpy2_module_paths_both_load():
 
 def test_directory_without_summary(tmp_path, shared_data):
     for rel, dest in ((WAYMO, "b.pkl"), (BOSTON_0103, "sub/a.pkl")):
-        _write(tmp_path / dest, safe_load(shared_data / rel))
+        _write(tmp_path / dest, load_pickle_safely(shared_data / rel))
     (tmp_path / "notes.txt").write_text("not a scenario")
     assert ScenarioNetSource.can_read(str(tmp_path))
     items = ScenarioNetSource.list_items(str(tmp_path))
@@ -490,9 +490,9 @@ def test_directory_without_summary(tmp_path, shared_data):
 def test_directory_with_summary(tmp_path, shared_data):
     root = tmp_path / "dataset"
     waymo_name, nu_name = Path(WAYMO).name, Path(BOSTON_0103).name
-    _write(root / "part_1" / waymo_name, safe_load(shared_data / WAYMO))
-    _write(root / "part_0" / nu_name, safe_load(shared_data / BOSTON_0103))
-    _write(root / "stray.pkl", safe_load(shared_data / WAYMO))  # not in the summary: not listed
+    _write(root / "part_1" / waymo_name, load_pickle_safely(shared_data / WAYMO))
+    _write(root / "part_0" / nu_name, load_pickle_safely(shared_data / BOSTON_0103))
+    _write(root / "stray.pkl", load_pickle_safely(shared_data / WAYMO))  # not in the summary: not listed
     # summary order (Waymo first) is kept; summary values are ScenarioNet metadata dicts
     _write(root / SUMMARY_FILE, {waymo_name: {"id": "eb4b91b10ca94ff2"}, nu_name: {"id": "scene-0103"}})
     _write(root / MAPPING_FILE, {waymo_name: "part_1", nu_name: "part_0"})

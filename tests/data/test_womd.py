@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apekit.data import protowire as pw
+from apekit.data.readers.womd import protowire as pw
 from apekit.data.readers.womd import WOMDSource, is_tfrecord_name, read_womd_file
 from apekit.data.schema import MapFeatureType, ObjectType
-from apekit.data import tfrecord
-from apekit.data.tfrecord import (
+from apekit.data.readers.womd import tfrecord
+from apekit.data.readers.womd.tfrecord import (
     crc32c,
     iter_records,
     masked_crc32c,

@@ -2,26 +2,31 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
 import torch
 
 import apekit
+from apekit.data.layout import BatchGeometry, agent_columns
 from apekit.testing import random_batch
+
+C = agent_columns(11)  # the obj_trajs columns of these tests' T = 11
 
 
 def _straight_batch(speed=10.0, heading=0.0, B=2, T=11, F=30):
     b = random_batch(B, past_len=T, future_len=F, seed=0)
     d = b["input_dict"]
     obj = d["obj_trajs"]
+    c = agent_columns(T)
     vx, vy = speed * math.cos(heading), speed * math.sin(heading)
-    obj[:, 0, :, 14 + T] = vx
-    obj[:, 0, :, 15 + T] = vy
-    obj[:, 0, :, 12 + T] = math.sin(heading)
-    obj[:, 0, :, 13 + T] = math.cos(heading)
-    obj[:, 0, :, 16 + T :] = 0.0
-    obj[:, 0, -1, 0:2] = torch.tensor([1.0, 2.0])
+    obj[:, 0, :, c.vx] = vx
+    obj[:, 0, :, c.vy] = vy
+    obj[:, 0, :, c.heading_sin] = math.sin(heading)
+    obj[:, 0, :, c.heading_cos] = math.cos(heading)
+    obj[:, 0, :, c.acceleration] = 0.0
+    obj[:, 0, -1, c.xy] = torch.tensor([1.0, 2.0])
     d["obj_trajs_mask"][:, 0] = True
     return b
 
@@ -43,7 +48,7 @@ def test_last_valid_state_with_gap():
     T = 11
     d = b["input_dict"]
     d["obj_trajs_mask"][:, 0, -2:] = False  # current and previous step missing
-    d["obj_trajs"][:, 0, -3, 0:2] = torch.tensor([0.0, 0.0])
+    d["obj_trajs"][:, 0, -3, C.xy] = torch.tensor([0.0, 0.0])
     p = apekit.create_expert("constvel", future_len=10).predict(b)
     # Last valid state is 2 steps before "now": first output is 3 steps later.
     assert torch.allclose(p.trajectories[0, 0, 0], torch.tensor([5.0 * 0.3, 0.0]), atol=1e-4)
@@ -68,8 +73,7 @@ def test_speed_yaw_hypotheses_differ_and_normalise():
 
 def test_constacc_stops_instead_of_reversing():
     b = _straight_batch(speed=4.0)
-    T = 11
-    b["input_dict"]["obj_trajs"][:, 0, :, 16 + T] = -2.0  # braking at 2 m/s²: stops after 2 s, 4 m
+    b["input_dict"]["obj_trajs"][:, 0, :, C.ax] = -2.0  # braking at 2 m/s²: stops after 2 s, 4 m
     p = apekit.create_expert("constacc", future_len=50).predict(b)
     x = p.trajectories[0, 0, :, 0]
     assert torch.all(x[1:] >= x[:-1] - 1e-5)
@@ -82,8 +86,8 @@ def test_constturn_follows_circle():
     obj = b["input_dict"]["obj_trajs"]
     w = 0.2  # rad/s: heading grows 0.02 per step
     h = (torch.arange(T) - (T - 1)) * 0.1 * w
-    obj[:, 0, :, 12 + T] = torch.sin(h)
-    obj[:, 0, :, 13 + T] = torch.cos(h)
+    obj[:, 0, :, C.heading_sin] = torch.sin(h)
+    obj[:, 0, :, C.heading_cos] = torch.cos(h)
     p = apekit.create_expert("constturn", future_len=60).predict(b)
     r = 10.0 / w
     centre = torch.tensor([1.0, 2.0 + r])
@@ -95,16 +99,45 @@ def test_constturn_follows_circle():
 def test_rotation_equivariance(name):
     """Rotating the observed state rotates the prediction by the same angle."""
     b = _straight_batch(speed=8.0, heading=0.1)
-    T = 11
     expert = apekit.create_expert(name, future_len=20)
     p0 = expert.predict(b).trajectories
     a = 0.9
     R = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
     obj = b["input_dict"]["obj_trajs"]
-    for cols in ((0, 1), (14 + T, 15 + T), (16 + T, 17 + T)):
+    for cols in ((C.x, C.y), (C.vx, C.vy), (C.ax, C.ay)):
         xy = obj[..., list(cols)] @ R.T
         obj[..., cols[0]], obj[..., cols[1]] = xy[..., 0], xy[..., 1]
-    hd = torch.atan2(obj[..., 12 + T], obj[..., 13 + T]) + a
-    obj[..., 12 + T], obj[..., 13 + T] = torch.sin(hd), torch.cos(hd)
+    hd = torch.atan2(obj[..., C.heading_sin], obj[..., C.heading_cos]) + a
+    obj[..., C.heading_sin], obj[..., C.heading_cos] = torch.sin(hd), torch.cos(hd)
     p1 = expert.predict(b).trajectories
     assert torch.allclose(p0 @ R.T, p1, atol=1e-3)
+
+
+def test_step_length_comes_from_the_batch():
+    b = _straight_batch(speed=10.0, F=5)
+    b["input_dict"]["dt_s"] = torch.full((2,), 0.2)
+    k = torch.arange(1, 6, dtype=torch.float32)
+    p = apekit.create_expert("constvel", future_len=5).predict(b)
+    assert torch.allclose(p.trajectories[0, 0, :, 0], 1.0 + 10.0 * 0.2 * k, atol=1e-4)
+    del b["input_dict"]["dt_s"]  # a batch from UniTraj's own pipeline: the expert's dt_s
+    p = apekit.create_expert("constvel", future_len=5, dt_s=0.5).predict(b)
+    assert torch.allclose(p.trajectories[0, 0, :, 0], 1.0 + 10.0 * 0.5 * k, atol=1e-4)
+    p = apekit.create_expert("constvel", future_len=5).predict(b)
+    assert torch.allclose(p.trajectories[0, 0, :, 0], 1.0 + 10.0 * 0.1 * k, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["constvel", "constacc", "constturn"])
+def test_geometry_sets_horizon_and_step_and_round_trips(name):
+    g = BatchGeometry(past_len=11, future_len=7, max_num_agents=8, max_num_roads=16, num_points_per_polyline=20,
+                      dt_s=0.2)
+    e = apekit.create_expert(name, geometry=g)
+    assert (e.future_len, e.dt_s, e.geometry) == (7, 0.2, g)
+    cfg = json.loads(json.dumps(e.get_config()))
+    assert cfg["geometry"] == g.to_dict()
+    assert apekit.create_expert(name, **cfg).get_config() == e.get_config()
+    assert apekit.create_expert(name, geometry=g, future_len=7, dt_s=0.2).get_config() == e.get_config()
+    with pytest.raises(ValueError, match="future_len"):
+        apekit.create_expert(name, geometry=g, future_len=8)
+    assert apekit.create_expert(name).get_config()["geometry"] is None
+    p = e.predict(random_batch(2, geometry=g))
+    assert p.trajectories.shape == (2, 1, 7, 2)

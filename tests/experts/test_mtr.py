@@ -439,3 +439,71 @@ def test_checkpoint_round_trip_and_intention_points(tmp_path):
     buf = io.BytesIO()
     torch.save(rebuilt.state_dict(), buf)
     assert "intention_points" in torch.load(io.BytesIO(buf.getvalue()), weights_only=True)
+
+
+# --------------------------------------------------------------------------- data priors and geometry
+def _endpoint_batches():
+    """Three batches whose centre agents end at spread-out points (one last step invalid)."""
+    out = []
+    for s in range(3):
+        b = batch(B=12, seed=10 + s)
+        gt = b["input_dict"]["center_gt_trajs"]
+        gt[:, -1, 1] = torch.from_numpy(np.random.default_rng(s).normal(0.0, 15.0, 12)).float()
+        out.append(b)
+    out[1]["input_dict"]["center_gt_trajs_mask"][4, -1] = False  # skipped, as in MTR's clustering
+    return out
+
+
+def test_fit_data_priors_fits_kmeans_intention_points():
+    from sklearn.cluster import KMeans
+
+    torch.manual_seed(0)
+    m = tiny()
+    default = m.intention_points.clone()
+    assert np.allclose(default.numpy(), default_intention_points(16, F_TEST))  # the fan until fitted
+    batches = _endpoint_batches()
+    assert m.fit_data_priors(iter(batches)) is m  # one pass over an iterator
+    ends = np.concatenate([b["input_dict"]["center_gt_trajs"][b["input_dict"]["center_gt_trajs_mask"][:, -1], -1, :2]
+                           .numpy() for b in batches])
+    assert ends.shape == (35, 2)
+    direct = KMeans(n_clusters=16, random_state=0, n_init=10).fit(ends.astype(np.float64)).cluster_centers_
+    direct = direct[np.lexsort((direct[:, 1], direct[:, 0]))]
+    got = m.intention_points.numpy()
+    assert not np.allclose(got, default.numpy())
+    np.testing.assert_allclose(got, direct, atol=1e-4)
+    assert np.array_equal(np.asarray(m.config["intention_points"], np.float32), got)  # config follows
+    torch.manual_seed(1)
+    again = tiny().fit_data_priors(_endpoint_batches())
+    assert torch.equal(again.intention_points, m.intention_points)  # deterministic
+    rebuilt = MTRExpert(**json.loads(json.dumps(m.config)))  # a checkpoint's config carries them
+    assert torch.equal(rebuilt.intention_points, m.intention_points)
+
+
+def test_fit_data_priors_without_endpoints_raises():
+    b = batch()
+    b["input_dict"]["center_gt_trajs_mask"][:, -1] = False
+    with pytest.raises(InvalidValueError, match="endpoint"):
+        tiny().fit_data_priors([b])
+
+
+def test_geometry_sets_sizes_and_round_trips():
+    from apekit.data.config import builder_config
+    from apekit.data.layout import BatchGeometry
+
+    g = BatchGeometry(past_len=7, future_len=F_TEST, max_num_agents=5, max_num_roads=7, num_points_per_polyline=6)
+    m = tiny(geometry=g)
+    assert (m.config["num_input_attr_agent"], m.config["num_input_attr_map"], m.future_len) == (25, 29, F_TEST)
+    assert m.geometry == g and m.config["geometry"] == g.to_dict()
+    cfg = json.loads(json.dumps(m.config))
+    assert create_mtr(**cfg).config == m.config
+    assert tiny(geometry=g.to_dict(), num_input_attr_agent=25).config == m.config  # agreeing keyword
+    with pytest.raises(ValueError, match="num_input_attr_agent"):
+        tiny(geometry=g, num_input_attr_agent=39)
+    assert tiny().config["geometry"] is None
+    small = builder_config("small")
+    big = create_mtr("small", geometry=BatchGeometry.from_builder(small))
+    assert (big.config["num_input_attr_agent"], big.future_len) == (18 + small.past_len, small.future_len)
+    b = random_batch(2, seed=0, geometry=g)
+    m.eval()
+    with torch.no_grad():
+        assert m(b).trajectories.shape == (2, 6, F_TEST, 2)

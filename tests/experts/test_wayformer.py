@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from apekit.data.layout import FUTURE, agent_columns
 from apekit.errors import MissingFieldError
 from apekit.interfaces import Prediction, SceneFeatures
 from apekit.testing.batches import random_batch
@@ -320,15 +321,15 @@ def test_checkpoint_round_trip(tmp_path):
 # --------------------------------------------------------------------------- loss and layers
 def test_loss_picks_closest_mode_and_matches_closed_form():
     b, k, f = 2, 3, 4
-    gt = torch.zeros(b, f, 4)
-    gt[..., 0] = torch.arange(1.0, f + 1)
+    gt = torch.zeros(b, f, FUTURE.dim)
+    gt[..., FUTURE.x] = torch.arange(1.0, f + 1)
     mask = torch.ones(b, f, dtype=torch.bool)
     mask[1, 2:] = False
     gmm = torch.zeros(b, k, f, 5)
-    gmm[:, 0, :, 0] = gt[..., 0] + 5.0  # far
-    gmm[:, 1, :, 0] = gt[..., 0] + 1.0  # closest: residual dx = -1 at every step
+    gmm[:, 0, :, 0] = gt[..., FUTURE.x] + 5.0  # far
+    gmm[:, 1, :, 0] = gt[..., FUTURE.x] + 1.0  # closest: residual dx = -1 at every step
     gmm[:, 2, :, 1] = 3.0
-    gmm[1, 2, 2:, 0] = gt[1, 2:, 0]  # mode 2 exact on sample 1's *invalid* steps: ignored
+    gmm[1, 2, 2:, 0] = gt[1, 2:, FUTURE.x]  # mode 2 exact on sample 1's *invalid* steps: ignored
     logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 0.0]])
     pred = Prediction(trajectories=gmm[..., :2], probabilities=logits.softmax(-1), gmm=gmm, logits=logits)
     out = gmm_min_ade_loss(pred, gt, mask.float())
@@ -395,13 +396,35 @@ def test_mean_is_an_offset_from_the_constant_velocity_rollout():
     b = batch(2)
     b["input_dict"]["track_index_to_predict"] = torch.tensor([0, 2])
     pred = model.predict(b)
-    t = SHAPE["past_len"]
+    c = agent_columns(SHAPE["past_len"])
     now = b["input_dict"]["obj_trajs"][torch.arange(2), torch.tensor([0, 2]), -1]
-    steps = torch.arange(1, SHAPE["future_len"] + 1) * 0.1
+    steps = torch.arange(1, SHAPE["future_len"] + 1) * b["input_dict"]["dt_s"][0]
     from apekit_plugins.wayformer.model import MODE_SPEED_FACTORS
 
     factors = torch.linspace(MODE_SPEED_FACTORS[0], MODE_SPEED_FACTORS[1], 6)
-    expected = (now[:, None, None, 0:2]
-                + factors[None, :, None, None] * now[:, None, None, 14 + t : 16 + t] * steps[None, None, :, None])
+    expected = (now[:, None, None, c.xy]
+                + factors[None, :, None, None] * now[:, None, None, c.velocity] * steps[None, None, :, None])
     assert torch.allclose(pred.trajectories, expected, atol=1e-4)
     assert torch.allclose(pred.gmm[..., 2:4], torch.zeros(()))  # log σ = 0 → σ = 1 m
+
+
+def test_geometry_sets_sizes_and_round_trips():
+    from apekit.data.layout import BatchGeometry
+
+    g = BatchGeometry(past_len=9, future_len=12, max_num_agents=6, max_num_roads=8, num_points_per_polyline=10)
+    model = tiny(geometry=g, past_len=9, max_num_agents=6, max_num_roads=8, max_points_per_lane=10)
+    cfg = model.config
+    assert (cfg["past_len"], cfg["max_num_agents"], cfg["max_num_roads"], cfg["max_points_per_lane"]) == (9, 6, 8, 10)
+    assert (cfg["num_map_feature"], model.future_len) == (29, 12)
+    assert model.geometry == g and cfg["geometry"] == g.to_dict()
+    clone = create_wayformer(**json.loads(json.dumps(cfg)))
+    assert clone.config == cfg
+    geometry_only = {k: v for k, v in TINY.items()
+                     if k not in ("past_len", "max_num_agents", "max_num_roads", "max_points_per_lane", "future_len")}
+    torch.manual_seed(0)
+    assert create_wayformer("small", geometry=g, **geometry_only).config == cfg
+    with pytest.raises(ValueError, match="past_len=11 contradicts the geometry"):
+        tiny(geometry=g)  # TINY's past_len=11 contradicts the geometry's 9
+    assert tiny().config["geometry"] is None
+    pred = model.eval().predict(random_batch(2, seed=1, geometry=g))
+    assert pred.trajectories.shape == (2, 6, 12, 2) and all_finite(pred)

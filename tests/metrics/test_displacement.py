@@ -15,8 +15,8 @@ from apekit.metrics import (
     fde_per_mode,
     min_ade,
     min_fde,
-    minade,
-    minfde,
+    official_min_ade,
+    official_min_fde,
     waymo_steps,
 )
 
@@ -48,8 +48,8 @@ def _random(n=40, k=6, f=60, seed=0):
 def test_av2_matches_av2_package(av2m, K, k):
     pred, probs, gt = _random(k=K, seed=K * 10 + k)
     probs[0, :2] = probs[0, 0]  # a tie: the stable sort keeps submission order
-    ade = minade(pred, probs, gt, convention="av2", k=k)
-    fde = minfde(pred, probs, gt, convention="av2", k=k)
+    ade = official_min_ade(pred, probs, gt, convention="av2", k=k)
+    fde = official_min_fde(pred, probs, gt, convention="av2", k=k)
     brier = brier_minfde(pred, probs, gt, k=k)
     from apekit.metrics import av2_miss_rate
 
@@ -92,12 +92,12 @@ def test_av2_minade_is_ade_of_min_fde_mode_not_smallest_ade():
     pred[0, 1, :59, 1] = 3.0  # ADE ~2.95, FDE 0.5
     pred[0, 1, 59, 1] = 0.5
     probs = np.array([[0.5, 0.5]])
-    assert minfde(pred, probs, gt, convention="av2").value == pytest.approx(0.5)
-    assert minade(pred, probs, gt, convention="av2").value == pytest.approx((59 * 3 + 0.5) / 60)
+    assert official_min_fde(pred, probs, gt, convention="av2").value == pytest.approx(0.5)
+    assert official_min_ade(pred, probs, gt, convention="av2").value == pytest.approx((59 * 3 + 0.5) / 60)
     assert min_ade(pred, gt)[0] == pytest.approx(1.0)  # UniTraj: chosen on its own
     # k = 1: the single most probable mode
     probs = np.array([[0.6, 0.4]])
-    assert minfde(pred, probs, gt, convention="av2", k=1).value == pytest.approx(1.0)
+    assert official_min_fde(pred, probs, gt, convention="av2", k=1).value == pytest.approx(1.0)
 
 
 def test_brier_uses_renormalised_top_k_probability():
@@ -120,7 +120,7 @@ def test_av2_probability_checks(probs, match):
     gt = np.zeros((1, 10, 2))
     pred = np.zeros((1, 2, 10, 2))
     with pytest.raises(InvalidValueError, match=match):
-        minade(pred, probs, gt, convention="av2")
+        official_min_ade(pred, probs, gt, convention="av2")
 
 
 def test_av2_invalid_final_step_skipped_and_partial_ade():
@@ -131,7 +131,7 @@ def test_av2_invalid_final_step_skipped_and_partial_ade():
     valid[0, -1] = False  # sample 0: no k*, skipped
     valid[1, 5:9] = False  # sample 1: ADE over steps 0-4 and 9 -> 10 / 6
     gt[1, 5:9] = np.nan  # invalid steps may hold anything
-    r = minade(pred, np.ones((2, 1)), gt, valid, convention="av2")
+    r = official_min_ade(pred, np.ones((2, 1)), gt, valid, convention="av2")
     assert np.isnan(r.per_sample[0])
     assert r.per_sample[1] == pytest.approx(10 / 6)
     assert r.value == pytest.approx(10 / 6) and r.count == 1
@@ -162,8 +162,8 @@ def _two_mode_case(F=80):
 
 def test_waymo_independent_minima_and_subsampling():
     pred, probs, gt = _two_mode_case()
-    ade = minade(pred, probs, gt, convention="waymo")
-    fde = minfde(pred, probs, gt, convention="waymo")
+    ade = official_min_ade(pred, probs, gt, convention="waymo")
+    fde = official_min_fde(pred, probs, gt, convention="waymo")
     # 2 Hz points j at indices 4, 9, ...; A is 0 for j <= 7 (index 39), 10 after.
     # 3 s (j <= 5): A 0, B 2 -> 0.  5 s (j <= 9): A 20/10 = 2, B 2 -> 2.  8 s: A 5, B 2 -> 2.
     assert ade.per_sample[0].tolist() == pytest.approx([0.0, 2.0, 2.0])
@@ -174,7 +174,7 @@ def test_waymo_independent_minima_and_subsampling():
     # Errors at 10 Hz steps between the 2 Hz points do not count.
     pred[0, :, 0:4] += 100.0
     pred[0, :, 5:9] += 100.0
-    assert minade(pred, probs, gt).per_sample[0].tolist() == pytest.approx([0.0, 2.0, 2.0])
+    assert official_min_ade(pred, probs, gt).per_sample[0].tolist() == pytest.approx([0.0, 2.0, 2.0])
 
 
 def test_waymo_invalid_measurement_step():
@@ -182,22 +182,22 @@ def test_waymo_invalid_measurement_step():
     valid = np.ones((1, 80), bool)
     valid[0, 79] = False  # τ(8 s): minFDE skipped there, minADE on the valid subset
     valid[0, 4] = False
-    ade = minade(pred, probs, gt, valid)
-    fde = minfde(pred, probs, gt, valid)
+    ade = official_min_ade(pred, probs, gt, valid)
+    fde = official_min_fde(pred, probs, gt, valid)
     assert np.isnan(fde.per_sample[0, 2]) and fde.count == 2
     # 3 s: j = 1..5 valid, A 0.  8 s: j = 1..14 valid: A = 10 * 7 / 14 = 5, B 2 -> 2.
     assert ade.per_sample[0].tolist() == pytest.approx([0.0, 2.0, 2.0])
     valid[0, 4::5] = False  # nothing valid at 2 Hz: skipped everywhere
-    assert minade(pred, probs, gt, valid).value is None
+    assert official_min_ade(pred, probs, gt, valid).value is None
 
 
 def test_waymo_short_future_and_none_fitting():
     pred, probs, gt = _two_mode_case(F=60)
-    r = minade(pred, probs, gt)
+    r = official_min_ade(pred, probs, gt)
     assert r.measurement_times_s == (3.0, 5.0)
     assert any("8 s" in n and "3, 5 s only" in n for n in r.notes)
     pred, probs, gt = _two_mode_case(F=20)
-    r = minfde(pred, probs, gt)
+    r = official_min_fde(pred, probs, gt)
     assert r.value is None and r.measurement_times_s == () and r.per_sample.shape == (1, 0)
 
 
@@ -208,7 +208,7 @@ def test_waymo_type_aggregation_is_mean_of_pooled_means():
     pred[:3, 0, :, 0] = 1.0  # three vehicles at 1 m
     pred[3, 0, :, 0] = 5.0  # one pedestrian at 5 m
     pred[4, 0, :, 0] = 100.0  # an OTHER object: not scored by Waymo
-    r = minfde(pred, np.ones((n, 1)), gt, object_type=[1, 1, 1, 2, 4])
+    r = official_min_fde(pred, np.ones((n, 1)), gt, object_type=[1, 1, 1, 2, 4])
     assert r.value == pytest.approx(3.0)  # (1 + 5) / 2, not the pooled 2.0
     assert r.breakdown == {"VEHICLE@3s": 1.0, "PEDESTRIAN@3s": 5.0}
     assert r.per_sample[4, 0] == pytest.approx(100.0)
@@ -221,10 +221,10 @@ def test_waymo_keeps_top_k_by_confidence():
     pred[0, :7, :, 0] = 10.0
     probs = np.full((1, 8), 0.1)
     probs[0, 7] = 0.05  # the exact mode is the least confident: dropped at k = 6
-    assert minfde(pred, probs, gt).value == pytest.approx(10.0)
-    assert minfde(pred, probs, gt, k=8).value == pytest.approx(0.0)
+    assert official_min_fde(pred, probs, gt).value == pytest.approx(10.0)
+    assert official_min_fde(pred, probs, gt, k=8).value == pytest.approx(0.0)
     probs[0, 7] = 0.3
-    assert minfde(pred, probs, gt).value == pytest.approx(0.0)
+    assert official_min_fde(pred, probs, gt).value == pytest.approx(0.0)
 
 
 # ---- UniTraj per-sample minima ------------------------------------------------------------
@@ -248,9 +248,9 @@ def test_torch_inputs_match_numpy():
     tp, tpr, tg = (torch.tensor(a, dtype=torch.float32, requires_grad=True) for a in (pred, probs, gt))
     tv = torch.tensor(valid.astype(np.float32))  # UniTraj's float mask
     for conv in ("waymo", "av2"):
-        a = minade(tp, tpr, tg, tv, convention=conv)
+        a = official_min_ade(tp, tpr, tg, tv, convention=conv)
         f32 = [a.astype(np.float32) for a in (pred, probs, gt)]
-        b = minade(*f32, valid, convention=conv)
+        b = official_min_ade(*f32, valid, convention=conv)
         np.testing.assert_allclose(a.per_sample, b.per_sample, rtol=1e-6)
     np.testing.assert_allclose(min_ade(tp, tg, tv), min_ade(pred, gt, valid), rtol=1e-5)
 
@@ -267,7 +267,7 @@ def test_non_finite_rejected(where, field, bad, convention):
     arrays = {"pred": pred, "probs": probs, "gt": gt}
     arrays[where].reshape(-1)[5] = bad
     with pytest.raises(InvalidValueError) as e:
-        minade(arrays["pred"], arrays["probs"], arrays["gt"], convention=convention)
+        official_min_ade(arrays["pred"], arrays["probs"], arrays["gt"], convention=convention)
     assert e.value.field == field and "non-finite" in str(e.value)
 
 
@@ -276,7 +276,7 @@ def test_non_finite_ground_truth_at_invalid_step_is_fine():
     valid = np.ones((4, 30), bool)
     valid[1, 7] = False
     gt[1, 7] = np.nan
-    assert np.isfinite(minade(pred, probs, gt, valid).value)
+    assert np.isfinite(official_min_ade(pred, probs, gt, valid).value)
 
 
 @pytest.mark.parametrize(
@@ -296,7 +296,7 @@ def test_shape_errors_name_field_and_shapes(shapes, field, shown):
     dims = {"pred": (4, 6, 30, 2), "probs": (4, 6), "gt": (4, 30, 2), "valid": (4, 30), "types": (4,)}
     dims.update(shapes)
     with pytest.raises(InvalidValueError) as e:
-        minade(np.zeros(dims["pred"]), np.ones(dims["probs"]), np.zeros(dims["gt"]),
+        official_min_ade(np.zeros(dims["pred"]), np.ones(dims["probs"]), np.zeros(dims["gt"]),
                np.ones(dims["valid"], bool), object_type=np.ones(dims["types"], int))
     assert e.value.field == field and shown in str(e.value)
 
@@ -307,7 +307,7 @@ def test_shape_errors_name_field_and_shapes(shapes, field, shown):
 def test_bad_options(kwargs, field):
     pred, probs, gt = _random(n=2, f=30)
     with pytest.raises(InvalidValueError) as e:
-        minfde(pred, probs, gt, **kwargs)
+        official_min_fde(pred, probs, gt, **kwargs)
     assert e.value.field == field
 
 
@@ -315,5 +315,5 @@ def test_extra_columns_are_ignored():
     pred, probs, gt = _random(n=3, f=30, seed=5)
     gmm = np.concatenate([pred, np.zeros(pred.shape[:3] + (3,))], -1)  # μx, μy, log σ, ρ
     gt4 = np.concatenate([gt, np.ones(gt.shape[:2] + (2,))], -1)  # x, y, vx, vy
-    assert minade(gmm, probs, gt4).value == pytest.approx(minade(pred, probs, gt).value)
+    assert official_min_ade(gmm, probs, gt4).value == pytest.approx(official_min_ade(pred, probs, gt).value)
     assert min_ade(gmm, gt4).tolist() == pytest.approx(min_ade(pred, gt).tolist())

@@ -7,7 +7,7 @@ import pytest
 
 from apekit.errors import InvalidValueError
 from apekit.metrics import average_precision, mean_average_precision
-from apekit.metrics.map_ap import sorted_average_precision
+from apekit.metrics.bucket_ap import sorted_average_precision
 
 
 def _waymo_style_ap(conf, tp, n_gt):

@@ -17,8 +17,8 @@ from apekit.metrics import (
     classify_trajectory,
     evaluate,
     map_bucket,
-    minade,
-    minfde,
+    official_min_ade,
+    official_min_fde,
     perf_gain,
 )
 
@@ -168,8 +168,8 @@ def test_av2_suite_matches_single_metrics():
     conf = conf + 0.01
     conf /= conf.sum(1, keepdims=True)
     r = evaluate(pred, conf, gt, valid, convention="av2", gt_heading=heading, current_velocity=vel)
-    assert r.minADE == pytest.approx(minade(pred, conf, gt, valid, convention="av2").value)
-    assert r.minFDE == pytest.approx(minfde(pred, conf, gt, valid, convention="av2").value)
+    assert r.minADE == pytest.approx(official_min_ade(pred, conf, gt, valid, convention="av2").value)
+    assert r.minFDE == pytest.approx(official_min_fde(pred, conf, gt, valid, convention="av2").value)
     assert r.miss_rate == pytest.approx(av2_miss_rate(pred, conf, gt, valid).value)
     assert r.brier_minFDE == pytest.approx(brier_minfde(pred, conf, gt, valid).value)
     # mAP under av2 uses Waymo's definition at the Waymo times that fit (here 3 s and 5 s)

@@ -8,7 +8,7 @@ import pytest
 from apekit.errors import InvalidValueError
 from apekit.metrics import TrajectoryType as TT
 from apekit.metrics import classify_from_deltas, classify_trajectory, map_bucket
-from apekit.metrics.trajectory_type import wrap_angle
+from apekit.data.trajectory_type import wrap_angle
 
 PI6 = np.pi / 6
 FAST = 10.0  # m/s, never stationary

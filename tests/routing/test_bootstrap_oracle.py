@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 import apekit
-from apekit.ensemble import APE
+from apekit.routing.ensemble import APE
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import Prediction
 from apekit.registry import Registry

@@ -70,8 +70,12 @@ def test_full_report_overall_and_per_domain():
     assert o.mean_min_ade == pytest.approx({"mtr": 12.5 / 6, "constvel": 11.5 / 6})
     assert o.routed_min_ade == pytest.approx(11.0 / 6)
     assert o.oracle_min_ade == pytest.approx(6.5 / 6)
-    # best single expert = constvel (11.5/6): (11.5 - 11) / (11.5 - 6.5).
-    assert o.gap_closed == pytest.approx(0.1)
+    # best single expert = constvel (11.5/6): (11.5 - 11) / (11.5 - 6.5) = 0.1 without noise ...
+    assert gap_closed(11.5 / 6, 11.0 / 6, 6.5 / 6) == pytest.approx(0.1)
+    # ... but on 6 samples the gap (5/6 m) is within two standard errors: n/a
+    d = ADE[:, 1] - ADE[np.arange(6), oracle_labels(ADE)]
+    assert 2 * d.std(ddof=1) / np.sqrt(6) > 5 / 6
+    assert o.gap_closed is None
 
     assert list(rep.per_domain) == ["a", "b"]
     a, b = rep.per_domain["a"], rep.per_domain["b"]

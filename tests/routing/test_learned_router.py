@@ -6,7 +6,9 @@ import pytest
 import torch
 
 import apekit
-from apekit.ensemble import APE, ConcurrentTrainer
+from apekit.routing.concurrent import ConcurrentTrainer
+from apekit.routing.config import TrainingConfig
+from apekit.routing.ensemble import APE
 from apekit.interfaces import Prediction
 from apekit.routing import FootprintBuffer, candidate_min_ade, oracle_choice, preference_pairs, stack_candidates
 from apekit.testing import random_batch
@@ -110,8 +112,8 @@ def test_ape_concurrent_step_updates_both_and_fills_buffer():
     router = apekit.create_router("learned", embedding_dim=mtr.embedding_dim, future_len=F, num_modes=6, width=32)
     ape = APE([cv, mtr], router)
     assert ape.expert_names == ("mtr", "constvel")  # deep first, rules after
-    trainer = ConcurrentTrainer(ape, torch.optim.AdamW(mtr.parameters(), 1e-3),
-                                torch.optim.AdamW(router.parameters(), 1e-3), buffer=FootprintBuffer(64))
+    trainer = ConcurrentTrainer(ape, TrainingConfig(lr=1e-3), deep_optimizer=torch.optim.AdamW(mtr.parameters(), 1e-3),
+                                buffer=FootprintBuffer(64))
     b = random_batch(8, past_len=11, future_len=F)
     w_router = [p.detach().clone() for p in router.parameters()]
     w_deep = [p.detach().clone() for p in mtr.parameters()]

@@ -42,7 +42,7 @@ TINY_MTR = dict(
 def tiny_ape(seed: int = 0, width: int = 64):
     """A tiny APE (deterministic weights for a given seed)."""
     import apekit
-    from apekit.ensemble import APE
+    from apekit.routing.ensemble import APE
 
     torch.manual_seed(seed)
     mtr = apekit.create_expert("mtr", variant="small", **TINY_MTR)

@@ -33,7 +33,7 @@ from apekit.training import (
     load_ape_module,
     validate_ape,
 )
-from apekit.training.lightning_module import candidate_min_fde
+from apekit.routing.ranking import candidate_min_fde
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -163,8 +163,8 @@ def test_training_fills_buffer_from_first_step_and_router_learns(trained):
     assert all(math.isfinite(h["deep_loss"]) and math.isfinite(h["router_loss"]) for h in hist)
     assert hist[-1]["deep_loss"] < hist[0]["deep_loss"]
     # easy signal (constant velocity exact for fast agents, wrong for stopping ones): the
-    # Bradley-Terry loss falls well below its chance level log 2 ≈ 0.693
-    assert hist[0]["router_loss"] > 0.6 and hist[-1]["router_loss"] < 0.8 * hist[0]["router_loss"]
+    # (regret-weighted) Bradley-Terry loss falls well below its chance level log 2 ≈ 0.693
+    assert hist[0]["router_loss"] > 0.6 and hist[-1]["router_loss"] < 0.85 * hist[0]["router_loss"]
     # the paper's schedule: both learning rates halve after 2 epochs
     assert [h["lr"] for h in hist] == pytest.approx([1e-3, 1e-3, 5e-4])
     assert [h["router_lr"] for h in hist] == pytest.approx([3e-3, 3e-3, 1.5e-3])
@@ -226,7 +226,7 @@ def test_checkpoints_are_weights_only_and_rebuild_the_ensemble(trained):
     rebuilt = load_ape_module(out / "last.ckpt")  # experts and router rebuilt through the registry
     assert not _same_weights(trained["weights"], rebuilt.state_dict())
     assert rebuilt.buffer.seen == module.buffer.seen and rebuilt.history == module.history
-    assert torch.equal(rebuilt.core.generator.get_state(), module.core.generator.get_state())
+    assert torch.equal(rebuilt.core.router_trainer.generator.get_state(), module.core.router_trainer.generator.get_state())
     metrics = validate_ape(rebuilt, trained["val"], batch_size=6)  # fit validated with batches of 8
     assert metrics == pytest.approx({k: module.val_history[-1][k] for k in metrics}, rel=1e-5)
     # the batched sums and counts equal a one-batch computation over the whole set

@@ -9,13 +9,9 @@ A TFRecord file is a sequence of records, each::
 
 with ``masked(crc) = ((crc >> 15) | (crc << 17)) + 0xA282EAD8  (mod 2**32)``.
 
-CRC32-C (Castagnoli, reflected polynomial ``0x82F63B78``) is computed with numpy. The CRC of
-a message is linear over GF(2) in its bytes, so a block of ``B`` bytes is cut into chunks of
-``_CHUNK`` bytes; each chunk's CRC (from a zero register) is the XOR of one table lookup per
-byte (a per-position table, ``_POS_TABLE[j, b]`` = CRC of byte ``b`` at offset ``j`` of an
-otherwise zero chunk), done for every byte of the block in one gather. The chunk CRCs are then
-merged pairwise in a tree, shifting the left one over the right one's length with a 32x32
-GF(2) matrix applied through four byte tables. No Python loop runs over bytes.
+CRC32-C (Castagnoli, reflected polynomial ``0x82F63B78``) is computed with numpy, chunk CRCs
+by per-position table gathers merged pairwise with GF(2) shift matrices, so no Python loop runs
+over bytes (the method: ``docs/data.md``, TFRecord CRC32-C).
 """
 
 from __future__ import annotations

@@ -1,11 +1,12 @@
-"""Atomic, safely loadable checkpoints.
+"""Atomic, safely loadable files (torch checkpoints).
 
 - :func:`atomic_save`: ``torch.save`` into a temporary file in the target's directory, fsync,
   then ``os.replace``: a crash leaves the old checkpoint or the new one, never half of one.
 - :func:`safe_load`: ``torch.load(..., weights_only=True)`` (only tensors and plain
   containers/scalars are unpickled); errors name the file.
 - :func:`save_expert` / :func:`load_expert`: a deep expert's weights with its registry name and
-  configuration, rebuilt through :func:`apekit.registry.create_expert`.
+  configuration, rebuilt through :func:`apekit.registry.create_expert`. Whole ensembles:
+  :mod:`apekit.routing.persistence`.
 """
 
 from __future__ import annotations
@@ -79,45 +80,3 @@ def expert_from_state(payload: Dict[str, Any], *, source: str = "<memory>"):
 def load_expert(path: Union[str, Path]):
     """Load a checkpoint written by :func:`save_expert` (``weights_only=True``)."""
     return expert_from_state(safe_load(path), source=str(path))
-
-
-APE_FORMAT = "apekit-ape/1"
-
-
-def ape_state(ape) -> Dict[str, Any]:
-    """Checkpoint payload of an APE: every deep expert (name, config, weights), the rule experts
-    (name, config) and the router (name, config, weights). All plain, ``weights_only``-safe."""
-    router = ape.router
-    return {
-        "format": APE_FORMAT,
-        "deep_experts": [expert_state(e) for e in ape.deep_experts],
-        "rule_experts": [{"name": r.name, "config": dict(r.get_config())} for r in ape.rule_experts],
-        "router": {"name": router.name, "config": dict(router.get_config()), "state_dict": router.state_dict()},
-    }
-
-
-def save_ape(ape, path: Union[str, Path]) -> Path:
-    """Save an APE (deep experts, rule experts, router) atomically."""
-    return atomic_save(ape_state(ape), path)
-
-
-def load_ape(path: Union[str, Path]):
-    """Rebuild an APE saved by :func:`save_ape` through the registry (``weights_only=True``).
-
-    Routers whose configuration holds other models (the bootstrap router's members) are not
-    saved this way; save their members with :func:`save_expert`."""
-    from apekit.ensemble import APE
-    from apekit.registry import create_expert, create_router
-
-    payload = safe_load(path)
-    if not isinstance(payload, dict) or payload.get("format") != APE_FORMAT:
-        raise CheckpointError(f"{path} is not an apekit APE checkpoint ({APE_FORMAT})")
-    deep = [expert_from_state(p, source=str(path)) for p in payload["deep_experts"]]
-    rules = [create_expert(r["name"], **r["config"]) for r in payload["rule_experts"]]
-    r = payload["router"]
-    router = create_router(r["name"], **r["config"])
-    try:
-        router.load_state_dict(r["state_dict"])
-    except RuntimeError as err:
-        raise CheckpointError(f"{path}: router weights do not match {r['name']!r}: {err}") from err
-    return APE(deep + rules, router)

@@ -18,8 +18,8 @@ from apekit.data.difficulty import kalman_difficulty
 from apekit.data.preprocess import MapSegments, pack_tracks, split_polylines
 from apekit.data.schema import Scenario
 from apekit.data.selection import SampleIndex, candidate_samples, select_agents, select_roads
+from apekit.data.trajectory_type import classify_trajectory
 from apekit.errors import NoEligibleAgentError
-from apekit.metrics.trajectory_type import classify_trajectory
 
 
 @dataclass(frozen=True)

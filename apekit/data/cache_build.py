@@ -1,4 +1,4 @@
-"""Building a :class:`~apekit.data.store.SampleStore` from a source, in parallel, cached on disk.
+"""Cache-backed parallel building of a :class:`~apekit.data.store.SampleStore` from a source.
 
 - :func:`build_store`: read every item of a source in worker processes (``spawn``; numpy only,
   no torch in the workers), build each scene, concatenate. A progress bar shows items done.
@@ -20,7 +20,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple, Union
 
-from apekit.data.builder import SceneRecord, build_scene
+from apekit.data.scene_record import SceneRecord, build_scene
 from apekit.data.config import BuilderConfig, builder_config
 from apekit.data.sources import SkipReport, read_item_checked, resolve_source
 from apekit.data.store import FORMAT_VERSION, SampleStore
@@ -66,6 +66,47 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _jobs(paths: Sequence[str]) -> List[Tuple[str, str]]:
+    """``(source name, item)`` of every item of every path, in order."""
+    jobs = []
+    for p in paths:
+        src = resolve_source(str(p))
+        jobs += [(src.name, item) for item in src.list_items(str(p))]
+    return jobs
+
+
+def _build_in_process(jobs, cfg: BuilderConfig, on_error: str, progress: bool, results: List[ItemResult]) -> None:
+    """Build ``jobs`` here, appending to ``results``; with ``on_error="raise"`` stop at the first error."""
+    it = (_build_item(name, item, cfg, on_error) for name, item in jobs)
+    for res in _progress(it, len(jobs), "building samples", progress):
+        results.append(res)
+        if on_error == "raise" and res[2]:
+            raise res[2][0][1]
+
+
+def _build_in_workers(jobs, cfg: BuilderConfig, on_error: str, workers: int, progress: bool) -> List[ItemResult]:
+    """Build ``jobs`` in ``spawn`` worker processes; if a worker dies, the rest are built here."""
+    results: List[ItemResult] = []
+    try:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+            futs = pool.map(_build_item, [j[0] for j in jobs], [j[1] for j in jobs], [cfg] * len(jobs),
+                            [on_error] * len(jobs), chunksize=max(1, len(jobs) // (8 * workers)))
+            for res in _progress(futs, len(jobs), "building samples", progress):
+                results.append(res)
+                if on_error == "raise" and res[2]:
+                    pool.shutdown(cancel_futures=True)
+                    raise res[2][0][1]
+    except BrokenProcessPool as err:
+        # A worker died (killed for memory, a signal): nothing is lost, build the rest here.
+        warnings.warn(f"a sample-building worker died ({err}); building the remaining items in-process",
+                      RuntimeWarning, stacklevel=3)
+        done = {r[0] for r in results}
+        _build_in_process([j for j in jobs if j[1] not in done], cfg, on_error, False, results)
+        order = {item: i for i, (_, item) in enumerate(jobs)}
+        results.sort(key=lambda r: order[r[0]])
+    return results
+
+
 def build_store(
     path: Union[str, Sequence[str]],
     cfg: BuilderConfig,
@@ -89,42 +130,13 @@ def build_store(
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
     paths = [path] if isinstance(path, (str, os.PathLike)) else list(path)
-    jobs = []
-    for p in paths:
-        src = resolve_source(str(p))
-        jobs += [(src.name, item) for item in src.list_items(str(p))]
+    jobs = _jobs(paths)
     workers = default_workers() if workers is None else int(workers)
     results: List[ItemResult] = []
     if workers <= 1 or len(jobs) <= 1:
-        it = (_build_item(name, item, cfg, on_error) for name, item in jobs)
-        for res in _progress(it, len(jobs), "building samples", progress):
-            results.append(res)
-            if on_error == "raise" and res[2]:
-                raise res[2][0][1]
+        _build_in_process(jobs, cfg, on_error, progress, results)
     else:
-        try:
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-                futs = pool.map(_build_item, [j[0] for j in jobs], [j[1] for j in jobs], [cfg] * len(jobs),
-                                [on_error] * len(jobs), chunksize=max(1, len(jobs) // (8 * workers)))
-                for res in _progress(futs, len(jobs), "building samples", progress):
-                    results.append(res)
-                    if on_error == "raise" and res[2]:
-                        pool.shutdown(cancel_futures=True)
-                        raise res[2][0][1]
-        except BrokenProcessPool as err:
-            # A worker died (killed for memory, a signal): nothing is lost, build the rest here.
-            warnings.warn(f"a sample-building worker died ({err}); building the remaining items in-process",
-                          RuntimeWarning, stacklevel=2)
-            done = {r[0] for r in results}
-            for name, item in jobs:
-                if item in done:
-                    continue
-                res = _build_item(name, item, cfg, on_error)
-                results.append(res)
-                if on_error == "raise" and res[2]:
-                    raise res[2][0][1]
-            order = {item: i for i, (_, item) in enumerate(jobs)}
-            results.sort(key=lambda r: order[r[0]])
+        results = _build_in_workers(jobs, cfg, on_error, workers, progress)
     records = [r for _, recs, _ in results for r in recs]
     if report is not None:
         for _, _, errs in results:

@@ -1,0 +1,87 @@
+"""ScenarioNet files and directories → scenarios, and the ``"scenarionet"`` source.
+
+A ScenarioNet dataset is a directory of ``sd_*.pkl`` scenario files, either flat or one
+sub-directory deep, usually with a ``dataset_summary.pkl`` (scenario file name → summary) and a
+``dataset_mapping.pkl`` (scenario file name → sub-directory relative to the summary). Every
+pickle, the two index files included, is read with
+:func:`apekit.data.safe_pickle.load_pickle_safely`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator, List, Mapping
+
+from apekit.data.readers.scenarionet.convert import scenario_from_dict
+from apekit.data.safe_pickle import load_pickle_safely
+from apekit.data.schema import Scenario
+from apekit.data.sources import ScenarioSource, register_source
+from apekit.errors import InvalidValueError
+from apekit.typing import PathLike
+
+SUMMARY_FILE = "dataset_summary.pkl"
+MAPPING_FILE = "dataset_mapping.pkl"
+_INDEX_FILES = (SUMMARY_FILE, MAPPING_FILE)
+
+
+def load_scenarionet_scenario(path: PathLike) -> Scenario:
+    """Read one ScenarioNet scenario pickle (safely) into a validated :class:`Scenario`."""
+    return scenario_from_dict(load_pickle_safely(path), source=str(path))
+
+
+def _scenario_files(directory: Path) -> List[Path]:
+    """``*.pkl`` files in ``directory`` and its direct sub-directories, index files excluded, sorted."""
+    found = [*directory.glob("*.pkl"), *directory.glob("*/*.pkl")]
+    return sorted(p for p in found if p.is_file() and p.name not in _INDEX_FILES)
+
+
+def _load_index(path: Path) -> Mapping:
+    """An index pickle, which must hold a dict."""
+    index = load_pickle_safely(path)
+    if not isinstance(index, Mapping):
+        raise InvalidValueError(f"expected a dict, found {type(index).__name__}", file=str(path))
+    return index
+
+
+def _summary_items(directory: Path) -> List[str]:
+    """Scenario files named by ``dataset_summary.pkl``, placed by ``dataset_mapping.pkl``."""
+    summary = _load_index(directory / SUMMARY_FILE)
+    mapping_path = directory / MAPPING_FILE
+    mapping = _load_index(mapping_path) if mapping_path.is_file() else {}
+    return [str(directory / str(mapping.get(name) or "") / str(name)) for name in summary]
+
+
+@register_source
+class ScenarioNetSource(ScenarioSource):
+    """ScenarioNet pickles: one ``.pkl`` file or a ScenarioNet dataset directory.
+
+    Work items are scenario files: those ``dataset_summary.pkl`` lists (in its order) when the
+    directory has one, else every ``*.pkl`` in the directory and its direct sub-directories,
+    sorted by path.
+    """
+
+    name = "scenarionet"
+
+    @classmethod
+    def can_read(cls, path: str) -> bool:
+        p = Path(path)
+        if p.is_file():
+            return p.suffix == ".pkl"
+        if p.is_dir():
+            return any((p / f).is_file() for f in _INDEX_FILES) or bool(_scenario_files(p))
+        return False
+
+    @classmethod
+    def list_items(cls, path: str) -> List[str]:
+        p = Path(path)
+        if p.is_file() and p.name in _INDEX_FILES:
+            p = p.parent
+        if p.is_file():
+            return [str(p)]
+        if (p / SUMMARY_FILE).is_file():
+            return _summary_items(p)
+        return [str(f) for f in _scenario_files(p)]
+
+    @classmethod
+    def read_item(cls, item: str) -> Iterator[Scenario]:
+        yield load_scenarionet_scenario(item)

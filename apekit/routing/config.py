@@ -1,0 +1,88 @@
+"""The one set of Algorithm-1 hyper-parameters: :class:`TrainingConfig`.
+
+Every way of training an APE reads it — :func:`apekit.training.fit_ape` (Lightning), ``apekit
+bench`` (which trains through ``fit_ape``) and :meth:`apekit.wrapping.WrappedAPE.update_router`
+— so a setting means the same thing everywhere. Defaults are the paper's (AdamW, lr 1e-4 halved
+every 2 epochs); ``apekit bench`` states its own compute-budget overrides in
+:class:`apekit.bench.config.BenchConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any, Dict, Optional
+
+BUFFER_POLICIES = ("reservoir", "fifo")
+
+
+@dataclass
+class TrainingConfig:
+    """Hyper-parameters of APE training (Algorithm 1).
+
+    Attributes:
+        lr: AdamW learning rate of the deep experts (paper: 1e-4).
+        router_lr: AdamW learning rate of the router (None: ``lr``).
+        weight_decay: AdamW weight decay of both optimisers.
+        lr_step_epochs: ``StepLR`` step size in epochs (paper: halve every 2 epochs).
+        lr_gamma: ``StepLR`` factor (paper: 0.5).
+        router_batch_size: replayed samples per router update (None: the training batch size).
+        router_updates_per_step: router updates after each deep update.
+        buffer_capacity: footprint buffer size (samples).
+        buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
+        grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
+        seed: seeds the per-step RNG, the buffer's generator and the sampler.
+    """
+
+    lr: float = 1e-4
+    router_lr: Optional[float] = None
+    weight_decay: float = 0.01
+    lr_step_epochs: int = 2
+    lr_gamma: float = 0.5
+    router_batch_size: Optional[int] = None
+    router_updates_per_step: int = 1
+    buffer_capacity: int = 10000
+    buffer_policy: str = "reservoir"
+    grad_clip: Optional[float] = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "weight_decay", "lr_gamma"):
+            _check_real(name, getattr(self, name))
+        if self.router_lr is not None:
+            _check_real("router_lr", self.router_lr)
+        for name in ("lr_step_epochs", "router_updates_per_step", "buffer_capacity"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.router_batch_size is not None and int(self.router_batch_size) < 1:
+            raise ValueError(f"TrainingConfig.router_batch_size must be >= 1 or None, got {self.router_batch_size!r}")
+        if self.buffer_policy not in BUFFER_POLICIES:
+            raise ValueError(f"TrainingConfig.buffer_policy must be one of {BUFFER_POLICIES}, "
+                             f"not {self.buffer_policy!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"TrainingConfig.grad_clip must be > 0 or None, got {self.grad_clip!r}")
+
+    @property
+    def effective_router_lr(self) -> float:
+        return float(self.lr if self.router_lr is None else self.router_lr)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> "TrainingConfig":
+        return TrainingConfig.from_dict({**self.to_dict(), **changes})
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "TrainingConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown TrainingConfig field(s): {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+
+def _check_real(name: str, v: Any) -> None:
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
+        raise ValueError(f"TrainingConfig.{name} must be a finite number >= 0, got {v!r}")

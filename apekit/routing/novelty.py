@@ -1,0 +1,211 @@
+"""Support-aware routing: decide with the learned router inside the support of its training
+data, fall back to the rule expert outside it (beyond the paper).
+
+A :class:`NoveltyScore` maps a sample to a scalar (higher = further from the training data);
+:class:`SupportAwareRouter` calibrates a threshold on the source's validation split (a quantile
+of the scores there) and overrides its inner router with the rule expert (the last candidate)
+wherever the score exceeds it. Families:
+
+- :class:`EmbeddingKNN`: mean distance of the scene embedding (``SceneFeatures.center``,
+  standardised per dimension) to its k nearest training embeddings (single model);
+- :class:`KinematicRange`: how far the centre agent's history kinematics (speed, acceleration,
+  yaw rate, path length) lie outside the range seen in training, in training standard
+  deviations (single model, model-free);
+- :class:`EnsembleDisagreement`: the bootstrapped-variance statistic of N seeded deep experts.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Iterable, List, Optional
+
+import torch
+
+from apekit.interfaces import SceneFeatures
+from apekit.routing.base import Candidates, Router
+from apekit.typing import Batch
+
+
+class NoveltyScore(abc.ABC):
+    """``score(features, batch) -> [B]``, higher = further outside the training data."""
+
+    name: str = ""
+
+    def fit(self, encoder, batches: Iterable[Batch]) -> "NoveltyScore":
+        """Learn the reference set from training batches (``encoder(batch) -> SceneFeatures``)."""
+        return self
+
+    @abc.abstractmethod
+    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+        """``[B]`` float novelty scores."""
+
+
+class EmbeddingKNN(NoveltyScore):
+    """Mean Euclidean distance to the ``k`` nearest training embeddings, each dimension
+    standardised by the training mean and standard deviation (so the score is in training
+    standard deviations). Reference: at most ``max_reference`` training embeddings (evenly
+    strided when there are more)."""
+
+    name = "knn"
+
+    def __init__(self, k: int = 10, max_reference: int = 20000, chunk: int = 1024) -> None:
+        self.k, self.max_reference, self.chunk = int(k), int(max_reference), int(chunk)
+        self.reference: Optional[torch.Tensor] = None
+        self.mean: Optional[torch.Tensor] = None
+        self.std: Optional[torch.Tensor] = None
+
+    @torch.no_grad()
+    def fit(self, encoder, batches: Iterable[Batch]) -> "EmbeddingKNN":
+        ref = torch.cat([encoder(b).center.detach().float().cpu() for b in batches])
+        if ref.shape[0] > self.max_reference:
+            ref = ref[torch.linspace(0, ref.shape[0] - 1, self.max_reference).long()]
+        self.mean, self.std = ref.mean(0), ref.std(0).clamp(min=1e-6)
+        self.reference = (ref - self.mean) / self.std
+        return self
+
+    @torch.no_grad()
+    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+        if self.reference is None:
+            raise RuntimeError("EmbeddingKNN.score before fit")
+        if features is None:
+            raise ValueError("EmbeddingKNN needs the deep expert's SceneFeatures")
+        x = ((features.center.detach().float().cpu() - self.mean) / self.std)
+        k = min(self.k, self.reference.shape[0])
+        out = [torch.cdist(x[i:i + self.chunk], self.reference).topk(k, dim=1, largest=False).values.mean(1)
+               for i in range(0, x.shape[0], self.chunk)]
+        return torch.cat(out).to(features.center.device) if out else x.new_zeros(0)
+
+
+def history_kinematics(batch: Batch) -> torch.Tensor:
+    """``[B, 5]`` of the centre agent's observed history (centre frame, metres, seconds):
+    current speed (m/s), maximum speed, mean |Δspeed|/dt (m/s²), maximum |Δheading|/dt
+    (rad/s, steps above 0.5 m/s only), path length (m). Invalid steps are excluded."""
+    from apekit.data.layout import AgentColumns, dt_s
+
+    d = batch["input_dict"]
+    obj = d["obj_trajs"]
+    cols = AgentColumns.of(obj)
+    ar = torch.arange(obj.shape[0], device=obj.device)
+    idx = d["track_index_to_predict"].long().to(obj.device)
+    rows = obj[ar, idx]  # [B, T, 18 + T]
+    valid = d["obj_trajs_mask"][ar, idx].bool()  # [B, T]
+    dt = dt_s(batch).to(obj.device).float()[:, None]  # [B, 1]
+    speed = rows[..., cols.velocity].norm(dim=-1) * valid  # [B, T]
+    last = torch.where(valid, torch.arange(valid.shape[1], device=obj.device), -1).amax(dim=1).clamp(min=0)
+    current = speed.gather(1, last[:, None])[:, 0]
+    pair = valid[:, 1:] & valid[:, :-1]
+    acc = (speed[:, 1:] - speed[:, :-1]).abs() / dt * pair
+    mean_acc = acc.sum(1) / pair.sum(1).clamp(min=1)
+    heading = torch.atan2(rows[..., cols.heading_sin], rows[..., cols.heading_cos])
+    turn = torch.remainder(heading[:, 1:] - heading[:, :-1] + torch.pi, 2 * torch.pi) - torch.pi
+    moving = pair & (speed[:, 1:] > 0.5) & (speed[:, :-1] > 0.5)
+    yaw = (turn.abs() / dt * moving).amax(dim=1)
+    step = (rows[:, 1:, cols.xy] - rows[:, :-1, cols.xy]).norm(dim=-1) * pair
+    return torch.stack([current, speed.amax(dim=1), mean_acc, yaw, step.sum(1)], dim=1)
+
+
+class KinematicRange(NoveltyScore):
+    """``max_j`` over the :func:`history_kinematics` features of how far the sample lies outside
+    the training ``[min, max]`` of feature j, in training standard deviations (0 inside)."""
+
+    name = "kin"
+
+    def __init__(self) -> None:
+        self.low: Optional[torch.Tensor] = None
+        self.high: Optional[torch.Tensor] = None
+        self.scale: Optional[torch.Tensor] = None
+
+    @torch.no_grad()
+    def fit(self, encoder, batches: Iterable[Batch]) -> "KinematicRange":
+        ref = torch.cat([history_kinematics(b).float().cpu() for b in batches])
+        self.low, self.high = ref.amin(0), ref.amax(0)
+        self.scale = ref.std(0).clamp(min=1e-3)
+        return self
+
+    @torch.no_grad()
+    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+        if self.low is None:
+            raise RuntimeError("KinematicRange.score before fit")
+        x = history_kinematics(batch).float().cpu()
+        outside = torch.maximum(x - self.high, self.low - x).clamp(min=0.0) / self.scale
+        return outside.amax(dim=1)
+
+
+class EnsembleDisagreement(NoveltyScore):
+    """The bootstrapped-variance statistic (m²) of a fitted
+    :class:`~apekit_plugins.bootstrap_router.BootstrapRouter`'s members."""
+
+    name = "bs"
+
+    def __init__(self, bootstrap_router) -> None:
+        self.router = bootstrap_router
+
+    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+        return self.router.variance(batch).float()
+
+
+class SupportAwareRouter(Router):
+    """``inner``'s choice where ``novelty`` ≤ the calibrated threshold, else the rule expert
+    (the last candidate: APE orders rule experts after deep ones).
+
+    Args:
+        inner: the router deciding inside the support (e.g. the learned router).
+        novelty: a fitted :class:`NoveltyScore`.
+        quantile: :meth:`calibrate` sets the threshold to this quantile of the scores on the
+            source's validation split (so about ``1 − quantile`` of in-distribution samples
+            fall back).
+    """
+
+    trainable = False
+
+    def __init__(self, inner: Router, novelty: NoveltyScore, *, quantile: float = 0.95) -> None:
+        super().__init__()
+        if not 0.0 <= float(quantile) <= 1.0:
+            raise ValueError(f"quantile must be in [0, 1], got {quantile!r}")
+        self.inner = inner
+        self.novelty = novelty
+        self.quantile = float(quantile)
+        self.threshold: Optional[float] = None
+        self.name = f"{inner.name}+{novelty.name}"
+        self.config = {"quantile": self.quantile, "novelty": novelty.name}
+
+    @torch.no_grad()
+    def calibrate(self, propose, batches: Iterable[Batch]) -> "SupportAwareRouter":
+        """Threshold = ``quantile`` of the scores over ``batches`` (``propose(batch) ->
+        features``, e.g. the primary deep expert's ``encode``)."""
+        scores: List[torch.Tensor] = [self.novelty.score(propose(b), b).float().cpu() for b in batches]
+        v = torch.cat(scores) if scores else torch.zeros(0)
+        if v.numel() == 0:
+            raise ValueError("SupportAwareRouter.calibrate got no samples")
+        self.threshold = float(torch.quantile(v.double(), self.quantile))
+        return self
+
+    def novel(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+        """``[B]`` bool: outside the calibrated support."""
+        if self.threshold is None:
+            raise RuntimeError(f"router {self.name!r} is not calibrated: call calibrate() first")
+        return self.novelty.score(features, batch) > self.threshold
+
+    def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
+        scores = self.inner.score(features, batch, candidates).clone()
+        novel = self.novel(features, batch).to(scores.device)
+        lifted = scores.max(dim=1).values + 1.0
+        scores[:, -1] = torch.where(novel, lifted, scores[:, -1])
+        return scores
+
+
+#: The novelty families by name (``make_novelty``).
+NOVELTY_SCORES = ("knn", "kin", "bs")
+
+
+def make_novelty(name: str, bootstrap_router=None) -> NoveltyScore:
+    """A fresh :class:`NoveltyScore` by name; ``"bs"`` needs the fitted bootstrap router."""
+    if name == "knn":
+        return EmbeddingKNN()
+    if name == "kin":
+        return KinematicRange()
+    if name == "bs":
+        if bootstrap_router is None:
+            raise ValueError("novelty 'bs' needs a bootstrap router (its members' disagreement)")
+        return EnsembleDisagreement(bootstrap_router)
+    raise ValueError(f"unknown novelty score {name!r}; known: {NOVELTY_SCORES}")
