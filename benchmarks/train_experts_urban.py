@@ -57,7 +57,7 @@ def main() -> None:
             traj, probs = data.candidate(expert)
             r = score(traj, probs, data, convention="waymo", k=6)
             e = data.names.index(expert)
-            rows.append((expert, r.minADE, r.minFDE, r.miss_rate, r.mAP, float(np.mean(data.min_ade[:, e])),
+            rows.append((expert, r.minADE, r.minFDE, r.miss_rate, r.mAP, float(np.nanmean(data.min_ade[:, e])),
                          train_s if expert == name else 0.0, sum(p.numel() for p in deep.parameters()) if expert == name else 0))
         cv_done = True
         print(f"{name}: {sum(p.numel() for p in deep.parameters())} parameters, trained {args.epochs} epochs in "

@@ -24,7 +24,7 @@ def _fmt(v: Any, key: str, std: Any = None) -> str:
 
 
 def table_lines(rows: List[Dict[str, Any]], markdown: bool = False) -> List[str]:
-    cells = [[_fmt(r.get(k), k, r.get(f"{k}_std")) for k in COLUMNS] for r in rows]
+    cells = [[_fmt(r.get(k), k, r.get(f"{k}_std")) if k in r else "–" for k in COLUMNS] for r in rows]
     if markdown:
         out = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
         return out + ["| " + " | ".join(c) + " |" for c in cells]

@@ -273,6 +273,7 @@ def _run_all_deep(source: Domain, tests, deep_names, rule_names, builder, cfg: B
 
 def _diagnostics(router: str, deep: str, test: str, train: str, data: Collected) -> Dict[str, Any]:
     """Routing accuracy / AUROC against the oracle and the routed shares (one test domain)."""
+    data = data.subset(np.isfinite(data.min_ade).all(axis=1))  # samples without a valid step are not ranked
     rep = routing_diagnostics(data.min_ade, data.choices[router], data.scores[router], names=data.names)
     return {"router": router, "deep_expert": deep, "test": test, "train": train, **rep.overall.as_dict()}
 

@@ -4,15 +4,15 @@ Inputs are per-sample arrays (numpy or torch, any device), collected over an eva
 
 - ``min_ade`` ``[N, E]``: each candidate's minADE_K (metres,
   :func:`apekit.routing.ranking.candidate_min_ade`). Drop samples without a valid ground-truth
-  step first: every candidate scores 0 there, which counts as "rule is better".
+  step first (their minADE is NaN, which is refused).
 - ``choice`` ``[N]`` int: the router's chosen candidate.
 - ``scores`` ``[N, E]``: the router's scores.
 - ``domains`` ``[N]`` str, optional: a domain label per sample (dataset name, "id"/"ood", ...).
 
 Conventions (as in APE): candidate 0 is the deep expert, the *last* candidate the rule expert.
 
-- Oracle label: argmin of ``min_ade``, exact ties going to the later candidate (the rule
-  expert), as :func:`apekit.routing.ranking.oracle_choice`. Routing accuracy is the share of
+- Oracle label: :func:`apekit.metrics.ties.best_index` of ``min_ade`` (exact ties to the later
+  candidate, the rule expert), the rule :func:`apekit.routing.ranking.oracle_choice` uses. Routing accuracy is the share of
   samples whose choice equals it.
 - AUROC: of ``scores[:, rule] − scores[:, deep]`` (the router's preference for the rule expert)
   against the label "rule is better" = ``min_ade[:, rule] <= min_ade[:, deep]`` (ties → rule;
@@ -31,6 +31,7 @@ import numpy as np
 from sklearn.metrics import roc_auc_score
 
 from apekit.errors import InvalidValueError
+from apekit.metrics.ties import best_index
 from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 
@@ -42,9 +43,7 @@ def _np(x: Any) -> np.ndarray:
 
 def oracle_labels(min_ade: NDArrayFloat) -> NDArrayInt:
     """``[N]`` index of the lowest-minADE candidate; exact ties go to the later candidate."""
-    ade = np.asarray(min_ade)
-    E = ade.shape[1]
-    return (E - 1 - np.argmin(ade[:, ::-1], axis=1)).astype(np.int64)
+    return np.asarray(best_index(np.asarray(min_ade)), dtype=np.int64)
 
 
 def rule_is_better(min_ade: NDArrayFloat, deep_index: int = 0, rule_index: int = -1) -> NDArrayBool:

@@ -289,9 +289,11 @@ class APELightningModule(pl.LightningModule):
         E = len(self.ape.expert_names)
         onehot = torch.nn.functional.one_hot(m["choice"], E).double()
         per_sample = [m["routed_ade"], m["routed_fde"], m["oracle_ade"], m["oracle_fde"], m["correct"]]
-        cols = [w] + [v.double() * w for v in per_sample]
+        ok = w > 0  # a sample without a valid step has NaN metrics: it contributes nothing
+        masked = lambda v: torch.where(ok, v.double(), torch.zeros_like(w))  # noqa: E731
+        cols = [w] + [masked(v) for v in per_sample]
         for e in range(E):
-            cols += [m["ade"][:, e].double() * w, m["fde"][:, e].double() * w, onehot[:, e] * w]
+            cols += [masked(m["ade"][:, e]), masked(m["fde"][:, e]), onehot[:, e] * w]
         self._val_sums += torch.stack(cols, dim=1).sum(dim=0)
 
     def on_validation_epoch_end(self) -> None:

@@ -63,7 +63,8 @@ class UrbanGridParams:
 
 
 def build_urban_grid(params: UrbanGridParams, rng: np.random.Generator) -> RoadNetwork:
-    """A jittered grid of signalised 4-way junctions (see docs/synthetic.md)."""
+    """A jittered grid of signalised junctions, 4-way unless the parameters ask for skewed or
+    diagonal streets (see docs/synthetic.md)."""
     p = params
     grid = _layout(p, rng)
     bike_w = p.bike_lane_width_m if p.bike_lanes else 0.0

@@ -1,0 +1,100 @@
+"""The development protocol of the routing design (issue "APE that wins out of distribution").
+
+Designs and defaults are chosen here, on development shifts only — never on the reported
+``urban`` ↔ ``highway`` table or real data: train on ``synthetic:urban`` (scenario seeds 100+,
+disjoint from the reported runs' seeds 0-2), test in distribution on its held-out split and
+zero-shot on ``urban_lht``, ``arterial``, ``stopgo``, ``junction`` and ``noisy``
+(``docs/synthetic.md``). Each variant runs through ``apekit bench`` (the same training path a
+user gets) at the ``--quick`` sizes over ``--seeds``; the script prints, per variant and test
+domain, the mean per-sample minADE_K of the deep expert, constant velocity, each APE row and
+the oracle, and a summary: mean regret of each APE row against the best single expert.
+
+    python benchmarks/dev_protocol.py --seeds 100,101 --out dev-protocol.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any, Dict, List
+
+import numpy as np
+
+from apekit.bench.config import BenchConfig
+from apekit.bench.runner import run_bench
+
+DEV_TARGETS = ("urban_lht", "arterial", "stopgo", "junction", "noisy")
+VARIANTS: Dict[str, Dict[str, Any]] = {
+    "paper (uniform pairs, 1 update/step)": {"router_config": {"pair_weighting": "uniform"},
+                                             "training": {"router_updates_per_step": 1}},
+    "regret pairs, 1 update/step": {"router_config": {"pair_weighting": "regret"},
+                                    "training": {"router_updates_per_step": 1}},
+    "uniform pairs, 8 updates/step": {"router_config": {"pair_weighting": "uniform"},
+                                      "training": {"router_updates_per_step": 8}},
+    "regret pairs, 8 updates/step": {"router_config": {"pair_weighting": "regret"},
+                                     "training": {"router_updates_per_step": 8}},
+}
+
+
+def summarise(result) -> List[Dict[str, Any]]:
+    """Per test domain and router: mean per-sample minADE_K of deep, rule, APE, oracle (all seeds)."""
+    out = []
+    for direction in [result.directions[-1]]:
+        for (deep, test), data in direction.collected.items():
+            ok = np.isfinite(data.min_ade).all(axis=1)
+            ade = data.min_ade[ok]
+            rows = np.arange(ade.shape[0])
+            entry = {"test": test, "n": int(ok.sum()), "deep": float(ade[:, 0].mean()),
+                     "rule": float(ade[:, -1].mean()), "oracle": float(ade.min(axis=1).mean())}
+            for router, choice in data.choices.items():
+                if router != "oracle":
+                    entry[router] = float(ade[rows, choice[ok]].mean())
+            out.append(entry)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", default="100,101")
+    ap.add_argument("--scenarios", type=int, default=40, help="scenarios per zero-shot development domain")
+    ap.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    ap.add_argument("--support", default="knn,kin", help="novelty scores of the support-aware rows")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    report: Dict[str, Any] = {}
+    for name in args.variants:
+        per_seed = []
+        t0 = time.perf_counter()
+        for seed in seeds:
+            base = BenchConfig.quick()
+            tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS]
+            support = [s for s in args.support.split(",") if s]
+            cfg = base.replace(train=f"synthetic:urban?n={base.synthetic_scenarios}&seed={seed}", test=tests,
+                               routers=["learned"] + (["bootstrap"] if "bs" in support else []), support=support,
+                               seed=seed, **VARIANTS[name])
+            per_seed.append(summarise(run_bench(cfg, progress=False)))
+        merged = []
+        for i, entry in enumerate(per_seed[0]):
+            keys = [k for k in entry if k not in ("test", "n")]
+            merged.append({"test": entry["test"], "n": sum(p[i]["n"] for p in per_seed),
+                           **{k: float(np.mean([p[i][k] for p in per_seed])) for k in keys}})
+        report[name] = {"seconds": round(time.perf_counter() - t0, 1), "per_test": merged, "per_seed": per_seed}
+        print(f"== {name}  ({report[name]['seconds']} s, seeds {seeds}; mean per-sample minADE_K, m)")
+        routers = [k for k in merged[0] if k not in ("test", "n", "deep", "rule", "oracle")]
+        print("test".ljust(10) + "".join(c.rjust(12) for c in ["n", "deep", "rule", *routers, "oracle"]))
+        for m in merged:
+            print(m["test"].ljust(10) + f"{m['n']:12d}" + "".join(f"{m[c]:12.3f}" for c in ["deep", "rule", *routers, "oracle"]))
+        for r in routers:
+            regret = [m[r] - min(m["deep"], m["rule"]) for m in merged]
+            wins = sum(x <= 1e-9 for x in regret)
+            print(f"  {r}: mean regret vs best single {np.mean(regret):+.3f} m; ≤ best single on {wins}/{len(regret)} sets")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
