@@ -49,7 +49,7 @@ from typing import Any, Iterable, List, Mapping, Optional, Sequence, Union
 import torch
 from torch import nn
 
-from apekit.data.layout import expert_past_len
+from apekit.data.geometry import expert_past_len
 from apekit.errors import InvalidValueError, MissingFieldError, NotFittedError
 from apekit.hookspecs import hookimpl
 from apekit.interfaces import Expert, Prediction, SceneFeatures

@@ -9,7 +9,7 @@ still begins at ``t + dt``. The step length ``dt`` is the batch's (:func:`apekit
 a batch without a ``dt_s`` key uses the expert's ``dt_s`` (default 0.1 s).
 
 Construction: ``future_len``, ``num_modes``, ``dt_s``, ``hypotheses`` and optionally
-``geometry`` (an :class:`apekit.data.layout.BatchGeometry` or its dict): it sets ``future_len``
+``geometry`` (an :class:`apekit.data.geometry.BatchGeometry` or its dict): it sets ``future_len``
 and ``dt_s`` (an explicit keyword that contradicts it raises ``ValueError``) and is kept in
 ``get_config()`` as plain numbers.
 
@@ -35,7 +35,8 @@ from typing import Any, Dict, Mapping, Optional, Union
 
 import torch
 
-from apekit.data.layout import DEFAULT_DT_S, BatchGeometry, agent_columns_of, apply_geometry, centre_state, dt_s
+from apekit.data.layout import DEFAULT_DT_S, agent_columns_of, centre_state, dt_s
+from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.hookspecs import hookimpl
 from apekit.interfaces import Prediction, RuleExpert
 from apekit.typing import Batch

@@ -92,7 +92,7 @@ class LearnedRouter(Router):
     def __init__(self, *, embedding_dim: int, future_len: int, num_modes: int = 6, num_experts: int = 2,
                  width: int = 256, num_traj_points: int = 16, use_expert_embedding: bool = True,
                  compare_candidates: bool = False, objective: str = "bradley_terry",
-                 pair_weighting: str = "regret") -> None:
+                 pair_weighting: str = "uniform") -> None:
         super().__init__()
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")

@@ -28,7 +28,7 @@ def add_ablate_command(sub) -> None:
                                    "default synthetic urban → highway), then write the curve as CSV and PNG.")
     p.add_argument("kind", choices=("ood-mix", "horizon"))
     _add_run_args(p)
-    p.set_defaults(func=run_ablate_command, router="learned", both_ways=False)
+    p.set_defaults(func=run_ablate_command, router="learned,bootstrap", both_ways=False)
 
 
 def add_viz_command(sub) -> None:
@@ -109,6 +109,15 @@ def run_bench_command(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The default APE's router, in order of preference (``benchmarks/dev_protocol.py`` chose it).
+DEFAULT_ROUTERS = ("learned+bs", "learned+net", "learned")
+
+
+def default_router(data) -> str:
+    """The first of :data:`DEFAULT_ROUTERS` that ``data`` (a Collected) holds choices of."""
+    return next(r for r in DEFAULT_ROUTERS if r in data.choices)
+
+
 def run_ablate_command(args: argparse.Namespace) -> int:
     import csv
     from pathlib import Path
@@ -126,12 +135,13 @@ def run_ablate_command(args: argparse.Namespace) -> int:
     for deep in direction.apes:
         tests = [t for (d, t) in direction.collected if d == deep]
         source, target = direction.source, next(t for t in tests if t != direction.source)
+        router = default_router(direction.collected[(deep, source)])
         if args.kind == "ood-mix":
             rows = ood_mix_curve(direction.collected[(deep, source)], direction.collected[(deep, target)],
-                                 router="learned", deep=deep, seed=cfg.seed)
+                                 router=router, deep=deep, seed=cfg.seed)
             x, xlabel = "ood_share", f"share of OOD ({target}) samples in the test set"
         else:
-            rows = horizon_curve(direction.collected[(deep, target)], router="learned", deep=deep)
+            rows = horizon_curve(direction.collected[(deep, target)], router=router, deep=deep)
             x, xlabel = "horizon_steps", f"prediction horizon (steps of {direction.collected[(deep, target)].dt_s} s)"
         stem = out / f"{args.kind}-{deep}-{source}-to-{target}"
         with open(f"{stem}.csv", "w", newline="") as f:
@@ -139,7 +149,7 @@ def run_ablate_command(args: argparse.Namespace) -> int:
             w.writeheader()
             w.writerows(rows)
         plot_curve(rows, x, ["gain_minADE", "gain_minFDE"], f"{stem}.png",
-                   title=f"APE ({deep}) vs {deep}: trained on {source}, OOD {target}", xlabel=xlabel)
+                   title=f"APE ({deep}, {router}) vs {deep}: trained on {source}, OOD {target}", xlabel=xlabel)
         for r in rows:
             print("  ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
         print(f"wrote {stem}.csv and {stem}.png")

@@ -3,9 +3,10 @@ any field).
 
 Defaults are the embedded run: the synthetic ``urban`` and ``highway`` domains both ways, the
 ``small`` builder preset (11 past / 80 future steps at 10 Hz: the paper's 8 s horizon) and the
-``small`` expert variants, sized to finish in about 10 minutes on 2 CPU cores. ``quick`` shrinks
-data and epochs to finish in about 2 minutes. These sizes are compute budgets, fixed before any
-result was seen; nothing is tuned on the out-of-distribution test domain.
+``small`` expert variants; 250 scenarios per domain split 45/10/45 by scenario so that each
+in-distribution test split holds ≥ 500 samples (zero-shot domains are scored on all samples).
+``quick`` shrinks data and epochs (about 1 minute on 2 CPU cores). Sizes are compute budgets;
+nothing is tuned on the reported domains (``benchmarks/dev_protocol.py``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,10 @@ class BenchConfig:
         experts: registry names; deep ones are trained, rule ones are not.
         routers: ``learned`` and/or ``bootstrap`` (the oracle is always reported).
         support: novelty scores of the support-aware learned-router rows (``knn``, ``kin``,
-            ``bs``; :mod:`apekit.routing.novelty`); each is one ``APE (<deep>, learned+<name>)`` row.
+            ``net``, ``bs``; :mod:`apekit.routing.novelty`); each is one
+            ``APE (<deep>, learned+<name>)`` row. ``learned+bs`` is the default APE (chosen on the
+            development shifts of ``benchmarks/dev_protocol.py``; ``learned+net`` is the best
+            single-model one).
         support_quantile: their threshold, a quantile of the score on the source's validation split.
         train: training source (any path/spec the data layer reads); None = embedded default.
         test: test sources evaluated zero-shot.
@@ -51,15 +55,15 @@ class BenchConfig:
 
     experts: Tuple[str, ...] = ("mtr", "constvel")
     routers: Tuple[str, ...] = ("learned", "bootstrap")
-    support: Tuple[str, ...] = ("knn", "kin", "bs")
+    support: Tuple[str, ...] = ("knn", "kin", "net", "bs")
     support_quantile: float = 0.95
     train: Optional[str] = None
     test: Tuple[str, ...] = ()
     both_ways: bool = False
     builder_preset: str = "small"
-    synthetic_scenarios: int = 120
+    synthetic_scenarios: int = 250
     val_fraction: float = 0.1
-    test_fraction: float = 0.2
+    test_fraction: float = 0.45
     epochs: int = 6
     batch_size: int = 32
     training: TrainingConfig = field(default_factory=lambda: TrainingConfig(lr=1e-3, router_lr=1e-3,
@@ -80,7 +84,7 @@ class BenchConfig:
     @staticmethod
     def quick() -> "BenchConfig":
         """The ``--quick`` sizes (about 2 minutes on 2 cores)."""
-        return BenchConfig(synthetic_scenarios=60, epochs=3, bootstrap_members=2,
+        return BenchConfig(synthetic_scenarios=60, test_fraction=0.2, epochs=3, bootstrap_members=2,
                            expert_config={"mtr": {"variant": "small", "d_model": 32, "num_decoder_layers": 1},
                                           "wayformer": {"variant": "small"}})
 

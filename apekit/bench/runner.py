@@ -26,7 +26,7 @@ from apekit.bench.seeds import aggregate_rows, paired_interval, per_sample_diffe
 from apekit.data.cache_build import load_or_build
 from apekit.data.config import BuilderConfig, builder_config
 from apekit.data.dataset import SampleDataset
-from apekit.data.layout import BatchGeometry
+from apekit.data.geometry import BatchGeometry
 from apekit.routing.ensemble import APE
 from apekit.routing.mixing import mix_candidates
 from apekit.routing.novelty import SupportAwareRouter, make_novelty

@@ -14,7 +14,7 @@ from typing import Union
 import torch
 
 from apekit.data.config import BuilderConfig
-from apekit.data.layout import BATCH_SPEC, BatchGeometry
+from apekit.data.geometry import BATCH_SPEC, BatchGeometry
 from apekit.errors import InvalidValueError
 
 __all__ = ["BATCH_SPEC", "validate_batch"]

@@ -104,20 +104,51 @@ def history_kinematics(batch: Batch) -> torch.Tensor:
     return torch.stack([current, speed.amax(dim=1), mean_acc, yaw, step.sum(1)], dim=1)
 
 
+def net_kinematics(batch: Batch) -> torch.Tensor:
+    """``[B, 2]`` of the centre agent's history, robust to position noise: net speed (m/s,
+    displacement between its first and last valid history positions over the time between
+    them) and net turn rate (rad/s, the angle between the first and the second half of that
+    displacement, over the same time; 0 below 1 m of travel)."""
+    from apekit.data.layout import AgentColumns, dt_s
+
+    d = batch["input_dict"]
+    obj = d["obj_trajs"]
+    cols = AgentColumns.of(obj)
+    B, T = obj.shape[0], obj.shape[2]
+    ar = torch.arange(B, device=obj.device)
+    idx = d["track_index_to_predict"].long().to(obj.device)
+    xy = obj[ar, idx][..., cols.xy]  # [B, T, 2]
+    valid = d["obj_trajs_mask"][ar, idx].bool()
+    steps = torch.arange(T, device=obj.device)
+    first = torch.where(valid, steps, T).amin(dim=1).clamp(max=T - 1)
+    last = torch.where(valid, steps, -1).amax(dim=1).clamp(min=0)
+    mid = torch.where(valid & (steps[None] <= (first + last)[:, None] // 2), steps, -1).amax(dim=1).clamp(min=0)
+    p0, pm, p1 = xy[ar, first], xy[ar, mid], xy[ar, last]
+    elapsed = ((last - first).clamp(min=1) * dt_s(batch).to(obj.device)).float()
+    net = (p1 - p0).norm(dim=-1)
+    a, b = pm - p0, p1 - pm
+    turn = torch.atan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], (a * b).sum(-1)).abs()
+    turn = torch.where((a.norm(dim=-1) > 0.5) & (b.norm(dim=-1) > 0.5), turn, torch.zeros_like(turn))
+    return torch.stack([net / elapsed, turn / elapsed], dim=1)
+
+
 class KinematicRange(NoveltyScore):
-    """``max_j`` over the :func:`history_kinematics` features of how far the sample lies outside
-    the training ``[min, max]`` of feature j, in training standard deviations (0 inside)."""
+    """``max_j`` over the ``features`` (default :func:`history_kinematics`; ``net``:
+    :func:`net_kinematics`) of how far the sample lies outside the training ``[min, max]`` of
+    feature j, in training standard deviations (0 inside)."""
 
     name = "kin"
 
-    def __init__(self) -> None:
+    def __init__(self, features=history_kinematics, name: str = "kin") -> None:
+        self.features = features
+        self.name = name
         self.low: Optional[torch.Tensor] = None
         self.high: Optional[torch.Tensor] = None
         self.scale: Optional[torch.Tensor] = None
 
     @torch.no_grad()
     def fit(self, encoder, batches: Iterable[Batch]) -> "KinematicRange":
-        ref = torch.cat([history_kinematics(b).float().cpu() for b in batches])
+        ref = torch.cat([self.features(b).float().cpu() for b in batches])
         self.low, self.high = ref.amin(0), ref.amax(0)
         self.scale = ref.std(0).clamp(min=1e-3)
         return self
@@ -126,7 +157,7 @@ class KinematicRange(NoveltyScore):
     def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
         if self.low is None:
             raise RuntimeError("KinematicRange.score before fit")
-        x = history_kinematics(batch).float().cpu()
+        x = self.features(batch).float().cpu()
         outside = torch.maximum(x - self.high, self.low - x).clamp(min=0.0) / self.scale
         return outside.amax(dim=1)
 
@@ -195,7 +226,7 @@ class SupportAwareRouter(Router):
 
 
 #: The novelty families by name (``make_novelty``).
-NOVELTY_SCORES = ("knn", "kin", "bs")
+NOVELTY_SCORES = ("knn", "kin", "net", "bs")
 
 
 def make_novelty(name: str, bootstrap_router=None) -> NoveltyScore:
@@ -204,6 +235,8 @@ def make_novelty(name: str, bootstrap_router=None) -> NoveltyScore:
         return EmbeddingKNN()
     if name == "kin":
         return KinematicRange()
+    if name == "net":
+        return KinematicRange(net_kinematics, name="net")
     if name == "bs":
         if bootstrap_router is None:
             raise ValueError("novelty 'bs' needs a bootstrap router (its members' disagreement)")

@@ -7,7 +7,8 @@ from typing import Any, Dict, Optional
 import numpy as np
 import torch
 
-from apekit.data.layout import DEFAULT_DT_S, FUTURE, MAP, WORLD, BatchGeometry, agent_columns
+from apekit.data.layout import DEFAULT_DT_S, FUTURE, MAP, WORLD, agent_columns
+from apekit.data.geometry import BatchGeometry
 from apekit.data.schema import MapFeatureType
 from apekit.typing import Batch
 
@@ -26,9 +27,9 @@ def random_batch(
 ) -> Batch:
     """A batch of random but well-formed samples (centre agent at index 0, moving along +x).
 
-    Shapes follow ``../shared/specs/unitraj-batch.md`` (:data:`apekit.data.layout.BATCH_SPEC`):
+    Shapes follow ``../shared/specs/unitraj-batch.md`` (:data:`apekit.data.geometry.BATCH_SPEC`):
     ``obj_trajs`` ``[B, N, T, 18 + T]``, ``map_polylines`` ``[B, R, P, 29]``, ``center_gt_trajs``
-    ``[B, F, 4]`` and so on. ``geometry`` (a :class:`~apekit.data.layout.BatchGeometry`), when
+    ``[B, F, 4]`` and so on. ``geometry`` (a :class:`~apekit.data.geometry.BatchGeometry`), when
     given, sets N, T, F, R, P and the step length instead of the keywords (default step 0.1 s).
     """
     rng = np.random.default_rng(seed)

@@ -14,7 +14,8 @@ from typing import Callable, Dict, List
 
 import torch
 
-from apekit.data.layout import WORLD, expert_past_len
+from apekit.data.layout import WORLD
+from apekit.data.geometry import expert_past_len
 from apekit.interfaces import DeepExpert, Expert, Prediction
 from apekit.testing.batches import random_batch
 

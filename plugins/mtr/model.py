@@ -33,7 +33,7 @@ geometry                  none (apekit: the BatchGeometry it was built for, or N
 variant                   none (the preset the rest was resolved from)                 small  paper
 ========================  ===========================================================  =====  =====
 
-Geometry: ``create_mtr(..., geometry=BatchGeometry)`` (:class:`apekit.data.layout.BatchGeometry`,
+Geometry: ``create_mtr(..., geometry=BatchGeometry)`` (:class:`apekit.data.geometry.BatchGeometry`,
 e.g. ``BatchGeometry.from_builder(builder_config)``) sets ``num_input_attr_agent`` (18 + past_len),
 ``num_input_attr_map`` (29) and ``future_len`` from the batches' geometry; those keywords may
 still be given explicitly (without a geometry, or agreeing with it: a contradiction raises
@@ -80,7 +80,8 @@ from typing import Any, Dict, Iterable, Mapping, Optional, Union
 import numpy as np
 import torch
 
-from apekit.data.layout import DEFAULT_DT_S, BatchGeometry, apply_geometry
+from apekit.data.layout import DEFAULT_DT_S
+from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
 from apekit.typing import Batch
@@ -148,7 +149,7 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
     """The full, validated, JSON-able configuration of ``variant`` with ``overrides`` applied.
 
     ``num_modes`` is accepted as an alias of ``num_motion_modes`` and both are in the result.
-    ``geometry`` (a :class:`~apekit.data.layout.BatchGeometry`, its dict or None) sets
+    ``geometry`` (a :class:`~apekit.data.geometry.BatchGeometry`, its dict or None) sets
     ``num_input_attr_agent``, ``num_input_attr_map`` and ``future_len`` (module docstring) and is
     stored as a dict of plain numbers.
 
@@ -281,7 +282,7 @@ class MTRExpert(DeepExpert):
 
     @property
     def geometry(self) -> Optional[BatchGeometry]:
-        """The :class:`~apekit.data.layout.BatchGeometry` it was built for (None if not given)."""
+        """The :class:`~apekit.data.geometry.BatchGeometry` it was built for (None if not given)."""
         return BatchGeometry.coerce(self.config.get("geometry"))
 
     # ------------------------------------------------------------------ intention points

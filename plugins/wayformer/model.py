@@ -76,7 +76,7 @@ key                        UniTraj
 ``variant``                — (apekit: ``small``, ``paper`` or ``unitraj``)
 =========================  ============================================================
 
-Geometry: ``create_wayformer(..., geometry=BatchGeometry)`` (:class:`apekit.data.layout.BatchGeometry`,
+Geometry: ``create_wayformer(..., geometry=BatchGeometry)`` (:class:`apekit.data.geometry.BatchGeometry`,
 e.g. ``BatchGeometry.from_builder(builder_config)``) sets ``past_len``, ``max_num_agents``,
 ``max_num_roads``, ``max_points_per_lane`` (P), ``num_map_feature`` (29) and ``future_len``; those
 keywords may still be given explicitly (without a geometry, or agreeing with it: a contradiction
@@ -96,13 +96,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.data.layout import (
     AGENT_STATIC_DIM,
     FUTURE,
-    BatchGeometry,
     agent_columns_of,
     agent_feature_dim,
-    apply_geometry,
     centre_state,
     dt_s,
 )
@@ -188,7 +187,7 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
     """The full, validated configuration of a variant with ``overrides`` applied.
 
     ``d_model`` is accepted as an alias of ``hidden_size`` (both end up in the result).
-    ``geometry`` (a :class:`~apekit.data.layout.BatchGeometry`, its dict or None) sets the
+    ``geometry`` (a :class:`~apekit.data.geometry.BatchGeometry`, its dict or None) sets the
     batch-dependent sizes (module docstring) and is stored as a dict of plain numbers.
 
     Raises:
@@ -329,7 +328,7 @@ class WayformerExpert(DeepExpert):
 
     @property
     def geometry(self) -> Optional[BatchGeometry]:
-        """The :class:`~apekit.data.layout.BatchGeometry` it was built for (None if not given)."""
+        """The :class:`~apekit.data.geometry.BatchGeometry` it was built for (None if not given)."""
         return BatchGeometry.coerce(self.config.get("geometry"))
 
     # ------------------------------------------------------------------ inputs

@@ -10,23 +10,20 @@ import torch
 
 from apekit.data.batch import validate_batch
 from apekit.data.config import builder_config
+from apekit.data.geometry import BATCH_SPEC, BatchGeometry, apply_geometry, expert_past_len
 from apekit.data.layout import (
     AGENT_STATIC_DIM,
-    BATCH_SPEC,
     DEFAULT_DT_S,
     FUTURE,
     MAP,
     WORLD,
     XY,
     AgentColumns,
-    BatchGeometry,
     agent_columns,
     agent_columns_of,
     agent_feature_dim,
-    apply_geometry,
     centre_state,
     dt_s,
-    expert_past_len,
     ground_truth,
     past_len_from_agent_feature_dim,
 )

@@ -36,7 +36,7 @@ def test_every_expert_takes_the_batch_geometry(name):
     """``create_expert(name, geometry=BatchGeometry.from_builder(builder))`` (what the bench calls)
     builds every registered expert for that geometry; the geometry survives its config."""
     from apekit.data.config import builder_config
-    from apekit.data.layout import BatchGeometry, expert_past_len
+    from apekit.data.geometry import BatchGeometry, expert_past_len
     from apekit.testing.batches import random_batch
 
     torch.set_num_threads(1)

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import apekit
-from apekit.data.layout import BatchGeometry, agent_columns
+from apekit.data.layout import agent_columns
+from apekit.data.geometry import BatchGeometry
 from apekit.testing import random_batch
 
 C = agent_columns(11)  # the obj_trajs columns of these tests' T = 11

@@ -488,7 +488,7 @@ def test_fit_data_priors_without_endpoints_raises():
 
 def test_geometry_sets_sizes_and_round_trips():
     from apekit.data.config import builder_config
-    from apekit.data.layout import BatchGeometry
+    from apekit.data.geometry import BatchGeometry
 
     g = BatchGeometry(past_len=7, future_len=F_TEST, max_num_agents=5, max_num_roads=7, num_points_per_polyline=6)
     m = tiny(geometry=g)

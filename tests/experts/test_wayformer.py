@@ -409,7 +409,7 @@ def test_mean_is_an_offset_from_the_constant_velocity_rollout():
 
 
 def test_geometry_sets_sizes_and_round_trips():
-    from apekit.data.layout import BatchGeometry
+    from apekit.data.geometry import BatchGeometry
 
     g = BatchGeometry(past_len=9, future_len=12, max_num_agents=6, max_num_roads=8, num_points_per_polyline=10)
     model = tiny(geometry=g, past_len=9, max_num_agents=6, max_num_roads=8, max_points_per_lane=10)

@@ -1,5 +1,6 @@
-"""The learned, oracle and bootstrap routers pass apekit.testing.router_checks, and each check
-catches the defect it is about (a deliberately broken router fails it)."""
+"""Every registered router (``apekit.list_routers()``) passes apekit.testing.router_checks and
+survives the save/load path ``load_ape`` uses; each check catches the defect it is about (a
+deliberately broken router fails it)."""
 
 from __future__ import annotations
 
@@ -7,47 +8,73 @@ import pytest
 import torch
 from torch import nn
 
+import apekit
 from apekit.routing.base import Router
+from apekit.routing.ensemble import APE
+from apekit.routing.persistence import load_ape, save_ape
 from apekit.testing.batches import random_batch
 from apekit.testing.router_checks import ROUTER_CHECKS, check_router, default_context
-from apekit_plugins.bootstrap_router import BootstrapRouter, create_bootstrap_members
-from apekit_plugins.learned_router import LearnedRouter
-from apekit_plugins.oracle_router import OracleRouter
+from apekit_plugins.bootstrap_router import BootstrapRouter
 
 F = 12
 TINY_MTR = dict(variant="small", d_model=32, num_encoder_layers=1, num_decoder_layers=1, num_intention_points=16,
                 future_len=F, num_input_attr_agent=18 + 11)
+#: Construction keywords of the built-in routers at test size; a third-party router is built
+#: with ``apekit.create_router(name)`` and must work without keywords.
+ROUTER_KWARGS = {
+    "learned": dict(embedding_dim=16, future_len=F, num_modes=6, num_experts=3, width=32, num_traj_points=6),
+    "bootstrap": dict(expert="mtr", n=3, **TINY_MTR),
+}
 
 
-def _learned():
+def _make(name: str) -> Router:
     torch.manual_seed(0)
-    return LearnedRouter(embedding_dim=16, future_len=F, num_modes=6, num_experts=3, width=32, num_traj_points=6)
-
-
-def _bootstrap():
-    router = BootstrapRouter(create_bootstrap_members("mtr", n=3, **TINY_MTR))
-    calib = [random_batch(8, past_len=11, future_len=F, seed=s) for s in (100, 101)]
-    return router.fit_threshold(calib)
-
-
-FACTORIES = {"learned": _learned, "oracle": OracleRouter, "bootstrap": _bootstrap}
+    router = apekit.create_router(name, **ROUTER_KWARGS.get(name, {}))
+    if isinstance(router, BootstrapRouter):
+        router.fit_threshold([random_batch(8, past_len=11, future_len=F, seed=s) for s in (100, 101)])
+    return router
 
 
 @pytest.fixture(scope="module")
 def routers():
     torch.set_num_threads(1)
-    return {name: make() for name, make in FACTORIES.items()}
+    return {}
+
+
+def _get(routers, name):
+    if name not in routers:
+        routers[name] = _make(name)
+    return routers[name]
 
 
 @pytest.mark.parametrize("check", list(ROUTER_CHECKS))
-@pytest.mark.parametrize("name", list(FACTORIES))
+@pytest.mark.parametrize("name", apekit.list_routers())
 def test_router_conformance(name, check, routers):
-    router = routers[name]
+    router = _get(routers, name)
     ROUTER_CHECKS[check](router, default_context(router))
 
 
+@pytest.mark.parametrize("name", apekit.list_routers())
+def test_router_round_trips_through_load_ape(name, tmp_path):
+    """An APE with this router, saved by ``save_ape`` and rebuilt by ``load_ape`` (registry names,
+    configurations, ``weights_only``), routes every sample as before."""
+    if name == "bootstrap":
+        pytest.skip("not applicable: the bootstrap router's members are models, saved with save_expert, not by spec")
+    torch.manual_seed(0)
+    mtr = apekit.create_expert("mtr", **TINY_MTR)
+    cv = apekit.create_expert("constvel", future_len=F)
+    kwargs = dict(ROUTER_KWARGS.get(name, {}))
+    if name == "learned":
+        kwargs.update(embedding_dim=mtr.embedding_dim, num_experts=2)
+    ape = APE([mtr, cv], apekit.create_router(name, **kwargs)).eval()
+    batch = random_batch(6, past_len=11, future_len=F, seed=3)
+    before = ape.predict(batch)
+    again = load_ape(save_ape(ape, tmp_path / "ape.pt")).predict(batch)
+    assert torch.equal(before.choice, again.choice) and torch.equal(before.scores, again.scores)
+
+
 def test_check_router_runs_every_check(routers):
-    assert check_router(routers["oracle"]) == list(ROUTER_CHECKS)
+    assert check_router(_get(routers, "oracle")) == list(ROUTER_CHECKS)
 
 
 # ------------------------------------------------------------------ broken routers

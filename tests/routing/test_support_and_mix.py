@@ -82,3 +82,20 @@ def test_aggregate_rows_and_paired_interval():
     assert lo < mean < hi < 0
     mean, lo, hi = paired_interval([rng.normal(0.0, 1.0, 50)])
     assert lo < 0 < hi
+
+
+def test_net_kinematics_shrug_off_position_noise_that_inflates_step_speeds():
+    from apekit.data.layout import AgentColumns
+    from apekit.routing.novelty import net_kinematics
+
+    clean = random_batch(32, past_len=11, future_len=8, seed=4)
+    noisy = random_batch(32, past_len=11, future_len=8, seed=4)
+    d = noisy["input_dict"]
+    cols = AgentColumns.of(d["obj_trajs"])
+    d["obj_trajs"] = d["obj_trajs"].clone()
+    g = torch.Generator().manual_seed(0)
+    d["obj_trajs"][..., cols.xy] += 0.5 * torch.randn(d["obj_trajs"][..., cols.xy].shape, generator=g)
+    net_err = (net_kinematics(noisy)[:, 0] - net_kinematics(clean)[:, 0]).abs().median()
+    path_err = (history_kinematics(noisy)[:, 4] - history_kinematics(clean)[:, 4]).abs().median()
+    assert net_err < 1.0  # m/s: noise of 0.5 m over ~1 s of history
+    assert path_err > 3.0  # m: the summed step lengths pick up the noise at every step
