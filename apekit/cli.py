@@ -1,24 +1,30 @@
 """The ``apekit`` command line.
 
     apekit list                          experts and routers, with the plugin providing each
-    apekit data inspect PATH [--json]    what a source holds, scenario by scenario
+    apekit data inspect PATH [--json] [--deep]
+                                         what a source holds, scenario by scenario; --deep
+                                         also builds every sample into batches as training
+                                         would and checks every float is finite
     apekit data build PATH [...]         build (or refresh) the sample cache of a source
     apekit bench [--experts ..] [...]    the paper's cross-domain table (see apekit bench --help)
     apekit ablate ood-mix|horizon        Perf Gain vs OOD share / vs horizon: CSV + PNG
     apekit viz                           routed predictions over the map, PNG
 
 Errors in the input print one line naming the file and exit with status 2; ``--debug`` shows
-the traceback.
+the traceback. The ``data`` commands print no numpy ``RuntimeWarning`` (overflow, invalid value):
+what they flag shows up as the typed error, or as a non-finite value ``--deep`` refuses.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
-from typing import List, Optional
+import warnings
+from typing import Iterator, List, Optional
 
-from apekit.errors import ApekitError
+from apekit.errors import ApekitError, DataError
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
@@ -84,12 +90,71 @@ def _inspect_rows(path: str, cfg, on_error: str):
     return rows, report
 
 
+def _first_non_finite(value, start: int):
+    """``(sample position, count)`` of the first sample whose ``key`` holds NaN/inf, or None."""
+    import torch
+
+    bad = ~torch.isfinite(value)
+    if not bad.any():
+        return None
+    per_sample = bad.reshape(bad.shape[0], -1).sum(dim=1)
+    i = int(torch.nonzero(per_sample)[0, 0])
+    return start + i, int(bad.sum())
+
+
+def _deep_check(path: str, cfg, on_error: str, batch_size: int = 128) -> dict:
+    """Build the samples of ``path`` as the loader does (``load_or_build`` in a temporary cache,
+    in-process), assemble every sample into batches, and check each batch against the batch
+    spec with every float finite. Raises a :class:`DataError` naming the scenario's file."""
+    import tempfile
+
+    import torch
+
+    from apekit.data.batch import validate_batch
+    from apekit.data.cache_build import load_or_build
+    from apekit.data.dataset import SampleDataset
+    from apekit.data.sources import SkipReport
+    from apekit.errors import InvalidValueError
+
+    report = SkipReport()
+    with tempfile.TemporaryDirectory(prefix="apekit-inspect-") as tmp:
+        store = load_or_build(path, cfg, cache_dir=tmp, rebuild=True, workers=1, on_error=on_error,
+                              report=report, progress=False)
+        ds = SampleDataset(store)
+        batches = 0
+        for start in range(0, len(ds), batch_size):
+            ids = list(range(start, min(len(ds), start + batch_size)))
+            batch = ds.batch(ids)
+            d = batch["input_dict"]
+            for key, value in d.items():
+                if isinstance(value, torch.Tensor) and value.is_floating_point():
+                    found = _first_non_finite(value, start)
+                    if found is not None:
+                        pos, count = found
+                        scene = int(store.arrays["sample_scene"][int(ds.indices[pos])])
+                        raise InvalidValueError(
+                            f"the assembled batch has {count} non-finite value(s) in {key} "
+                            f"(first in sample {pos})",
+                            file=store.sources[scene] or path, record=store.scenario_ids[scene], field=key,
+                        )
+            try:
+                validate_batch(batch, ds.config)
+            except DataError as err:
+                raise err.located(file=path) from None
+            batches += 1
+    return {"samples": len(ds), "batches": batches, "skipped": report.skipped}
+
+
 def _cmd_data_inspect(args: argparse.Namespace) -> int:
     cfg = _builder_config(args)
-    rows, report = _inspect_rows(args.path, cfg, "skip" if args.skip_errors else "raise")
+    on_error = "skip" if args.skip_errors else "raise"
+    rows, report = _inspect_rows(args.path, cfg, on_error)
+    deep = _deep_check(args.path, cfg, on_error) if args.deep else None
     if args.json:
-        print(json.dumps({"path": args.path, "builder": cfg.to_dict(), "scenarios": rows,
-                          "skipped": report.skipped}, indent=2))
+        out = {"path": args.path, "builder": cfg.to_dict(), "scenarios": rows, "skipped": report.skipped}
+        if deep is not None:
+            out["deep"] = {"samples": deep["samples"], "batches": deep["batches"], "finite": True}
+        print(json.dumps(out, indent=2))
         return 0
     for r in rows:
         print(f"{r['scenario_id']}  dataset={r['dataset']}  steps={r['steps']}  dt={r['dt_s']:g}s  "
@@ -99,6 +164,9 @@ def _cmd_data_inspect(args: argparse.Namespace) -> int:
         ttp = r["tracks_to_predict"]
         print(f"  tracks to predict: {', '.join(ttp) if ttp else '(none: eligible agents are used)'}")
     print(f"{len(rows)} scenario(s), {sum(r['samples'] for r in rows)} sample(s) with builder preset {args.preset}")
+    if deep is not None:
+        print(f"deep check: {deep['samples']} sample(s) assembled into {deep['batches']} batch(es) as "
+              "training would; batch spec and finite floats ok")
     if len(report):
         print(report.summary())
     return 0
@@ -143,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
                                          "by type, tracks to predict, samples the builder makes")
     p.add_argument("path", help="ScenarioNet dir/pickle, WOMD TFRecord (or dir), AV2 scenario dir, or synthetic:<preset>?n=..")
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--deep", action="store_true",
+                   help="also build the samples and assemble them into batches as training would, and "
+                        "check the batch spec and that every float is finite (ok then means the loader "
+                        "will not fail on this input)")
     _add_builder_args(p)
     p.set_defaults(func=_cmd_data_inspect)
 
@@ -160,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _bench(sub) -> None:
-    from apekit.bench.cli import add_ablate_command, add_bench_command, add_viz_command
+    from apekit.bench.commands import add_ablate_command, add_bench_command, add_viz_command
 
     add_bench_command(sub)
     add_ablate_command(sub)
@@ -171,20 +243,51 @@ def _bench(sub) -> None:
 _extra_commands: List = [_bench]
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _input_paths(args: argparse.Namespace) -> List[str]:
+    if getattr(args, "path", None):
+        return [args.path]
+    return [str(p) for p in getattr(args, "paths", None) or []]
+
+
+@contextlib.contextmanager
+def _quiet_numerics(args: argparse.Namespace) -> Iterator[None]:
+    """``data`` commands: no numpy RuntimeWarning on the terminal (``--debug`` shows them)."""
+    with warnings.catch_warnings():
+        if not args.debug and getattr(args, "command", None) == "data":
+            warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    paths = _input_paths(args)
     try:
-        return int(args.func(args) or 0)
+        with _quiet_numerics(args):
+            return int(args.func(args) or 0)
     except ApekitError as err:
         if args.debug:
             raise
-        print(f"apekit: error: {err}", file=sys.stderr)
+        if isinstance(err, DataError) and err.file is None and len(paths) == 1:
+            err = err.located(file=paths[0])
+        print(f"apekit: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except (OSError, ValueError) as err:
         if args.debug:
             raise
-        print(f"apekit: error: {type(err).__name__}: {err}", file=sys.stderr)
+        where = f"{paths[0]}: " if len(paths) == 1 else ""
+        print(f"apekit: error: {where}{type(err).__name__}: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except Exception as err:  # noqa: BLE001 - the data commands' one-line boundary
+        if args.debug or getattr(args, "command", None) != "data":
+            raise
+        where = f"{paths[0]}: " if len(paths) == 1 else ""
+        print(f"apekit: error: {where}cannot read ({type(err).__name__}: {_one_line(err)}; "
+              "--debug shows the traceback)", file=sys.stderr)
         return 2
 
 

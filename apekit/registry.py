@@ -1,21 +1,12 @@
 """The registry of experts and routers, filled by plugins through entry points.
 
-timm-style look-ups over a pluggy-loaded registry:
-
-- :func:`create_expert` / :func:`list_experts` / :func:`is_expert`
-- :func:`create_router` / :func:`list_routers` / :func:`is_router`
-- :func:`registry_entries` (what ``apekit list`` prints), :func:`plugin_errors`
-
-Plugins are modules in the ``apekit`` entry-point group; the built-ins in ``plugins/`` are
-listed in apekit's own ``pyproject.toml`` exactly as a third party lists theirs. Loading is lazy
-(first look-up), so ``import apekit`` never imports a plugin. A plugin that fails to import or
-whose hook raises is left out and recorded (its error names the plugin and its distribution,
-see :func:`plugin_errors`); it never breaks apekit. Two plugins registering one name raise
-:class:`~apekit.errors.PluginError` naming both.
-
-Environment:
-    ``APEKIT_DISABLE_PLUGIN_AUTOLOAD=1``: load only apekit's own built-in plugins.
-    ``APEKIT_BLOCK_PLUGINS=a,b``: skip the entry points named ``a`` and ``b``.
+timm-style look-ups over a pluggy-loaded registry: :func:`create_expert` / :func:`list_experts`
+/ :func:`is_expert`, :func:`create_router` / :func:`list_routers` / :func:`is_router`,
+:func:`registry_entries` (what ``apekit list`` prints) and :func:`plugin_errors`. Plugins are
+modules in the ``apekit`` entry-point group, loaded lazily at the first look-up; one that fails
+is left out and recorded, and a duplicate name raises :class:`~apekit.errors.PluginError`.
+``APEKIT_DISABLE_PLUGIN_AUTOLOAD=1`` loads only the built-ins; ``APEKIT_BLOCK_PLUGINS=a,b``
+skips entry points by name. Details: ``docs/plugins.md``.
 """
 
 from __future__ import annotations

@@ -1,25 +1,12 @@
 """``apekit.wrap(model)``: attach a router head to *any* forecasting model's encoder.
 
-The model stays the user's: its forward, loss and optimiser are untouched. ``wrap`` registers a
-forward hook on the model's encoder (a named submodule, or the module itself) that captures the
-scene embedding, adds rule experts (default: constant velocity) and a learned router, and
-returns a :class:`WrappedAPE` whose
-
-- ``forward(batch)`` runs the model once and returns :class:`WrapOutput`: the model's own raw
-  output (for the user's loss), the routed prediction, choices and scores;
-- ``update_router(batch, output)`` is Algorithm 1's router step, the very
-  :class:`~apekit.routing.concurrent.RouterTrainer` step ``fit_ape`` and ``apekit bench`` run
-  (same :class:`~apekit.routing.config.TrainingConfig`). Call it after the model's own
-  optimiser step, from a plain loop or inside a LightningModule's ``training_step``.
-
-Outputs recognised without glue code: an apekit :class:`~apekit.interfaces.Prediction`;
-UniTraj's convention — a dict with ``predicted_probability`` ``[B, K]`` and
-``predicted_trajectory`` ``[B, K, F, >=2]`` — or UniTraj's ``(output_dict, loss)`` tuple;
-anything else through ``output_fn(output) -> Prediction``.
-
-Scene features: the hooked module's output, reduced to ``[B, D]`` by ``feature_fn(output, batch)``;
-the default takes a ``[B, D]`` tensor as it is, and for ``[B, S, D]`` the centre agent's token
-(``track_index_to_predict``) when S is the number of agents, else the mean over S.
+The model stays the user's (forward, loss and optimiser untouched). A forward hook on its
+encoder captures the scene embedding (reduced to ``[B, D]``); rule experts (default: constant
+velocity) and a learned router are added. :class:`WrappedAPE`'s ``forward(batch)`` returns a
+:class:`WrapOutput`, ``update_router(batch, output)`` is Algorithm 1's router step. Model
+outputs: an apekit :class:`~apekit.interfaces.Prediction`, UniTraj's dict
+(``predicted_trajectory`` ``[B, K, F, >=2]``, ``predicted_probability`` ``[B, K]``) or
+``output_fn``. Details: ``docs/routing.md`` (``apekit.wrap``).
 """
 
 from __future__ import annotations
@@ -190,7 +177,7 @@ def wrap(model: nn.Module, encoder: Union[str, nn.Module, None] = None, *,
             module); None hooks the model itself (then ``feature_fn`` must find the embedding).
         rule_experts: rule experts by registry name (built with ``future_len``) or instances.
         future_len: F of the model's output (default: read from its first prediction).
-        feature_fn, output_fn: see the module docstring.
+        feature_fn, output_fn: see ``docs/routing.md`` (``apekit.wrap``).
         name: the model's name in candidates (default: its class name).
         **kwargs: ``router``, ``router_kwargs``, ``config`` (a
             :class:`~apekit.routing.config.TrainingConfig`), ``buffer`` for :class:`WrappedAPE`.

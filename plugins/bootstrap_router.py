@@ -1,43 +1,11 @@
 """The bootstrapped-variance router (plugin ``bootstrap``), the APE paper's "APE (MTR-bs)" ablation.
 
-N deep experts of one architecture (default N = 3), randomly initialised with different seeds
-and trained on the same data, estimate epistemic uncertainty by how much their predictions
-disagree. Where the disagreement is above a threshold calibrated on in-distribution
-validation data, the sample is routed to the rule expert; elsewhere to the deep expert.
-
-The statistic (:func:`prediction_variance`), per sample, in m²::
-
-    v = 1/F · Σ_t  tr Cov_n[ μ_n(t) ]  =  1/F · Σ_t  1/N · Σ_n ‖μ_n(t) − μ̄(t)‖²
-                                        =  1/F · Σ_t  1/(2N²) · Σ_n Σ_m ‖μ_n(t) − μ_m(t)‖²
-
-where ``μ_n(t)`` ``[2]`` is member n's summary position at future step t and ``μ̄(t)`` the mean
-over the N members (population covariance, 1/N, so N identical members give exactly 0). It
-uses every predicted step t = 1..F: the ground-truth validity mask is the future, which a
-deployable router must not read.
-
-The summary position (``statistic=``):
-
-- ``"mixture_mean"`` (default): the probability-weighted mean of the member's K modes, i.e. the
-  mean of its predicted mixture. It is a smooth function of the member's output and does not
-  depend on how the member orders or selects its modes, so two members that predict the same
-  multi-modal distribution agree even when their mode probabilities are nearly tied.
-- ``"top_mode"``: the member's most probable mode. Cheaper to interpret, but it jumps between
-  modes when two modes are almost equally probable, which inflates the statistic on samples
-  where the members in fact agree; kept for comparison.
-
-Threshold: :meth:`BootstrapRouter.fit_threshold` sets ``threshold_`` to the ``quantile``
-(default 0.9, linear interpolation) of the statistic over the calibration samples, so about
-10% of in-distribution samples go to the rule expert. Routing uses ``v > threshold_`` (strict).
-
-Candidates: APE orders deep experts first and rule experts after, so the deep expert is
-candidate 0 and the rule expert the *last* candidate; with E > 2 the middle candidates are
-never chosen. The router ignores the candidates' trajectories: its decision depends only on the
-members' predictions on the batch, which it runs itself (eval mode, no gradient), caching the
-result of the last batch (see :meth:`BootstrapRouter.variance`).
-
-Training the members is the caller's job (they are ordinary deep experts, e.g. built by
-:func:`create_bootstrap_members`); the router is not ``trainable``, so APE's concurrent loop
-skips it. A natural set-up is ``APE([members[0], constvel], BootstrapRouter(members))``.
+N deep experts of one architecture (default N = 3, different seeds) disagree where epistemic
+uncertainty is high: :func:`prediction_variance` (per sample, m²) is the mean over the F future
+steps of the trace of the members' covariance of their summary positions ``[2]``. Above
+``threshold_`` (:meth:`BootstrapRouter.fit_threshold`, a quantile on in-distribution data) a
+sample goes to the rule expert (the last candidate), else to the deep expert (candidate 0).
+Details: ``docs/routing.md`` (The bootstrapped-variance router).
 """
 
 from __future__ import annotations
@@ -119,7 +87,7 @@ class BootstrapRouter(Router):
 
     Args:
         members: N ≥ 2 deep experts (``nn.Module`` experts with ``predict``) of one horizon F.
-        statistic: the summary position, ``"mixture_mean"`` or ``"top_mode"`` (module docstring).
+        statistic: the summary position, ``"mixture_mean"`` or ``"top_mode"`` (``docs/routing.md``).
         quantile: default calibration quantile of :meth:`fit_threshold`.
         cache: reuse the statistic when asked again about the same, unmodified batch with
             unmodified members.

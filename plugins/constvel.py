@@ -1,32 +1,12 @@
 """Rule experts: constant velocity (the APE paper's rule expert), constant acceleration and
 constant turn rate. Plugin names ``constvel``, ``constacc``, ``constturn``.
 
-All three start from the centre agent's *last valid observed* state in the batch
-(:func:`apekit.data.layout.centre_state`: ``obj_trajs`` at ``track_index_to_predict``,
-centre-agent frame): position, velocity, heading and acceleration. If the last valid step is
-``g`` steps before the current one, the extrapolation starts ``g`` steps earlier so the output
-still begins at ``t + dt``. The step length ``dt`` is the batch's (:func:`apekit.data.layout.dt_s`);
-a batch without a ``dt_s`` key uses the expert's ``dt_s`` (default 0.1 s).
-
-Construction: ``future_len``, ``num_modes``, ``dt_s``, ``hypotheses`` and optionally
-``geometry`` (an :class:`apekit.data.geometry.BatchGeometry` or its dict): it sets ``future_len``
-and ``dt_s`` (an explicit keyword that contradicts it raises ``ValueError``) and is kept in
-``get_config()`` as plain numbers.
-
-Closed forms, vectorised over the batch, ``t_k = (k + g) · dt``, ``k = 1..F``:
-
-- constant velocity: ``x(t) = x_0 + v_0 t`` (the paper's ``x_{t+1} = x_t + v_t dt``);
-- constant acceleration: ``x(t) = x_0 + v_0 t + ½ a_0 t²``, with the speed along the
-  direction of travel clamped at zero (a braking vehicle stops; it does not reverse);
-- constant turn rate and velocity (CTRV): speed ``s`` and yaw rate ``ω`` (heading change over
-  the last ``yaw_rate_window_steps`` valid steps) held: ``x(t) = x_0 + s/ω (sin(θ_0+ωt) − sin θ_0)``,
-  ``y(t) = y_0 − s/ω (cos(θ_0+ωt) − cos θ_0)``; straight line when ``|ω| < 1e-4``.
-
-Modes: ``hypotheses="replicate"`` (default) repeats the single trajectory ``num_modes`` times
-with probability ``1`` on the first mode and ``0`` on the copies (so copies never count as
-extra confident false positives in mAP). ``hypotheses="speed_yaw"`` draws ``num_modes``
-documented hypotheses from :data:`SPEED_YAW_HYPOTHESES` (speed factor, yaw rate in rad/s)
-with the listed prior probabilities renormalised over the first ``num_modes``.
+All three extrapolate the centre agent's *last valid observed* state
+(:func:`apekit.data.layout.centre_state`, centre-agent frame, metres) in closed form over
+``future_len`` steps of the batch's ``dt_s`` (the expert's, default 0.1 s, when the batch has
+none), so the output ``[B, K, F, 2]`` begins at ``t + dt``. ``geometry`` sets ``future_len``
+and ``dt_s``. Modes: ``hypotheses="replicate"`` (default; probability 1 on the first copy) or
+``"speed_yaw"`` (:data:`SPEED_YAW_HYPOTHESES`). Details: ``docs/experts.md`` (Rule experts).
 """
 
 from __future__ import annotations

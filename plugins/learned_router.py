@@ -1,28 +1,11 @@
 """The learned concurrent router (plugin ``learned``), the APE paper's routing function.
 
-Architecture (``../shared/specs/ape-method.md``): a head on the deep expert's *shared* scene
-encoder — it reads ``SceneFeatures.center`` ``[B, D]`` detached, so its updates never move the
-encoder — with
-
-- a scene projection head: ``D → width`` (2-layer MLP);
-- a candidate encoder: each of a candidate's K modes (``[F, 2]`` trajectory, subsampled to
-  ``num_traj_points`` points, plus its probability) through a per-mode MLP, pooled over modes
-  by max and by probability-weighted sum;
-- optionally a learned embedding of the candidate's slot (which expert proposed it);
-- optionally (``compare_candidates=True``, off by default and not part of the paper's design)
-  each candidate's encoding minus the mean encoding of the *other* candidates, so a score can
-  depend on how a candidate departs from the rest (e.g. from constant velocity, which is
-  accurate in the short term everywhere);
-- 3 dense layers of width ``width`` (256 by default) on the concatenation, to a scalar score.
-
-Objectives (``objective=``, ``pair_weighting=``):
-
-- ``"bradley_terry"`` (:func:`bradley_terry_loss`): ``−log σ(R(chosen) − R(rejected))`` over every
-  pair of candidates ranked by minADE_K, σ the logistic sigmoid (the paper's text says ReLU,
-  whose gradient is zero for every wrongly ordered pair). ``pair_weighting="uniform"`` is the
-  paper's loss; ``"regret"`` weights each pair by |minADE_a − minADE_b| (metres, normalised over
-  the minibatch), so the router learns most from the decisions that cost the most.
-- ``"regression"``: the score regresses ``−log(1 + minADE_K)`` (mean squared error).
+A head on the deep expert's shared scene encoder (``SceneFeatures.center`` ``[B, D]``, detached)
+and a candidate encoder over each candidate's K modes (``[F, 2]`` trajectories and their
+probabilities), then 3 dense layers of width ``width`` (256) to a scalar score per candidate.
+Objectives: ``"bradley_terry"`` (:func:`bradley_terry_loss`, logistic sigmoid over pairs
+ranked by minADE_K, ``pair_weighting="uniform"`` or ``"regret"``) or ``"regression"``.
+Details: ``docs/routing.md`` (The learned router).
 """
 
 from __future__ import annotations

@@ -1,20 +1,11 @@
 """The footprint buffer: every training batch's candidates and their ranks, replayed by the
 router's updates (the APE paper's "all footprints" buffer, separate from the training set).
 
-Each entry is one sample: the scene features the router reads (``[D]``, detached, as the
-encoder produced them at that step), the E candidates (``[E, K, F, 2]`` trajectories,
-``[E, K]`` probabilities) and their minADE_K against the ground truth (``[E]``).
-
-Policies (``policy=``):
-
-- ``"reservoir"`` (default): reservoir sampling (Vitter's algorithm R) — once full, the n-th
-  sample seen replaces a random slot with probability ``capacity / n``, so the buffer is a
-  uniform sample of *all* footprints, early bad predictions and late good ones alike.
-- ``"fifo"``: a ring buffer of the most recent ``capacity`` samples.
-
-Storage is CPU memory; replayed minibatches are moved to :attr:`FootprintBuffer.device` (the
-router's). Randomness comes from the ``torch.Generator`` passed in, so a seeded run is
-reproducible and a resumed run can restore it (:meth:`state_dict`).
+Each entry is one sample: scene features ``[D]`` (detached), the E candidates (``[E, K, F, 2]``
+trajectories, ``[E, K]`` probabilities) and their minADE_K ``[E]`` (metres). Policies:
+``"reservoir"`` (default, a uniform sample of all footprints) or ``"fifo"``. Stored in CPU
+memory; randomness from the ``torch.Generator`` passed in (restorable via :meth:`state_dict`).
+Details: ``docs/routing.md`` (The footprint buffer).
 """
 
 from __future__ import annotations
@@ -81,6 +72,12 @@ class FootprintBuffer:
             raise ValueError("the footprint buffer is empty")
         idx = torch.randint(0, size, (batch_size,), generator=generator)
         return {k: v[idx].to(self.device) for k, v in self._data.items()}
+
+    def field(self, name: str):
+        """The filled rows of one stored field (``[len(self), ...]``), None before the first add."""
+        if name not in self._data:
+            return None
+        return self._data[name][: len(self)]
 
     def state_dict(self) -> Dict[str, object]:
         size = len(self)

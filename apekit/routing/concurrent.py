@@ -126,14 +126,29 @@ class RouterTrainer:
         return {"router/loss": sum(losses) / len(losses)}
 
     def step(self, batch: Batch, center: Optional[torch.Tensor], candidates: Candidates) -> Dict[str, float]:
-        """Steps 3-4 on one batch; logs ``router/loss`` and ``rank/best_<expert>`` (the share of
-        this batch's samples where that candidate had the lowest minADE_K)."""
+        """Steps 3-4 on one batch. Logs ``router/loss``, ``rank/best_<expert>`` (the share of this
+        batch's samples where that candidate had the lowest minADE_K) and, for a trainable
+        router, ``rank/predicted_<expert>`` (the share it routes there, before its update)."""
         fresh = self.record(batch, center, candidates)
-        logs = self.update(int(batch["batch_size"]), fresh)
+        logs: Dict[str, float] = {}
+        if self.router.trainable and center is not None:
+            with torch.no_grad():
+                choice = self.router.select(SceneFeatures(center=center.detach()), batch, candidates).choice
+            for i, name in enumerate(candidates.names):
+                logs[f"rank/predicted_{name}"] = float((choice == i).float().mean())
+        logs.update(self.update(int(batch["batch_size"]), fresh))
         best = oracle_choice(fresh["min_ade"])
         for i, name in enumerate(candidates.names):
             logs[f"rank/best_{name}"] = float((best == i).float().mean()) if best.numel() else 0.0
         return logs
+
+    def buffer_best_shares(self, names) -> Dict[str, float]:
+        """Share of the buffered footprints where each candidate had the lowest minADE_K."""
+        ade = self.buffer.field("min_ade")
+        if ade is None or ade.shape[0] == 0:
+            return {n: float("nan") for n in names}
+        best = oracle_choice(ade)
+        return {n: float((best == i).float().mean()) for i, n in enumerate(names)}
 
     def state_dict(self) -> Dict[str, object]:
         return {"buffer": self.buffer.state_dict(), "generator": self.generator.get_state()}

@@ -1,25 +1,10 @@
 """How well a router routes: accuracy against the oracle, AUROC, shares, gap closed.
 
-Inputs are per-sample arrays (numpy or torch, any device), collected over an evaluation set:
-
-- ``min_ade`` ``[N, E]``: each candidate's minADE_K (metres,
-  :func:`apekit.routing.ranking.candidate_min_ade`). Drop samples without a valid ground-truth
-  step first (their minADE is NaN, which is refused).
-- ``choice`` ``[N]`` int: the router's chosen candidate.
-- ``scores`` ``[N, E]``: the router's scores.
-- ``domains`` ``[N]`` str, optional: a domain label per sample (dataset name, "id"/"ood", ...).
-
-Conventions (as in APE): candidate 0 is the deep expert, the *last* candidate the rule expert.
-
-- Oracle label: :func:`apekit.metrics.ties.best_index` of ``min_ade`` (exact ties to the later
-  candidate, the rule expert), the rule :func:`apekit.routing.ranking.oracle_choice` uses. Routing accuracy is the share of
-  samples whose choice equals it.
-- AUROC: of ``scores[:, rule] − scores[:, deep]`` (the router's preference for the rule expert)
-  against the label "rule is better" = ``min_ade[:, rule] <= min_ade[:, deep]`` (ties → rule;
-  for E = 2 exactly "the oracle picks the rule expert"), by ``sklearn.metrics.roc_auc_score``;
-  None when only one class is present.
-- Gap closed: :func:`gap_closed` of the mean minADE of the best single expert, of APE (the
-  routed candidate) and of the oracle; n/a when the gap is within :func:`gap_noise`.
+Inputs are per-sample arrays (numpy or torch, any device) over an evaluation set: ``min_ade``
+``[N, E]`` (metres, NaN refused), ``choice`` ``[N]`` int, ``scores`` ``[N, E]`` and optionally
+``domains`` ``[N]`` str. Candidate 0 is the deep expert, the *last* the rule expert; exact ties
+go to the rule expert (:func:`apekit.metrics.ties.best_index`). Details (oracle label, AUROC,
+gap closed): ``docs/routing.md`` (Routing diagnostics).
 """
 
 from __future__ import annotations
@@ -169,7 +154,7 @@ def _diagnose(ade: np.ndarray, choice: np.ndarray, scores: np.ndarray, names: Se
 
 def routing_diagnostics(min_ade: Any, choice: Any, scores: Any, domains: Optional[Sequence[str]] = None,
                         names: Optional[Sequence[str]] = None) -> DiagnosticsReport:
-    """Diagnostics overall and per domain (module docstring for every definition).
+    """Diagnostics overall and per domain (``docs/routing.md`` for every definition).
 
     Args:
         min_ade: ``[N, E]`` minADE_K per candidate (metres), finite.

@@ -1,19 +1,11 @@
 """Conformance checks every router must pass (the router counterpart of
 :mod:`apekit.testing.checks`). Each check is a named function ``check_<name>(router, ctx)``
 that raises ``AssertionError`` naming the router and the check; ``ctx`` is a
-:class:`RouterCheckContext` (how to build batches, candidates and scene features for this
-router; :func:`default_context` when omitted).
+:class:`RouterCheckContext` (:func:`default_context` when omitted).
 
-``check_router(router)`` runs them all and returns the names that ran. What the defaults build:
-
-- batches: :func:`~apekit.testing.batches.random_batch` with the router's ``config["future_len"]``
-  (default 12) and ``config["past_len"]`` (default 11);
-- candidates: E experts' noisy copies of the ground truth, K = ``config["num_modes"]`` (default
-  6), the last one a single replicated mode like a rule expert;
-- features: ``SceneFeatures(center=randn(B, D))`` with D = ``config["embedding_dim"]`` when the
-  router declares one, else ``None`` (the router must not need them).
-
-E = 2 and E = 3 are checked, E = 3 only if the router's ``max_experts`` (None = any) allows it.
+``check_router(router)`` runs them all and returns the names that ran, for E = 2 and, where the
+router's ``max_experts`` allows, E = 3 candidates ``[B, K, F, 2]`` and scene features ``[B, D]``
+(or ``None``). What the defaults build: ``docs/routing.md`` (Router conformance checks).
 """
 
 from __future__ import annotations

@@ -1,25 +1,11 @@
 """Atomic checkpoints at every epoch end and on interruption.
 
-:class:`APECheckpoint` (a Lightning ``Checkpoint`` callback, so it runs *after* the module's
-``on_train_epoch_end``, where the schedulers are stepped) writes
-
-- ``last.ckpt`` and ``epoch=NNN.ckpt`` at the end of every training epoch;
-- ``last.ckpt`` when training is interrupted: Ctrl+C (SIGINT) and SIGTERM are turned into a
-  stop *at the next step boundary* (the current Algorithm-1 step finishes first, so the saved
-  state is consistent and a resumed run continues exactly); any other exception raised between
-  steps also triggers a save. A second Ctrl+C interrupts at once; an exception in the middle of
-  a step leaves the previous ``last.ckpt`` in place (a half-done step cannot be resumed exactly).
-
-Atomicity: ``trainer.save_checkpoint`` writes ``.<name>.tmp`` in the same directory (every rank
-takes part: the module gathers each rank's footprint buffer; Lightning writes on global rank 0
-and ends with a barrier), then global rank 0 fsyncs it and ``os.replace``s it over the target,
-and every rank waits at a barrier. A crash at any point leaves the previous checkpoint whole;
-a stale ``.tmp`` is overwritten by the next save and never read. ``epoch=NNN.ckpt`` is a hard
-link to the same bytes (a copy where links are unsupported).
-
-Under DDP a stop request is agreed on by all ranks (one tiny ``all_reduce`` per step) so they
-stop at the same step; an exception on one rank only is not saved (the other ranks cannot join
-the collective save).
+:class:`APECheckpoint` (a Lightning ``Checkpoint`` callback, run after the module's
+``on_train_epoch_end``) writes ``last.ckpt`` and ``epoch=NNN.ckpt`` (a hard link) every epoch,
+and ``last.ckpt`` on interruption: SIGINT / SIGTERM stop at the next step boundary, so a resumed
+run continues exactly. Each save writes ``.<name>.tmp`` and ``os.replace``s it over the target,
+so a crash leaves the previous checkpoint whole; under DDP the ranks agree on a stop request.
+Details: ``docs/training.md`` (Checkpoints).
 """
 
 from __future__ import annotations

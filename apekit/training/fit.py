@@ -1,33 +1,13 @@
 """``fit_ape`` / ``validate_ape``: APE training and evaluation on a Lightning ``Trainer``.
 
-Data: any map-style dataset whose ``__getitems__`` returns a collated batch (apekit's
-:class:`~apekit.data.dataset.SampleDataset`) or whose items :func:`apekit.data.collate.collate`
-stacks. Loaders are :class:`~apekit.training.sampler.ResumableDataLoader` over
-:class:`~apekit.training.sampler.EpochSeededSampler` (sharded by rank under DDP: training
-shards padded to equal length, validation shards an exact partition). They are built inside
-the launched processes (a ``LightningDataModule``), once the rank and world size are known;
-Lightning's own distributed-sampler injection is off (``use_distributed_sampler=False``).
-
-Trainer: ``deterministic=True`` (restored to its previous value afterwards),
-``num_sanity_val_steps=0``, checkpoints by :class:`~apekit.training.checkpoint_callback.APECheckpoint`
-only (it is a Lightning ``Checkpoint``, so ``enable_checkpointing=True`` means "use it" and no
-default ``ModelCheckpoint`` is added), a ``CSVLogger`` under ``out_dir/logs`` unless
-``logger=False``. ``resume=True`` continues from ``out_dir/last.ckpt`` when it exists.
-
-Distributed (CPU: gloo; GPU: Lightning's default backend):
-
-- ``strategy="ddp"`` (``start_method="popen"``): Lightning re-runs the *script* (``sys.argv``)
-  once per extra local rank, so it works from a script whose top-level code is deterministic
-  and guarded by ``if __name__ == "__main__":``, and across machines with ``num_nodes=N``
-  (set ``MASTER_ADDR``, ``MASTER_PORT``, ``NODE_RANK``, ``WORLD_SIZE`` as Lightning documents;
-  ``out_dir`` must be on a shared file system). It does not work from pytest or a notebook
-  (the re-run would be pytest itself): run a script in a subprocess there, as apekit's tests do.
-- ``strategy="ddp_spawn"``: processes started with ``multiprocessing`` spawn; the module, the
-  datasets and the callbacks are pickled to them, so they must be picklable and importable
-  (the module takes care of its generator and of un-sharing its own tensors). After fit the
-  calling process's module is reloaded from ``out_dir/last.ckpt`` (weights, buffer, history).
-  Checked from a script; apekit's tests use ``"ddp"`` in a subprocess.
-- ``strategy="auto"`` with ``devices > 1`` or ``num_nodes > 1`` means ``"ddp"``.
+Data: any map-style dataset yielding collated batches (or items :func:`apekit.data.collate.collate`
+stacks), loaded by :class:`~apekit.training.sampler.ResumableDataLoader` over
+:class:`~apekit.training.sampler.EpochSeededSampler`, sharded by rank under DDP. The trainer is
+deterministic, checkpoints only through
+:class:`~apekit.training.checkpoint_callback.APECheckpoint` (``out_dir/last.ckpt``, which
+``resume=True`` continues from) and logs to ``out_dir/logs``. Distributed: ``strategy="ddp"``
+(re-runs the script per rank: not from pytest or a notebook) or ``"ddp_spawn"`` (pickles the
+module, datasets and callbacks). Details: ``docs/training.md`` (``fit_ape`` / ``validate_ape``).
 """
 
 from __future__ import annotations

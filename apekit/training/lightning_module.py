@@ -100,7 +100,8 @@ class APELightningModule(pl.LightningModule):
             ``router_loss`` (epoch means over steps and ranks), ``lr``, ``router_lr`` (during
             that epoch), ``buffer_size`` (this rank's), ``steps`` (per process),
             ``best_<expert>`` (share of training samples where that candidate had the lowest
-            minADE_K).
+            minADE_K), ``predicted_<expert>`` (share the router sent there, before each
+            update), ``buffer_best_<expert>`` (the ``best`` share over the buffer's footprints).
         val_history: one dict of validation metrics per validation epoch run during fit.
         validation_metrics: the last validation run's metrics (python floats, reduced over ranks).
         last_step_logs: the last training step's logs (``deep/...``, ``router/loss``, ``rank/...``).
@@ -121,7 +122,7 @@ class APELightningModule(pl.LightningModule):
         self.in_training_step = False
         self._roles: List[str] = []
         self._train_keys = ["deep_loss", "router_loss", "steps", "router_steps", "samples"] + [
-            f"best_{n}" for n in ape.expert_names]
+            f"best_{n}" for n in ape.expert_names] + [f"predicted_{n}" for n in ape.expert_names]
         self._train_sums = torch.zeros(len(self._train_keys), dtype=torch.float64)
         self._val_sums: Optional[torch.Tensor] = None
         self._val_k = 0
@@ -235,8 +236,10 @@ class APELightningModule(pl.LightningModule):
             s[3] += 1
         s[2] += 1
         s[4] += B
+        E = len(self.ape.expert_names)
         for i, name in enumerate(self.ape.expert_names):
             s[5 + i] += logs.get(f"rank/best_{name}", 0.0) * B
+            s[5 + E + i] += logs.get(f"rank/predicted_{name}", float("nan")) * B
         shown = {f"train/{k.replace('/', '_')}": v for k, v in logs.items() if k in ("deep/loss", "router/loss")}
         if shown:
             self.log_dict(shown, on_step=True, on_epoch=False, batch_size=B, prog_bar=True)
@@ -253,6 +256,9 @@ class APELightningModule(pl.LightningModule):
                  "buffer_size": len(self.buffer), **self.current_lrs()}
         for name in self.ape.expert_names:
             entry[f"best_{name}"] = t[f"best_{name}"] / t["samples"] if t["samples"] else float("nan")
+            entry[f"predicted_{name}"] = t[f"predicted_{name}"] / t["samples"] if t["samples"] else float("nan")
+        for name, share in self.core.router_trainer.buffer_best_shares(self.ape.expert_names).items():
+            entry[f"buffer_best_{name}"] = share
         self.history.append(entry)
         logged = {f"epoch/{k}": float(v) for k, v in entry.items() if k != "epoch" and math.isfinite(float(v))}
         self.log_dict(logged, on_step=False, on_epoch=True, sync_dist=True)
@@ -273,7 +279,7 @@ class APELightningModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ validation
     def _val_keys(self) -> List[str]:
-        keys = ["count", "minADE", "minFDE", "oracle_minADE", "oracle_minFDE", "routing_accuracy"]
+        keys = ["count", "minADE", "minFDE", "oracle_minADE", "oracle_minFDE", "routing_accuracy", "regret"]
         for n in self.ape.expert_names:
             keys += [f"{n}_minADE", f"{n}_minFDE", f"share_{n}"]
         return keys
@@ -288,7 +294,8 @@ class APELightningModule(pl.LightningModule):
         w = m["valid"].double()
         E = len(self.ape.expert_names)
         onehot = torch.nn.functional.one_hot(m["choice"], E).double()
-        per_sample = [m["routed_ade"], m["routed_fde"], m["oracle_ade"], m["oracle_fde"], m["correct"]]
+        per_sample = [m["routed_ade"], m["routed_fde"], m["oracle_ade"], m["oracle_fde"], m["correct"],
+                      m["routed_ade"] - m["oracle_ade"]]
         ok = w > 0  # a sample without a valid step has NaN metrics: it contributes nothing
         masked = lambda v: torch.where(ok, v.double(), torch.zeros_like(w))  # noqa: E731
         cols = [w] + [masked(v) for v in per_sample]

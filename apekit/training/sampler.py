@@ -1,19 +1,13 @@
 """Samplers and a data loader whose order is a pure function of (seed, epoch): exact resume.
 
-- :class:`EpochSeededSampler`: a permutation of ``range(n)`` drawn from a generator seeded with
-  ``(seed, epoch)`` only; Lightning calls :meth:`~EpochSeededSampler.set_epoch` on a loader's
-  sampler at the start of every epoch, so a resumed run sees the same order as an
-  uninterrupted one.
-- :class:`ShardedEpochSeededSampler`: the distributed variant. Every rank draws the *same*
-  permutation and keeps the positions ``rank, rank + W, ...``. ``even=True`` (training) pads
-  the permutation by wrapping around so every rank gets ``ceil(n / W)`` samples (DDP needs the
-  same number of steps everywhere); ``even=False`` (evaluation) pads nothing, so the shards
-  partition the data exactly and a sum over ranks equals the sum over the dataset.
-- :class:`ResumableDataLoader`: a ``DataLoader`` over one of these samplers with
-  ``state_dict`` / ``load_state_dict`` (Lightning saves and restores them with the fit loop),
-  recording how many batches of the current epoch it handed out; a run resumed from a
-  mid-epoch checkpoint skips exactly those batches (by skipping their indices, without loading
-  them) and continues with the next one.
+- :class:`EpochSeededSampler`: a permutation of ``range(n)`` seeded with ``(seed, epoch)`` only.
+- :class:`ShardedEpochSeededSampler`: every rank draws the same permutation and keeps positions
+  ``rank, rank + W, ...``; ``even=True`` (training) pads to ``ceil(n / W)`` per rank,
+  ``even=False`` (evaluation) partitions the data exactly.
+- :class:`ResumableDataLoader`: a ``DataLoader`` with ``state_dict`` / ``load_state_dict``; a
+  mid-epoch resume skips exactly the batches already handed out (without loading them).
+
+Details: ``docs/training.md`` (Resumable loaders).
 """
 
 from __future__ import annotations

@@ -1,81 +1,20 @@
 """The MTR expert (Motion Transformer, Shi et al., NeurIPS 2022) in pure PyTorch, as UniTraj
 configures it, running on CPU and CUDA alike (no custom ops).
 
-``create_mtr(variant="small" | "paper", **overrides)`` builds it; ``MTRExpert(**model.config)``
-rebuilds the same architecture. Configuration keys and their UniTraj (``configs/method/MTR.yaml``)
-equivalents:
-
-========================  ===========================================================  =====  =====
-key                       UniTraj equivalent                                           small  paper
-========================  ===========================================================  =====  =====
-d_model                   CONTEXT_ENCODER.D_MODEL (and MOTION_DECODER.MAP_D_MODEL)     64     256
-decoder_d_model           MOTION_DECODER.D_MODEL                                       64     512
-num_encoder_layers        CONTEXT_ENCODER.NUM_ATTN_LAYERS                              2      6
-num_decoder_layers        MOTION_DECODER.NUM_DECODER_LAYERS                            2      6
-num_attn_heads            CONTEXT_ENCODER.NUM_ATTN_HEAD, MOTION_DECODER.NUM_ATTN_HEAD  4      8
-num_attn_neighbors        CONTEXT_ENCODER.NUM_OF_ATTN_NEIGHBORS                        16     16
-num_map_neighbors         MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES                    128    128
-num_intention_points      NUM_QUERY (clusters in INTENTION_POINTS_FILE)                64     64
-num_motion_modes          MOTION_DECODER.NUM_MOTION_MODES (alias num_modes)            6      6
-nms_dist_thresh           MOTION_DECODER.NMS_DIST_THRESH (metres)                      2.5    2.5
-future_len                future_len (steps at 10 Hz)                                  60     80
-dropout                   CONTEXT_ENCODER/MOTION_DECODER.DROPOUT_OF_ATTN               0.1    0.1
-intention_points          contents of INTENTION_POINTS_FILE ([Q, 2] metres)            fan    fan
-num_input_attr_agent      CONTEXT_ENCODER.NUM_INPUT_ATTR_AGENT (18 + past_len)         39     39
-num_input_attr_map        CONTEXT_ENCODER.NUM_INPUT_ATTR_MAP (map_polylines columns)   29     29
-agent_mlp_channels        CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT                     64     256
-agent_mlp_layers          CONTEXT_ENCODER.NUM_LAYER_IN_MLP_AGENT                       3      3
-map_mlp_channels          CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP                       32     64
-map_mlp_layers            CONTEXT_ENCODER.NUM_LAYER_IN_MLP_MAP                         3      5
-map_pre_mlp_layers        CONTEXT_ENCODER.NUM_LAYER_IN_PRE_MLP_MAP                     1      3
-activation_checkpointing  none (apekit: recompute activations in backward)             True   True
-geometry                  none (apekit: the BatchGeometry it was built for, or None)   None   None
-variant                   none (the preset the rest was resolved from)                 small  paper
-========================  ===========================================================  =====  =====
-
-Geometry: ``create_mtr(..., geometry=BatchGeometry)`` (:class:`apekit.data.geometry.BatchGeometry`,
-e.g. ``BatchGeometry.from_builder(builder_config)``) sets ``num_input_attr_agent`` (18 + past_len),
-``num_input_attr_map`` (29) and ``future_len`` from the batches' geometry; those keywords may
-still be given explicitly (without a geometry, or agreeing with it: a contradiction raises
-``ValueError``). ``config["geometry"]`` keeps it as a dict of plain numbers (None without one),
-so ``create_mtr(**model.config)`` rebuilds it; :attr:`MTRExpert.geometry` reads it back.
-
-The paper preset is UniTraj's ``MTR.yaml`` with the MTR paper's 16 attention neighbours
-(UniTraj ships 7), all 29 map columns (UniTraj's yaml says 9) and the APE paper's 8 s horizon;
-the agent input projection is the 3-layer MLP of width 256 the APE paper states. ``intention_points``
-defaults to :func:`~.intention.default_intention_points` (a documented fan, over a horizon of
-``future_len`` steps of the geometry's ``dt_s``, 0.1 s without a geometry) until
-:meth:`MTRExpert.fit_data_priors` (k-means on the training batches' ground-truth endpoints, what
-MTR does; called by apekit's training before the first step) or
-:meth:`MTRExpert.set_intention_points` installs other centres. They live in the
-``intention_points`` buffer (saved in the state dict) and in ``config["intention_points"]``.
-
-Differences from UniTraj's MTR, on purpose:
-
-- LayerNorm instead of BatchNorm (batch-size invariance); one intention set for all agent types
-  (the paper predicts vehicles); no velocity regression head.
-- Map attention restricted to the ``num_map_neighbors`` polylines nearest each query's current
-  endpoint, rather than to the 256 nearest the agent plus 128 along the predicted trajectory.
-- Query contents start as centre-agent feature + intention embedding (MTR: zeros), and each
-  query's μ is an offset from the constant-speed line to its intention point (MTR: direct). With
-  MTR's choices, a tiny configuration's queries stayed near-identical over 30 AdamW steps on one
-  batch (all modes on one endpoint, classification loss flat at log Q).
-- The dense future is a residual on each agent's constant-velocity rollout (MTR: direct), so
-  the fused future features are meaningful from the first step.
-- Activation checkpointing (``activation_checkpointing``) of the polyline encoders and encoder
-  layers, and a hand-written backward for the kNN attention: the paper configuration's train
-  step at B = 32 fits in 8 GiB of CPU RAM.
-
-Output modes: ``decode`` always returns the ``num_motion_modes`` modes that endpoint NMS keeps
-from the last layer's Q queries (in training and eval mode alike, so K is constant for the
-router), with probabilities = softmax of the kept logits. The raw Q-query outputs of every layer
-are in ``prediction.extras["layers"]`` (what the loss uses).
+``create_mtr(variant="small" | "paper", geometry=..., **overrides)`` builds it and
+``MTRExpert(**model.config)`` rebuilds the same architecture (:func:`resolve_config`; a
+``geometry`` sets ``num_input_attr_agent`` = 18 + past_len, ``num_input_attr_map`` = 29 and
+``future_len``). Intention points ``[Q, 2]`` (metres) default to a fan until
+:meth:`MTRExpert.fit_data_priors` (k-means) installs others. ``decode`` returns the
+``num_motion_modes`` modes endpoint NMS keeps: trajectories ``[B, K, F, 2]``, probabilities
+``[B, K]``. Details, the table of config keys against UniTraj's ``MTR.yaml`` and the
+departures from UniTraj's MTR: ``docs/experts.md`` (MTR).
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, Iterable, Mapping, Optional, Union
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -157,6 +96,24 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
         ValueError: unknown variant, unknown key (named), an inconsistent value, or a keyword
             that contradicts ``geometry``.
     """
+    cfg, geometry = _merge_overrides(variant, overrides)
+    _coerce_and_check(cfg)
+    if cfg["intention_points"] is None:
+        dt = DEFAULT_DT_S if geometry is None else geometry.dt_s
+        points = default_intention_points(cfg["num_intention_points"], cfg["future_len"], dt)
+    else:
+        points = _check_points(cfg["intention_points"], cfg["num_intention_points"])
+    cfg["intention_points"] = points.astype(np.float32).tolist()
+    cfg["num_modes"] = cfg["num_motion_modes"]
+    cfg["geometry"] = None if geometry is None else geometry.to_dict()
+    cfg["variant"] = variant
+    return cfg
+
+
+def _merge_overrides(variant: str, overrides: Mapping[str, Any] | None
+                     ) -> Tuple[Dict[str, Any], Optional[BatchGeometry]]:
+    """A copy of the ``variant`` preset with ``overrides`` written over it (the geometry's sizes
+    and the ``num_modes`` alias resolved first), and the coerced geometry (or None)."""
     if variant not in PRESETS:
         raise ValueError(f"unknown MTR variant {variant!r}; choose one of {sorted(PRESETS)}")
     overrides = dict(overrides or {})
@@ -178,6 +135,12 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
             raise ValueError(
                 f"unknown MTR config key {key!r}; known keys: {sorted(cfg) + ['geometry', 'num_modes', 'variant']}")
         cfg[key] = value
+    return cfg, geometry
+
+
+def _coerce_and_check(cfg: Dict[str, Any]) -> None:
+    """Coerce ``cfg``'s sizes, rates and flags to their types in place and check their ranges
+    and the constraints between them (``ValueError`` naming the key)."""
     for key in _INT_KEYS:
         value = cfg[key]
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
@@ -206,16 +169,6 @@ def resolve_config(variant: str = "small", overrides: Mapping[str, Any] | None =
         raise ValueError(
             f"map_pre_mlp_layers={cfg['map_pre_mlp_layers']} must be < map_mlp_layers={cfg['map_mlp_layers']}"
         )
-    if cfg["intention_points"] is None:
-        dt = DEFAULT_DT_S if geometry is None else geometry.dt_s
-        points = default_intention_points(cfg["num_intention_points"], cfg["future_len"], dt)
-    else:
-        points = _check_points(cfg["intention_points"], cfg["num_intention_points"])
-    cfg["intention_points"] = points.astype(np.float32).tolist()
-    cfg["num_modes"] = cfg["num_motion_modes"]
-    cfg["geometry"] = None if geometry is None else geometry.to_dict()
-    cfg["variant"] = variant
-    return cfg
 
 
 def _check_points(points: Any, k: int) -> np.ndarray:
@@ -231,7 +184,7 @@ def _check_points(points: Any, k: int) -> np.ndarray:
 
 
 class MTRExpert(DeepExpert):
-    """MTR as an apekit deep expert (see the module docstring for the configuration).
+    """MTR as an apekit deep expert (see ``docs/experts.md`` for the configuration).
 
     ``encode`` → :class:`SceneFeatures` with ``center`` [B, d_model] (the centre agent's token
     after the local-attention encoder and dense-future fusion), ``tokens`` [B, N + R, d_model]

@@ -1,96 +1,19 @@
 """Wayformer (Nayakanti et al., ICRA 2023) as a deep expert, in plain PyTorch.
 
-Pipeline (shapes for batch B, N agents, T past steps, R polylines of P points, width D):
-
-1. **Input projections**, one MLP per modality (``input_mlp_layers`` layers of width D):
-   the centre agent's history (``obj_trajs`` at ``track_index_to_predict``), the other agents'
-   histories and the map points. Agent features are the 18 non-one-hot columns of
-   ``obj_trajs`` (the ``T`` time-step one-hot columns are dropped: a linear map of a one-hot is
-   a learned per-step vector, which the time embedding already is, and dropping them lets a
-   model built for ``past_len`` take shorter histories). Learned embeddings are added: time
-   step ``[past_len, D]`` (right-aligned: the current step always uses the last row), agent
-   index ``[max_num_agents, D]`` and point index along its polyline (a one-hot of width
-   ``max_points_per_lane`` fed to the map MLP, whose first-layer columns are the embedding
-   table). Agent tokens ``[B, N, T, D]``; map tokens ``[B, R*P, D]``.
-2. **Factorised time/agent attention** (``factorized_time_agent``, default True): on the agent
-   tokens only, ``num_factorized_layers`` × (self-attention along time within each agent, then
-   along agents within each time step). With the flag off this stage is skipped and the
-   encoder is exactly UniTraj's latent-query encoder.
-3. **Latent-query fusion** (Perceiver): ``num_queries_enc`` learned latents cross-attend once
-   to the flattened multimodal tokens (``N*T`` agent steps + the real map points), padding
-   excluded, then ``num_encoder_layers`` self-attention blocks over the latents (UniTraj's
-   ``PerceiverEncoder``: one cross-attention layer followed by its self-attention blocks).
-   Padded map points are dropped before the map MLP (:func:`~.layers.compact_valid`), so the
-   cost follows the real map size, not ``max_num_roads × max_points_per_lane``.
-4. **Decoder**: ``num_queries_dec`` learned queries, ``num_decoder_layers`` × (cross-attention
-   to the latents + FFN, then self-attention + FFN), as UniTraj's ``PerceiverDecoder``. The
-   first ``num_modes`` outputs feed a GMM head (``[F, 5]`` per mode) and a logit head.
-   ``log σ`` is clamped to ``[-1.609, 5.0]`` (0.2 m to 148 m, UniTraj's range) and
-   ``ρ = 0.5 tanh(·)``. apekit departs from UniTraj in two documented ways: the mode queries
-   are offset by a projection of the centre agent's current-step token (the decoder sees the
-   agent's own state directly, not only through the latents), and the mean trajectory is
-   predicted as an offset from a per-mode anchor: the centre agent's constant-velocity
-   rollout with its displacement scaled by a mode-specific speed factor spread over
-   :data:`MODE_SPEED_FACTORS` (``x_t = x_0 + s_k v_0 t + Δ_t``), so the modes start apart. Both keep the output scale O(1) at initialisation; with the
-   absolute head the initial NLL was in the thousands and 8 CPU epochs on the synthetic
-   urban domain did not bring Wayformer below constant velocity.
-
-``SceneFeatures``: ``center`` ``[B, D]`` is the **mean of the latent array** after the encoder
-(the latents summarise the scene in the centre agent's frame, and they are all the decoder
-sees); ``tokens`` is the latent array ``[B, num_queries_enc, D]`` (``token_mask`` all True);
-``extras["center_agent_token"]`` ``[B, D]`` is the centre agent's current-step token after
-the factorised stage (before fusion with the map).
-
-Loss (UniTraj's ``nll_loss_gmm_direct``): the positive mode is the one whose mean trajectory
-has the smallest summed displacement to the ground truth over the valid future steps
-(``center_gt_trajs_mask``); ``loss_nll`` is that mode's bivariate-Gaussian NLL summed over
-the valid steps (without the constant log 2π), ``loss_cls`` the cross-entropy of the logits
-towards that mode; both are averaged over samples with at least one valid future step, and
-``loss = loss_nll + loss_cls``.
-
-Configuration keys and their UniTraj ``configs/method/wayformer.yaml`` counterparts:
-
-=========================  ============================================================
-key                        UniTraj
-=========================  ============================================================
-``hidden_size``            ``hidden_size`` (also stored as ``d_model``)
-``num_encoder_layers``     ``num_encoder_layers`` (UniTraj ignores it and always uses the
-                           encoder's default of 2 self-attention blocks; here it is used)
-``num_decoder_layers``     ``num_decoder_layers``
-``tx_num_heads``           ``tx_num_heads`` (UniTraj's Perceiver ignores it and uses 4)
-``tx_hidden_size``         ``tx_hidden_size`` (FFN width; UniTraj uses 4 × hidden)
-``num_queries_enc``        ``num_queries_enc``
-``num_queries_dec``        ``num_queries_dec`` (≥ ``num_modes``; the first K are read out)
-``num_modes``              ``num_modes``
-``dropout``                ``dropout`` (here residual dropout, see :mod:`.layers`)
-``max_num_agents``         ``max_num_agents``
-``max_num_roads``          ``max_num_roads``
-``max_points_per_lane``    ``max_points_per_lane``
-``past_len``               ``past_len`` (global config)
-``future_len``             ``future_len`` (global config)
-``num_map_feature``        ``num_map_feature`` (29)
-``factorized_time_agent``  — (apekit: the paper's factorised encoder stage)
-``num_factorized_layers``  — (apekit: time-then-agent block pairs)
-``input_mlp_layers``       — (UniTraj: 1 linear layer; the paper: a 3-layer MLP)
-``geometry``               — (apekit: the ``BatchGeometry`` it was built for, or None)
-``variant``                — (apekit: ``small``, ``paper`` or ``unitraj``)
-=========================  ============================================================
-
-Geometry: ``create_wayformer(..., geometry=BatchGeometry)`` (:class:`apekit.data.geometry.BatchGeometry`,
-e.g. ``BatchGeometry.from_builder(builder_config)``) sets ``past_len``, ``max_num_agents``,
-``max_num_roads``, ``max_points_per_lane`` (P), ``num_map_feature`` (29) and ``future_len``; those
-keywords may still be given explicitly (without a geometry, or agreeing with it: a contradiction
-raises ``ValueError``). ``config["geometry"]`` keeps it as a dict of plain numbers (None
-without one), so ``create_wayformer(**model.config)`` rebuilds it.
-
-Inputs smaller than the configured maxima work (embedding tables are sliced); larger ones
-raise :class:`~apekit.errors.InvalidValueError` (a ``ValueError``) naming the config key.
+Pipeline (batch B, N agents, T past steps, R polylines of P points, width D): per-modality
+input MLPs (agent tokens ``[B, N, T, D]``, map tokens ``[B, R*P, D]``), factorised time/agent
+attention, latent-query (Perceiver) fusion and a decoder whose first ``num_modes`` queries feed
+a GMM head (``[F, 5]`` per mode, means offset from constant-velocity anchors) and a logit head.
+``SceneFeatures.center`` ``[B, D]`` is the mean of the latent array. Loss: UniTraj's
+``nll_loss_gmm_direct``. ``geometry`` sets the batch-dependent sizes (:func:`resolve_config`).
+Details, the table of config keys against UniTraj's ``wayformer.yaml`` and the departures from
+UniTraj: ``docs/experts.md`` (Wayformer).
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, Final, Mapping, Optional, Union
+from typing import Any, Dict, Final, Mapping, Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -188,7 +111,7 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
 
     ``d_model`` is accepted as an alias of ``hidden_size`` (both end up in the result).
     ``geometry`` (a :class:`~apekit.data.geometry.BatchGeometry`, its dict or None) sets the
-    batch-dependent sizes (module docstring) and is stored as a dict of plain numbers.
+    batch-dependent sizes (``docs/experts.md``) and is stored as a dict of plain numbers.
 
     Raises:
         ValueError: unknown variant, unknown key, a non-integer or non-positive size,
@@ -196,6 +119,18 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
             ``dropout`` outside ``[0, 1)``, ``d_model`` ≠ ``hidden_size``, or a keyword that
             contradicts ``geometry``.
     """
+    cfg, geometry = _merge_overrides(variant, overrides)
+    _check_values(cfg)
+    cfg["variant"] = variant
+    cfg["d_model"] = cfg["hidden_size"]
+    cfg["geometry"] = None if geometry is None else geometry.to_dict()
+    return cfg
+
+
+def _merge_overrides(variant: str, overrides: Dict[str, Any]
+                     ) -> Tuple[Dict[str, Any], Optional[BatchGeometry]]:
+    """A copy of the ``variant`` preset with ``overrides`` written over it (the geometry's sizes
+    and the ``d_model`` alias resolved first), and the coerced geometry (or None)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown Wayformer variant {variant!r}; choose one of {sorted(VARIANTS)}")
     cfg = copy.deepcopy(VARIANTS[variant])
@@ -224,6 +159,12 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
                 f"unknown Wayformer config key {key!r}; valid keys: {sorted(cfg) + ['d_model', 'geometry']}"
             )
         cfg[key] = value
+    return cfg, geometry
+
+
+def _check_values(cfg: Dict[str, Any]) -> None:
+    """Check ``cfg``'s types, ranges and the constraints between keys (``ValueError`` naming
+    the key); ``dropout`` is coerced to float in place."""
     for key in _INT_KEYS:
         value = cfg[key]
         if isinstance(value, bool) or not isinstance(value, int):
@@ -243,10 +184,6 @@ def resolve_config(variant: str = "small", **overrides: Any) -> Dict[str, Any]:
         raise ValueError(
             f"num_queries_dec={cfg['num_queries_dec']} must be >= num_modes={cfg['num_modes']}"
         )
-    cfg["variant"] = variant
-    cfg["d_model"] = cfg["hidden_size"]
-    cfg["geometry"] = None if geometry is None else geometry.to_dict()
-    return cfg
 
 
 def _constant_velocity_anchor(batch: Batch, future_len: int, dtype: torch.dtype) -> torch.Tensor:
@@ -460,7 +397,7 @@ class WayformerExpert(DeepExpert):
         return origin[:, None] + (cv - origin)[:, None] * factors[None, :, None, None]
 
     def loss(self, batch: Batch, prediction: Prediction) -> Dict[str, torch.Tensor]:
-        """GMM NLL of the closest mode + cross-entropy towards it (see the module docstring)."""
+        """GMM NLL of the closest mode + cross-entropy towards it (see ``docs/experts.md``)."""
         return gmm_min_ade_loss(
             prediction,
             _field(batch, "center_gt_trajs"),
@@ -517,7 +454,7 @@ def create_wayformer(variant: str = "small", *, geometry: Union[BatchGeometry, M
                      **overrides: Any) -> WayformerExpert:
     """Factory: the ``small`` (CPU-trainable), ``paper`` or ``unitraj`` Wayformer.
 
-    ``geometry=BatchGeometry`` sets the batch-dependent sizes (module docstring). Unknown
+    ``geometry=BatchGeometry`` sets the batch-dependent sizes (``docs/experts.md``). Unknown
     override keys raise ``ValueError`` naming the key. ``create_wayformer(**config)`` with a
     stored ``expert.config`` rebuilds the same architecture.
     """

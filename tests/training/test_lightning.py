@@ -165,6 +165,11 @@ def test_training_fills_buffer_from_first_step_and_router_learns(trained):
     # easy signal (constant velocity exact for fast agents, wrong for stopping ones): the
     # (regret-weighted) Bradley-Terry loss falls well below its chance level log 2 ≈ 0.693
     assert hist[0]["router_loss"] > 0.6 and hist[-1]["router_loss"] < 0.85 * hist[0]["router_loss"]
+    # observable router training: its predicted share and the buffer's win share per epoch
+    for h in hist:
+        assert h["predicted_mtr"] + h["predicted_constvel"] == pytest.approx(1.0)
+        assert h["buffer_best_mtr"] + h["buffer_best_constvel"] == pytest.approx(1.0)
+    assert module.val_history[-1]["val/regret"] >= 0.0
     # the paper's schedule: both learning rates halve after 2 epochs
     assert [h["lr"] for h in hist] == pytest.approx([1e-3, 1e-3, 5e-4])
     assert [h["router_lr"] for h in hist] == pytest.approx([3e-3, 3e-3, 1.5e-3])

@@ -1,4 +1,4 @@
-"""``apekit bench`` command-line arguments."""
+"""The ``apekit bench``, ``ablate`` and ``viz`` commands: arguments and what each runs."""
 
 from __future__ import annotations
 
