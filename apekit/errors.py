@@ -78,6 +78,11 @@ class EmptyTrackError(InvalidValueError):
     """A track has no valid step."""
 
 
+class LimitExceededError(InvalidValueError):
+    """A size, count or value from the data exceeds a documented bound (``apekit.data.bounds``);
+    raised *before* anything of that size is allocated."""
+
+
 class NoEligibleAgentError(DataError):
     """A scenario has no agent the sample builder can centre a sample on."""
 

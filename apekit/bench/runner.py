@@ -310,6 +310,10 @@ def run_bench(cfg: BenchConfig, *, progress: bool = True, out_dir: Optional[str]
     for s in seeds:
         sub = None if out_dir is None else (Path(out_dir) / f"seed-{s}" if len(seeds) > 1 else Path(out_dir))
         runs.append(_run_seed(cfg.replace(seed=s, seeds=None), progress=progress, out_dir=sub))
+        if sub is not None and len(seeds) > 1:  # each seed's table as soon as it is done
+            from apekit.bench.report import write_outputs
+
+            write_outputs(runs[-1], str(sub))
     rows = aggregate_rows([r.rows for r in runs]) if len(runs) > 1 else runs[0].rows
     meta = dict(runs[0].meta, seconds=round(time.perf_counter() - t0, 1), seeds=seeds,
                 intervals=_intervals(runs))

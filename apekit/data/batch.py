@@ -5,19 +5,61 @@ P points per polyline. ``collate`` returns ``{"batch_size": B, "input_dict": {..
 
 The spec, the column layout and the batch geometry live in :mod:`apekit.data.layout`;
 :data:`BATCH_SPEC` is re-exported here.
+
+Loader guard: with the environment variable ``APEKIT_CHECK_BATCHES=1`` (also ``true``, ``yes``,
+``on``), :func:`apekit.data.collate.assemble_batch` checks every float array it assembles with
+:func:`check_batch_finite` and raises :class:`~apekit.errors.InvalidValueError` naming the key,
+the scenario and the centre track of the first sample holding NaN/inf. Off by default (it
+costs one pass over the batch); :func:`validate_batch` always checks.
 """
 
 from __future__ import annotations
 
-from typing import Union
+import os
+from typing import Any, Mapping, Union
 
+import numpy as np
 import torch
 
 from apekit.data.config import BuilderConfig
 from apekit.data.geometry import BATCH_SPEC, BatchGeometry
 from apekit.errors import InvalidValueError
 
-__all__ = ["BATCH_SPEC", "validate_batch"]
+__all__ = ["BATCH_SPEC", "validate_batch", "check_batch_finite", "batch_checks_enabled", "CHECK_BATCHES_ENV"]
+
+#: Environment variable that turns on the loader guard.
+CHECK_BATCHES_ENV = "APEKIT_CHECK_BATCHES"
+
+
+def batch_checks_enabled() -> bool:
+    """True when ``APEKIT_CHECK_BATCHES`` is set to 1 / true / yes / on."""
+    return os.environ.get(CHECK_BATCHES_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def check_batch_finite(input_dict: Mapping[str, Any]) -> None:
+    """Raise :class:`InvalidValueError` naming the key, the scenario and the centre track of the
+    first sample whose float array (numpy or torch, batch-first) holds NaN or inf."""
+    for key, v in input_dict.items():
+        if isinstance(v, torch.Tensor):
+            if not v.is_floating_point() or bool(torch.isfinite(v).all()):
+                continue
+            bad = ~torch.isfinite(v.detach()).cpu().numpy()
+        elif isinstance(v, np.ndarray):
+            if v.dtype.kind not in "fc" or np.isfinite(v).all():
+                continue
+            bad = ~np.isfinite(v)
+        else:
+            continue
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        b = first[0] if first else 0
+        scenarios, centres = input_dict.get("scenario_id"), input_dict.get("center_objects_id")
+        record = scenarios[b] if isinstance(scenarios, list) and b < len(scenarios) else None
+        centre = centres[b] if isinstance(centres, list) and b < len(centres) else None
+        where = f"sample {b}" + (f" (centre track {centre!r})" if centre is not None else "")
+        raise InvalidValueError(
+            f"{key} has {int(bad.sum())} NaN/inf value(s), first at {list(first)} in {where}",
+            record=record, field=key,
+        )
 
 
 def validate_batch(batch: dict, cfg: Union[BuilderConfig, BatchGeometry]) -> None:
@@ -39,5 +81,4 @@ def validate_batch(batch: dict, cfg: Union[BuilderConfig, BatchGeometry]) -> Non
         if not isinstance(v, torch.Tensor) or v.dtype != dtype or tuple(v.shape) != want:
             got = (getattr(v, "dtype", type(v)), tuple(getattr(v, "shape", ())))
             raise InvalidValueError(f"{key} is {got}, expected ({dtype}, {want})", field=key)
-        if v.is_floating_point() and not torch.isfinite(v).all():
-            raise InvalidValueError(f"{key} contains NaN or inf", field=key)
+    check_batch_finite(d)

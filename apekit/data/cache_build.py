@@ -20,6 +20,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple, Union
 
+from apekit.data.bounds import UNTYPED_DATA_ERRORS, untyped_to_data_error
 from apekit.data.scene_record import SceneRecord, build_scene
 from apekit.data.config import BuilderConfig, builder_config
 from apekit.data.sources import SkipReport, read_item_checked, resolve_source
@@ -30,7 +31,9 @@ ItemResult = Tuple[str, List[SceneRecord], List[Tuple[str, DataError]]]
 
 
 def _build_item(source_name: str, item: str, cfg: BuilderConfig, on_error: str) -> ItemResult:
-    """Worker: read one item and build its scenes. Data errors come back, never escape."""
+    """Worker: read one item and build its scenes. Data errors come back, never escape: an
+    untyped exception a reader lets through becomes a DataError naming the item here
+    (:func:`~apekit.data.scene_record.build_scene` maps its own)."""
     from apekit.data.sources import get_source
 
     source = get_source(source_name)
@@ -40,6 +43,8 @@ def _build_item(source_name: str, item: str, cfg: BuilderConfig, on_error: str) 
         scenarios = read_item_checked(source, item)
     except DataError as err:
         return item, records, [(item, err)]
+    except UNTYPED_DATA_ERRORS as err:
+        return item, records, [(item, untyped_to_data_error(err, "cannot read", file=item))]
     for sc in scenarios:
         try:
             records.append(build_scene(sc, cfg, require_samples=True))

@@ -14,6 +14,10 @@ The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (l
 
 Every column is written through the named layout of :mod:`apekit.data.layout`.
 - ``dt_s`` ``[B]`` float32 is an apekit addition: the step length of the sample.
+
+A store none of whose scenes has a map segment gives all-invalid map polylines. With
+``APEKIT_CHECK_BATCHES=1`` every assembled float array is checked finite
+(:func:`apekit.data.batch.check_batch_finite`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Any, Dict, Sequence
 import numpy as np
 import torch
 
+from apekit.data.batch import batch_checks_enabled, check_batch_finite
 from apekit.data.config import BuilderConfig
 from apekit.data.layout import FUTURE, MAP, WORLD, agent_columns
 from apekit.data.memory import reuse_freed_memory
@@ -119,14 +124,15 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0).reshape(-1)
     R = road.shape[1]
     P = a["segment_points"].shape[1]
-    pmask = np.asarray(a["segment_valid"][seg]).reshape(B, R, P) & road_ok[..., None]
+    segs = _segment_arrays(a)
+    pmask = np.asarray(segs["segment_valid"][seg]).reshape(B, R, P) & road_ok[..., None]
     rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
     ch0, sh0 = np.cos(center_world[:, WORLD.heading]), np.sin(center_world[:, WORLD.heading])
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
     origin = center_world[:, None, WORLD.position]
-    pts = np.asarray(a["segment_points"][seg]).reshape(B, R * P, 3)
+    pts = np.asarray(segs["segment_points"][seg]).reshape(B, R * P, 3)
     local = np.matmul(pts - origin, rot).reshape(B, R, P, 3)
-    prev0 = np.matmul(np.asarray(a["segment_prev"][seg]).reshape(B, R, 3) - origin, rot)
+    prev0 = np.matmul(np.asarray(segs["segment_prev"][seg]).reshape(B, R, 3) - origin, rot)
     mm = pmask.astype(np.float32)[..., None]
     local *= mm
     prev = np.empty_like(local)
@@ -141,11 +147,11 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     mp[..., MAP.position] = local
     mp[..., MAP.direction] = direction
     mp[..., MAP.prev_position] = prev
-    stype = a["segment_type"][seg].reshape(B, R).astype(np.int64)
+    stype = segs["segment_type"][seg].reshape(B, R).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
     mp.reshape(-1, mp.shape[-1])[flat_valid, MAP.type_offset + np.repeat(stype.reshape(-1), P)[flat_valid]] = 1.0
     # Mean of the valid points = the stored world-frame segment centre, rotated.
-    mcenter = np.matmul(np.asarray(a["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    mcenter = np.matmul(np.asarray(segs["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
 
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]
@@ -176,6 +182,17 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     }
 
 
+_SEGMENT_ARRAYS = ("segment_points", "segment_valid", "segment_prev", "segment_type", "segment_center")
+
+
+def _segment_arrays(a: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """The store's segment arrays; one all-zero (invalid) segment when the store has none, so
+    that the gather of padded rows (index 0, masked out) never indexes an empty array."""
+    if a["segment_points"].shape[0] > 0:
+        return {k: a[k] for k in _SEGMENT_ARRAYS}
+    return {k: np.zeros((1,) + a[k].shape[1:], a[k].dtype) for k in _SEGMENT_ARRAYS}
+
+
 def to_torch(input_dict: Dict[str, Any]) -> Dict[str, Any]:
     """Numpy arrays → torch tensors (zero-copy); lists stay lists."""
     return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
@@ -185,6 +202,8 @@ def to_torch(input_dict: Dict[str, Any]) -> Dict[str, Any]:
 def assemble_batch(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -> Dict[str, Any]:
     """A collated batch ``{"batch_size": B, "input_dict": {...}}`` of torch tensors."""
     d = assemble_numpy(store, ids, cfg)
+    if batch_checks_enabled():
+        check_batch_finite(d)
     return {"batch_size": len(d["scenario_id"]), "input_dict": to_torch(d)}
 
 

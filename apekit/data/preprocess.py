@@ -13,6 +13,14 @@ Two vectorised steps, both once per scenario:
 
 Both build on apekit's one arc-length resampler (:func:`resample_by_spacing`,
 :func:`resample_polylines`), which the AV2 reader also uses for its lane centre lines.
+
+Every size here follows from the data (time span / ``dt_s``, arc length / spacing), so each is
+checked against :mod:`apekit.data.bounds` *before* the arrays exist
+(:func:`~apekit.data.bounds.checked_count`, :func:`~apekit.data.bounds.check_nbytes`): a time
+grid longer than :data:`~apekit.data.bounds.MAX_DURATION_S` allows, a map longer than
+:data:`~apekit.data.bounds.MAX_MAP_LENGTH_M` or more than
+:data:`~apekit.data.bounds.MAX_MAP_POINTS` resampled points raise
+:class:`~apekit.errors.LimitExceededError` (the builder adds file and scenario).
 """
 
 from __future__ import annotations
@@ -21,7 +29,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from apekit.data.bounds import (
+    MAX_DURATION_S,
+    MAX_MAP_LENGTH_M,
+    MAX_MAP_POINTS,
+    check_nbytes,
+    checked_count,
+)
 from apekit.data.schema import MapFeatures, Scenario
+from apekit.errors import InvalidValueError, LimitExceededError
 from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
 
 @dataclass(frozen=True)
@@ -58,9 +74,17 @@ class MapSegments:
 def time_grid(scenario: Scenario, dt_s: float) -> tuple[np.ndarray, int]:
     """New timestamps ``[T']`` at ``dt_s`` covering the scenario, and the current index on them."""
     ts = scenario.timestamps_s
-    if scenario.num_steps < 2 or abs(scenario.dt_s - dt_s) < 1e-3 * dt_s:
+    if scenario.num_steps < 2:
         return ts.astype(np.float64), scenario.current_index
-    n = int(np.floor((ts[-1] - ts[0]) / dt_s + 1e-6)) + 1
+    if not (np.isfinite(ts).all() and (np.diff(ts) > 0).all()):
+        raise InvalidValueError("timestamps are not finite and strictly increasing", field="timestamps_s")
+    if abs(scenario.dt_s - dt_s) < 1e-3 * dt_s:
+        return ts.astype(np.float64), scenario.current_index
+    with np.errstate(all="ignore"):
+        steps = np.floor((ts[-1] - ts[0]) / dt_s + 1e-6) + 1
+    n = checked_count(steps, limit=int(MAX_DURATION_S / dt_s) + 2, what="time steps after resampling",
+                      field="timestamps_s")
+    check_nbytes((scenario.tracks.num_tracks, n, 10), np.float64, what="resampled tracks", field="tracks")
     grid = ts[0] + np.arange(n) * dt_s
     current = int(np.argmin(np.abs(grid - ts[scenario.current_index])))
     return grid, current
@@ -158,6 +182,16 @@ def resample_by_spacing(points: NDArrayFloat, offsets: NDArrayInt, spacing_m: fl
     arc, seg = arclength(points, offsets, dims)
     total = _totals(arc, offsets)
     nonempty = np.diff(offsets) > 0
+    length = float(total.sum())
+    if not length <= MAX_MAP_LENGTH_M:  # NaN fails too
+        raise LimitExceededError(
+            f"map polylines total {length:.6g} m, beyond the bound of {MAX_MAP_LENGTH_M:g} m",
+            field="map_features",
+        )
+    with np.errstate(all="ignore"):
+        per_feature = np.where(nonempty, np.floor(total / spacing_m) + 2, 0)
+    checked_count(per_feature.sum(), limit=MAX_MAP_POINTS, what=f"map points at {spacing_m:g} m spacing",
+                  field="map_features")
     n_new = np.where(nonempty, np.floor(total / spacing_m).astype(np.int64) + 1, 0)
     # One extra point for the exact end when the last sample falls short of it.
     end_gap = total - (n_new - 1) * spacing_m
@@ -182,14 +216,20 @@ def resample_polylines(
 
     Returns:
         ``[sum(counts), D]`` resampled points, polyline after polyline, from the first point
-        to the last; a zero-length polyline stays at its point.
+        to the last; a zero-length polyline stays at its point (a count of 1 gives the first
+        point). More than :data:`~apekit.data.bounds.MAX_MAP_POINTS` in all raise
+        :class:`~apekit.errors.LimitExceededError` before anything is allocated.
     """
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.size and counts.min() < 1:
+        raise InvalidValueError("a polyline is to be resampled to no point", field="map_features")
+    checked_count(counts.sum(dtype=np.float64), limit=MAX_MAP_POINTS, what="resampled polyline points",
+                  field="map_features")
     arc, seg = arclength(points, offsets, dims)
     total = _totals(arc, offsets)
-    counts = np.asarray(counts, dtype=np.int64)
     seg_new = np.repeat(np.arange(counts.size), counts)
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    frac = (np.arange(seg_new.size) - start[seg_new]) / (counts[seg_new] - 1)
+    frac = (np.arange(seg_new.size) - start[seg_new]) / np.maximum(counts[seg_new] - 1, 1)
     return _interpolate_at(points, offsets, arc, seg, seg_new, frac * total[seg_new])
 
 
@@ -207,6 +247,7 @@ def split_polylines(mf: MapFeatures, num_points: int, spacing_m: float) -> MapSe
     segs_per_feat = -(-n_per_feat // num_points)  # ceil
     seg_off = np.concatenate([[0], np.cumsum(segs_per_feat)])
     s_count = int(seg_off[-1])
+    check_nbytes((s_count, num_points, 3), np.float32, what="map segments", field="map_features")
     # Position of every point inside its feature → (segment, slot).
     k = np.arange(len(pts)) - np.repeat(off[:-1], n_per_feat)
     seg_idx = np.repeat(seg_off[:-1], n_per_feat) + k // num_points

@@ -4,6 +4,13 @@ This is the "build" half of the sample builder. The agent-centric tensors of the
 are *not* materialised here: they are gathered and transformed at load time, vectorised over
 the batch (:mod:`apekit.data.collate`), so each cached sample costs a few kilobytes of indices
 while the tracks and map segments are stored once per scene.
+
+:func:`build_scene` is the builder's one error-mapping boundary: every failure becomes a typed
+:class:`~apekit.errors.DataError` naming the scenario's file, its id and the field (the stage's
+field, or the track of a refused sample). It refuses a scene whose packed (float32) tracks,
+centre-frame windows or difficulty values hold a non-finite number, naming the track, step and
+column, and a scene yielding more than :data:`~apekit.data.bounds.MAX_SAMPLES_PER_SCENE`
+samples.
 """
 
 from __future__ import annotations
@@ -13,13 +20,18 @@ from typing import Tuple
 
 import numpy as np
 
+from apekit.data.bounds import MAX_SAMPLES_PER_SCENE, UNTYPED_DATA_ERRORS, untyped_to_data_error
 from apekit.data.config import BuilderConfig
 from apekit.data.difficulty import kalman_difficulty
 from apekit.data.preprocess import MapSegments, pack_tracks, split_polylines
 from apekit.data.schema import Scenario
 from apekit.data.selection import SampleIndex, candidate_samples, select_agents, select_roads
 from apekit.data.trajectory_type import classify_trajectory
-from apekit.errors import NoEligibleAgentError
+from apekit.errors import DataError, InvalidValueError, LimitExceededError, NoEligibleAgentError
+
+#: Names of the 10 packed track columns (:data:`apekit.data.layout.WORLD`), for messages.
+_COLUMNS = ("position", "position", "position", "size", "size", "size", "heading", "velocity",
+            "velocity", "valid")
 
 
 @dataclass(frozen=True)
@@ -79,6 +91,27 @@ def _center_frame_states(tracks: np.ndarray, rows: np.ndarray, steps: np.ndarray
     return local[:, : cfg.past_len], local[:, cfg.past_len :]
 
 
+def _refuse_non_finite(arr: np.ndarray, what: str, track_ids, rows=None, steps=None) -> None:
+    """Raise naming the track (and step, column) of the first non-finite entry of ``arr``: the
+    packed tracks ``[A, T, 10]`` (``rows`` None) or per-sample ``[S, ..., C]`` arrays."""
+    finite = np.isfinite(arr)
+    if finite.all():
+        return
+    first = tuple(int(i) for i in np.argwhere(~finite)[0])
+    if rows is None:
+        row, step, col = first
+        raise InvalidValueError(
+            f"{what}: non-finite {_COLUMNS[col]} at step {step} of track {track_ids[row]!r}",
+            field=f"tracks.{track_ids[row]}.{_COLUMNS[col]}",
+        )
+    sample = first[0]
+    tid = track_ids[int(rows[sample])]
+    raise InvalidValueError(
+        f"{what}: sample {sample} (track {tid!r} at step {int(steps[sample])}) has a non-finite value",
+        field=f"tracks.{tid}",
+    )
+
+
 def build_scene(scenario: Scenario, cfg: BuilderConfig, *, require_samples: bool = False) -> SceneRecord:
     """Build one scene's record.
 
@@ -87,8 +120,27 @@ def build_scene(scenario: Scenario, cfg: BuilderConfig, *, require_samples: bool
         cfg: builder configuration.
         require_samples: raise :class:`~apekit.errors.NoEligibleAgentError` when the scenario
             yields no sample (otherwise it yields an empty record, reported by the caller).
+
+    Raises:
+        DataError: typed, naming the scenario's file, its id and the field; nothing else.
     """
+    stage = ["tracks"]
+    try:
+        return _build_scene(scenario, cfg, require_samples, stage)
+    except DataError as err:
+        if err.file is None or err.record is None or err.field is None:
+            raise err.located(file=scenario.source, record=scenario.scenario_id, field=stage[0]) from err
+        raise
+    except UNTYPED_DATA_ERRORS as err:
+        raise untyped_to_data_error(
+            err, "cannot build samples", file=scenario.source, record=scenario.scenario_id, field=stage[0]
+        ) from err
+
+
+def _build_scene(scenario: Scenario, cfg: BuilderConfig, require_samples: bool, stage: list) -> SceneRecord:
+    ids = scenario.tracks.track_id
     tracks, current = pack_tracks(scenario, cfg.dt_s)
+    _refuse_non_finite(tracks, "packed tracks", ids)
     obj_type = scenario.tracks.object_type.astype(np.int8)
     steps, rows = candidate_samples(tracks, obj_type, scenario.tracks_to_predict, current, cfg)
     if require_samples and steps.size == 0:
@@ -97,11 +149,21 @@ def build_scene(scenario: Scenario, cfg: BuilderConfig, *, require_samples: bool
             f"{list(cfg.object_types)} with enough valid history and future)",
             file=scenario.source, record=scenario.scenario_id, field="tracks",
         )
+    if steps.size > MAX_SAMPLES_PER_SCENE:
+        raise LimitExceededError(
+            f"the scene yields {steps.size} samples, more than the bound of {MAX_SAMPLES_PER_SCENE}",
+            field="tracks",
+        )
+    stage[0] = "map_features"
     segments = split_polylines(scenario.map_features, cfg.num_points_per_polyline, cfg.point_spacing_m)
+    stage[0] = "tracks"
     agent_rows = select_agents(tracks, steps, rows, cfg)
     road_rows = select_roads(segments, tracks, steps, rows, cfg)
     past, fut = _center_frame_states(tracks, rows, steps, cfg)
+    _refuse_non_finite(past, "centre-frame history", ids, rows, steps)
+    _refuse_non_finite(fut, "centre-frame future", ids, rows, steps)
     kd = kalman_difficulty(past[..., :2], past[..., 9] > 0.5, fut[..., :2], fut[..., 9] > 0.5, cfg.dt_s)
+    _refuse_non_finite(kd, "kalman difficulty", ids, rows, steps)
     traj_type = classify_trajectory(
         fut[..., :2], fut[..., 9] > 0.5, fut[..., 6], past[:, -1, 7:9],
         current_valid=past[:, -1, 9] > 0.5, gt_velocity=fut[..., 7:9], dt_s=cfg.dt_s,

@@ -6,6 +6,11 @@ second (``_mps``). Positions are in the dataset's world frame.
 
 Shapes use ``A`` tracks, ``T`` time steps, ``M`` map features, ``P`` map points in all,
 ``L`` dynamic lanes (traffic-light controlled).
+
+:meth:`Scenario.validate` is where every reader's output is checked at ingest: shapes, finite
+values and the physical bounds of :mod:`apekit.data.bounds` (positions, speeds, sizes, headings
+at valid steps, map points, map centre, strictly increasing timestamps within the longest
+scenario duration), so nothing that passes becomes ``inf`` at the builder's float32 cast.
 """
 
 from __future__ import annotations
@@ -16,7 +21,8 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from apekit.errors import EmptyTrackError, InvalidValueError, UnknownMapFeatureError
+from apekit.data import bounds
+from apekit.errors import EmptyTrackError, InvalidValueError, LimitExceededError, UnknownMapFeatureError
 from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 
@@ -274,14 +280,25 @@ class Scenario:
         return float(np.median(np.diff(self.timestamps_s)))
 
     def validate(self) -> "Scenario":
-        """Check shapes, dtypes and finiteness; raise a located :class:`DataError` if wrong.
+        """Check shapes, dtypes, finiteness and the physical bounds of :mod:`apekit.data.bounds`;
+        raise a located :class:`DataError` if wrong.
 
         Returns ``self`` so readers can end with ``return Scenario(...).validate()``.
         """
         loc = dict(file=self.source, record=self.scenario_id)
+        _check_time(self.timestamps_s, loc)
         _check_tracks(self.tracks, self.num_steps, loc)
         _check_map(self.map_features, loc)
+        center = np.asarray(self.map_center_m)
+        limit = bounds.MAX_ABS_MAP_CENTER_M
+        if center.shape != (3,) or bounds.first_outside(center, -limit, limit) is not None:
+            raise InvalidValueError(
+                f"map_center must be 3 finite values within ±{bounds.MAX_ABS_MAP_CENTER_M:g} m",
+                field="map_center_m", **loc,
+            )
         a = self.tracks.num_tracks
+        if not -1 <= self.sdc_index < a:
+            raise InvalidValueError(f"sdc_index {self.sdc_index} outside [-1, {a})", field="sdc_index", **loc)
         if self.tracks_to_predict.size and (
             self.tracks_to_predict.min() < 0 or self.tracks_to_predict.max() >= a
         ):
@@ -294,8 +311,43 @@ class Scenario:
         return self
 
 
+def _check_time(ts: NDArrayFloat, loc: Dict[str, str]) -> None:
+    """``[T]`` finite, strictly increasing, from 0 (or any start) over at most
+    :data:`~apekit.data.bounds.MAX_DURATION_S`."""
+    if ts.ndim != 1:
+        raise InvalidValueError(f"timestamps_s has shape {list(ts.shape)}, expected [T]", field="timestamps_s", **loc)
+    if ts.size == 0:
+        return
+    if not np.isfinite(ts).all():
+        raise InvalidValueError("non-finite timestamp", field="timestamps_s", **loc)
+    if ts.size > 1:
+        steps = np.diff(ts)
+        if not (steps > 0).all():
+            k = int(np.flatnonzero(~(steps > 0))[0])
+            raise InvalidValueError(
+                f"timestamps are not strictly increasing (step {k + 1}: {ts[k + 1]:g} s after {ts[k]:g} s)",
+                field="timestamps_s", **loc,
+            )
+    duration = float(ts[-1] - ts[0])
+    if duration > bounds.MAX_DURATION_S:
+        raise LimitExceededError(
+            f"scenario lasts {duration:g} s, longer than the bound of {bounds.MAX_DURATION_S:g} s "
+            "(timestamps in milliseconds?)", field="timestamps_s", **loc,
+        )
+
+
+#: Track field → (low, high) at valid steps (``None``: checked as a speed, the norm of vx, vy).
+_TRACK_RANGES = {
+    "position_m": (-bounds.MAX_ABS_POSITION_M, bounds.MAX_ABS_POSITION_M),
+    "heading_rad": (-bounds.MAX_ABS_HEADING_RAD, bounds.MAX_ABS_HEADING_RAD),
+    "velocity_mps": None,
+    "size_m": (0.0, bounds.MAX_SIZE_M),
+}
+
+
 def _check_tracks(tr: Tracks, num_steps: int, loc: Dict[str, str]) -> None:
-    """Track array shapes, finite values at valid steps, no track without a valid step."""
+    """Track array shapes, finite values within the physical bounds at valid steps, no track
+    without a valid step."""
     a, t = tr.valid.shape if tr.valid.ndim == 2 else (-1, -1)
     if tr.valid.ndim != 2 or t != num_steps:
         raise InvalidValueError(
@@ -320,16 +372,24 @@ def _check_tracks(tr: Tracks, num_steps: int, loc: Dict[str, str]) -> None:
             "tracks.track_id / object_type length differs from the number of tracks",
             field="tracks.track_id", **loc,
         )
-    for name in expected:
+    for name, limits in _TRACK_RANGES.items():
         arr = getattr(tr, name)
-        mask = tr.valid if arr.ndim == 2 else tr.valid[..., None]
-        bad = ~np.isfinite(arr) & mask
-        if bad.any():
-            row = int(np.argwhere(bad)[0][0])
-            raise InvalidValueError(
-                f"non-finite value at a valid step of track {tr.track_id[row]!r}",
-                field=f"tracks.{tr.track_id[row]}.{name}", **loc,
-            )
+        quantity = "speed" if limits is None else "value"
+        if limits is None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                arr = np.hypot(arr[..., 0], arr[..., 1])
+            limits = (0.0, bounds.MAX_SPEED_MPS)
+        first = bounds.first_outside(arr, *limits, mask=tr.valid)
+        if first is None:
+            continue
+        row, step = first[0], first[1]
+        tid = tr.track_id[row]
+        value = float(arr[first])
+        what = "non-finite value" if not np.isfinite(value) else (
+            f"{quantity} {value:g} outside [{limits[0]:g}, {limits[1]:g}] (apekit.data.bounds)")
+        raise InvalidValueError(
+            f"{what} at valid step {step} of track {tid!r}", field=f"tracks.{tid}.{name}", **loc,
+        )
     empty = ~tr.valid.any(axis=1)
     if empty.any():
         row = int(np.flatnonzero(empty)[0])
@@ -340,12 +400,21 @@ def _check_tracks(tr: Tracks, num_steps: int, loc: Dict[str, str]) -> None:
 
 
 def _check_map(mf: MapFeatures, loc: Dict[str, str]) -> None:
-    """Finite map points and known feature type codes."""
-    if not np.isfinite(mf.points_m).all():
-        seg = int(np.searchsorted(mf.offsets, np.argwhere(~np.isfinite(mf.points_m))[0][0], "right") - 1)
-        raise InvalidValueError(
-            "non-finite map point", field=f"map_features.{mf.feature_id[seg]}.polyline", **loc
-        )
+    """Consistent offsets, finite map points within the position bound, known type codes."""
+    m = len(mf.feature_id)
+    off = mf.offsets
+    if (mf.points_m.ndim != 2 or mf.points_m.shape[1] != 3 or mf.feature_type.shape != (m,)
+            or off.shape != (m + 1,) or off[0] != 0 or off[-1] != len(mf.points_m)
+            or (np.diff(off) < 0).any()):
+        raise InvalidValueError("map feature arrays are inconsistent", field="map_features", **loc)
+    bound = bounds.MAX_ABS_POSITION_M
+    first = bounds.first_outside(mf.points_m, -bound, bound)
+    if first is not None:
+        seg = int(np.searchsorted(off, first[0], "right") - 1)
+        value = float(mf.points_m[first])
+        what = "non-finite map point" if not np.isfinite(value) else (
+            f"map point coordinate {value:g} beyond ±{bound:g} m (apekit.data.bounds)")
+        raise InvalidValueError(what, field=f"map_features.{mf.feature_id[seg]}.polyline", **loc)
     bad_types = ~np.isin(mf.feature_type, np.arange(NUM_MAP_FEATURE_TYPES))
     if bad_types.any():
         m = int(np.flatnonzero(bad_types)[0])

@@ -6,6 +6,10 @@ vectorised over the scene's samples: distance matrices ``[S, A]`` and ``[S, M]``
 
 A sample is ``(current_step, centre_row)``: the centre agent's row in the packed tracks and the
 step that becomes index ``T-1`` of the history.
+
+The pairwise matrices are computed in chunks of samples of at most
+:data:`~apekit.data.bounds.CHUNK_ELEMENTS` entries, so memory stays bounded however many
+samples, agents or segments a scene has.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from apekit.data.bounds import CHUNK_ELEMENTS
 from apekit.data.config import BuilderConfig
 from apekit.data.preprocess import MapSegments
 from apekit.data.schema import ObjectType
@@ -105,8 +110,10 @@ def candidate_samples(
         win_count = _window_count(valid, past_start, fut_stop)
         ok &= win_count >= np.ceil(cfg.min_valid_fraction * span)
         # Displacement between the first and last valid step inside each window.
-        w_idx, a_idx = np.nonzero(ok)
-        if w_idx.size:
+        w_all, a_all = np.nonzero(ok)
+        step = max(1, CHUNK_ELEMENTS // span)
+        for c0 in range(0, w_all.size, step):
+            w_idx, a_idx = w_all[c0 : c0 + step], a_all[c0 : c0 + step]
             t_rng = past_start[w_idx, None] + np.arange(span)[None, :]
             inside = (t_rng >= 0) & (t_rng < t_count)
             t_cl = t_rng.clip(0, t_count - 1)
@@ -128,11 +135,18 @@ def select_agents(tracks: NDArrayFloat32, current_step: np.ndarray, center_row: 
     current step sort after every valid one (farthest), as UniTraj does.
     """
     n = cfg.max_num_agents
-    s = current_step.shape[0]
+    s_all = current_step.shape[0]
     valid = tracks[..., 9] > 0.5
     a_count = valid.shape[0]
-    if s == 0:
+    if s_all == 0:
         return np.zeros((0, n), np.int32)
+    step = max(1, CHUNK_ELEMENTS // max(a_count, 1))
+    if s_all > step:
+        return np.concatenate([
+            select_agents(tracks, current_step[c0 : c0 + step], center_row[c0 : c0 + step], cfg)
+            for c0 in range(0, s_all, step)
+        ])
+    s = s_all
     past_count = _window_count(valid, current_step - cfg.past_len + 1, current_step + 1)  # [S, A]
     pos_now = tracks[:, current_step, :2].transpose(1, 0, 2)  # [S, A, 2]
     center_pos = pos_now[np.arange(s), center_row]  # [S, 2]
@@ -157,6 +171,12 @@ def select_roads(segments: MapSegments, tracks: NDArrayFloat32, current_step: np
     m = segments.num_segments
     if s == 0 or m == 0:
         return np.full((s, r), -1, np.int32)
+    step = max(1, CHUNK_ELEMENTS // m)
+    if s > step:
+        return np.concatenate([
+            select_roads(segments, tracks, current_step[c0 : c0 + step], center_row[c0 : c0 + step], cfg)
+            for c0 in range(0, s, step)
+        ])
     center_pos = tracks[center_row, current_step, :2]  # [S, 2]
     dist = np.linalg.norm(segments.center_m[None, :, :2] - center_pos[:, None], axis=2)  # [S, M]
     dist = np.where(dist <= cfg.map_range_m, dist, np.inf)

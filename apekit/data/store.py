@@ -165,9 +165,10 @@ class SampleStore:
             manifest = json.loads(man_path.read_text())
         except (OSError, json.JSONDecodeError) as err:
             raise CacheError(f"unreadable cache manifest {man_path}: {err}") from err
-        if manifest.get("format_version") != FORMAT_VERSION:
+        if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
             raise CacheError(
-                f"cache {directory} has format version {manifest.get('format_version')}, "
+                f"cache {directory} has format version "
+                f"{manifest.get('format_version') if isinstance(manifest, dict) else None}, "
                 f"this apekit reads {FORMAT_VERSION}: rebuild it"
             )
         arrays = {}
@@ -177,14 +178,17 @@ class SampleStore:
                 arrays[name] = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
             except (OSError, ValueError) as err:
                 raise CacheError(f"cache array {path} is missing or corrupt: {err}") from err
-        if arrays["sample_scene"].shape[0] != manifest["num_samples"]:
-            raise CacheError(f"cache {directory} is inconsistent: sample count differs from manifest")
-        return SampleStore(
-            arrays=arrays,
-            scenario_ids=manifest["scenario_ids"],
-            dataset_names=manifest["dataset_names"],
-            sources=manifest["sources"],
-            track_ids=manifest["track_ids"],
-            config=manifest["config"],
-            meta=manifest.get("meta", {}),
-        )
+        try:
+            if arrays["sample_scene"].shape[0] != manifest["num_samples"]:
+                raise CacheError(f"cache {directory} is inconsistent: sample count differs from manifest")
+            return SampleStore(
+                arrays=arrays,
+                scenario_ids=manifest["scenario_ids"],
+                dataset_names=manifest["dataset_names"],
+                sources=manifest["sources"],
+                track_ids=manifest["track_ids"],
+                config=manifest["config"],
+                meta=manifest.get("meta", {}),
+            )
+        except (KeyError, TypeError, AttributeError) as err:
+            raise CacheError(f"cache manifest {man_path} lacks {err}: rebuild it") from err

@@ -146,3 +146,16 @@ def _centre_world(speed: np.ndarray) -> np.ndarray:
     center_world[:, WORLD.vx] = speed[:, 0, 0]
     center_world[:, WORLD.valid] = 1.0
     return center_world
+
+
+def mask_to_centre_agent_only(batch: dict) -> dict:
+    """In place: no map, no neighbours, and the centre agent (row 0) observed at its last step
+    only — the near-empty scene every conformance check must survive. Returns ``batch``."""
+    d = batch["input_dict"]
+    d["map_polylines_mask"][:] = False
+    d["map_polylines"][:] = 0.0
+    d["obj_trajs_mask"][:, 1:] = False
+    d["obj_trajs"][:, 1:] = 0.0
+    d["obj_trajs_mask"][:, 0, :-1] = False
+    d["obj_trajs"][:, 0, :-1] = 0.0
+    return batch

@@ -17,7 +17,7 @@ import torch
 from apekit.data.layout import WORLD
 from apekit.data.geometry import expert_past_len
 from apekit.interfaces import DeepExpert, Expert, Prediction
-from apekit.testing.batches import random_batch
+from apekit.testing.batches import mask_to_centre_agent_only, random_batch
 
 
 def _batch(expert: Expert, B: int = 3, seed: int = 0, **kw):
@@ -73,14 +73,7 @@ def check_probabilities_normalised(expert: Expert) -> None:
 
 def check_no_nan_on_masked_inputs(expert: Expert) -> None:
     """No NaN/inf when almost everything is masked: no map, only the centre agent, one step."""
-    b = _batch(expert, seed=2)
-    d = b["input_dict"]
-    d["map_polylines_mask"][:] = False
-    d["map_polylines"][:] = 0.0
-    d["obj_trajs_mask"][:, 1:] = False
-    d["obj_trajs"][:, 1:] = 0.0
-    d["obj_trajs_mask"][:, 0, :-1] = False
-    d["obj_trajs"][:, 0, :-1] = 0.0
+    b = mask_to_centre_agent_only(_batch(expert, seed=2))
     p = _predict(expert, b)
     for name in ("trajectories", "probabilities", "gmm"):
         v = getattr(p, name)

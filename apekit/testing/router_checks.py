@@ -20,7 +20,7 @@ import torch
 from apekit.interfaces import SceneFeatures
 from apekit.routing.base import Candidates, Router
 from apekit.routing.ranking import candidate_min_ade, ground_truth
-from apekit.testing.batches import random_batch
+from apekit.testing.batches import mask_to_centre_agent_only, random_batch
 from apekit.typing import Batch
 
 _GT_KEYS = ("center_gt_trajs", "center_gt_trajs_mask", "center_gt_final_valid_idx", "center_gt_trajs_src",
@@ -151,14 +151,7 @@ def check_no_nan_on_masked_inputs(router: Router, ctx: RouterCheckContext) -> No
     """Finite scores on a near-empty scene (no map, no neighbours, one observed step, no valid
     ground truth for half the samples, degenerate candidates) and ``[0, E]`` for B = 0."""
     f, b, c = _inputs(router, ctx, 4, 2, seed=30)
-    d = b["input_dict"]
-    d["map_polylines_mask"][:] = False
-    d["map_polylines"][:] = 0.0
-    d["obj_trajs_mask"][:, 1:] = False
-    d["obj_trajs"][:, 1:] = 0.0
-    d["obj_trajs_mask"][:, 0, :-1] = False
-    d["obj_trajs"][:, 0, :-1] = 0.0
-    d["center_gt_trajs_mask"][:2] = False
+    mask_to_centre_agent_only(b)["input_dict"]["center_gt_trajs_mask"][:2] = False
     c = Candidates(torch.zeros_like(c.trajectories), c.probabilities, c.names)
     s = _score(router, f, b, c)
     if not torch.isfinite(s).all():

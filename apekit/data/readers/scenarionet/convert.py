@@ -5,18 +5,32 @@
 at invalid track steps are zeroed; map features without a point are left out; signal state
 names map to Waymo's ``TrafficSignalLaneState`` codes (:data:`SIGNAL_STATE_CODES`); nothing is
 invented (an absent ``tracks_to_predict`` gives no targets).
+
+:func:`scenario_from_dict` is the reader's one error-mapping boundary: anything untyped numpy
+or Python raises on a malformed value (:data:`~apekit.data.bounds.UNTYPED_DATA_ERRORS`) becomes
+an :class:`~apekit.errors.InvalidValueError` naming the file, the scenario and the last field
+entered; physical ranges are checked by :meth:`~apekit.data.schema.Scenario.validate`
+(:mod:`apekit.data.bounds`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, List, Mapping
+from collections.abc import Mapping
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from apekit.data.bounds import MAX_DURATION_S, MIN_STEP_S, UNTYPED_DATA_ERRORS, ValueBudget, untyped_to_data_error
 from apekit.data.readers.scenarionet.fields import (
     Loc,
+    as_array,
     as_float,
+    as_int,
+    as_name,
+    as_scalar,
+    checked_steps,
+    describe,
     entries,
     per_step,
     per_step_vec,
@@ -24,6 +38,7 @@ from apekit.data.readers.scenarionet.fields import (
     require,
     require_dict,
     required_dict,
+    zeros,
 )
 from apekit.data.schema import (
     DynamicMapStates,
@@ -33,7 +48,7 @@ from apekit.data.schema import (
     map_type_from_name,
     object_type_from_name,
 )
-from apekit.errors import InvalidValueError, MissingFieldError
+from apekit.errors import DataError, InvalidValueError, MissingFieldError
 from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 #: Signal state names → Waymo ``TrafficSignalLaneState`` codes. MetaDrive's simplified
@@ -74,7 +89,8 @@ def _track_series(state: Mapping, sp: str, num_steps: int, loc: Loc) -> Dict[str
         raise InvalidValueError("non-finite valid flag", field=f"{sp}.valid", **loc)
     for short, name in (("l", "length"), ("w", "width"), ("h", "height")):
         value = state.get(name)
-        out[short] = np.zeros(num_steps) if value is None else per_step(value, num_steps, f"{sp}.{name}", loc)
+        path = f"{sp}.{name}"
+        out[short] = zeros((num_steps,), path, loc) if value is None else per_step(value, num_steps, path, loc)
     return out
 
 
@@ -99,8 +115,9 @@ def _read_tracks(raw_tracks: Mapping, num_steps: int, loc: Loc) -> Tracks:
     series: List[Dict[str, NDArrayFloat]] = []
     for key, base, track in entries(raw_tracks, "tracks", loc):
         state = required_dict(track, "state", f"{base}.state", loc)
-        ids.append(str(key))
-        types.append(int(object_type_from_name(require(track, "type", f"{base}.type", loc))))
+        ids.append(key)
+        kind = as_name(require(track, "type", f"{base}.type", loc), f"{base}.type", loc)
+        types.append(int(object_type_from_name(kind)))
         series.append(_track_series(state, f"{base}.state", num_steps, loc))
     if len(set(ids)) != len(ids):
         raise InvalidValueError("two tracks have the same id once read as strings", field="tracks", **loc)
@@ -156,12 +173,12 @@ def _read_map(raw_features: Mapping, loc: Loc) -> MapFeatures:
     codes: List[int] = []
     polylines: List[NDArrayFloat] = []
     for key, base, feature in entries(raw_features, "map_features", loc):
-        name = require(feature, "type", f"{base}.type", loc)
+        name = as_name(require(feature, "type", f"{base}.type", loc), f"{base}.type", loc)
         code = map_type_from_name(name, field=f"{base}.type", **loc)
         points = _feature_geometry(feature, base, loc)
         if len(points) == 0:
             continue
-        ids.append(str(key))
+        ids.append(key)
         codes.append(int(code))
         polylines.append(points)
     if not ids:
@@ -174,20 +191,31 @@ def _read_map(raw_features: Mapping, loc: Loc) -> MapFeatures:
 
 def _signal_codes(value: Any, num_steps: int, path: str, loc: Loc) -> NDArrayInt:
     """``[T]`` signal states (names, ``None`` or integer codes) → ``[T]`` int8 codes."""
-    arr = np.asarray(value, dtype=object) if isinstance(value, (list, tuple)) else np.asarray(value)
+    arr = as_array(value, path, loc, object if isinstance(value, (list, tuple)) else None)
     if arr.ndim == 2 and arr.shape[1] == 1:
         arr = arr[:, 0]
     if arr.shape != (num_steps,):
         raise InvalidValueError(f"shape {list(arr.shape)}, expected [{num_steps}]", field=path, **loc)
     if arr.dtype.kind in "iub":
         codes = arr.astype(np.int64)
+    elif arr.dtype.kind == "f":
+        if not (np.isfinite(arr).all() and (arr == np.round(arr)).all()):
+            raise InvalidValueError("signal state codes are not integers", field=path, **loc)
+        codes = arr.clip(-1, _NUM_SIGNAL_CODES).astype(np.int64)
     else:
+        if arr.dtype.kind == "O":
+            kinds = set(map(type, arr.tolist()))
+            if not kinds <= {str, type(None), np.str_}:
+                odd = next(k for k in kinds if k not in (str, type(None), np.str_))
+                raise InvalidValueError(f"signal state is a {odd.__name__}, not a name", field=path, **loc)
+        elif arr.dtype.kind not in "US":
+            raise InvalidValueError(f"signal states of dtype {arr.dtype}", field=path, **loc)
         arr = arr.astype(object)
         arr[np.equal(arr, None)] = "LANE_STATE_UNKNOWN"
         names, inverse = np.unique(np.char.upper(arr.astype(str)), return_inverse=True)
         unknown = [n for n in names if n not in SIGNAL_STATE_CODES]
         if unknown:
-            raise InvalidValueError(f"unknown traffic signal state {unknown[0]!r}", field=path, **loc)
+            raise InvalidValueError(f"unknown traffic signal state {describe(str(unknown[0]))}", field=path, **loc)
         codes = np.asarray([SIGNAL_STATE_CODES[n] for n in names], dtype=np.int64)[inverse.reshape(-1)]
     if codes.size and (codes.min() < 0 or codes.max() >= _NUM_SIGNAL_CODES):
         raise InvalidValueError(f"signal state code outside [0, {_NUM_SIGNAL_CODES})", field=path, **loc)
@@ -202,9 +230,9 @@ def _read_signals(raw_states: Mapping, num_steps: int, loc: Loc) -> DynamicMapSt
     for key, base, entry in entries(raw_states, "dynamic_map_states", loc):
         state = required_dict(entry, "state", f"{base}.state", loc)
         lane = entry.get("lane", key)
-        if isinstance(lane, (list, tuple, np.ndarray)) and np.size(lane) == 1:
-            lane = np.asarray(lane).reshape(-1)[0]
-        lanes.append(str(lane))
+        if isinstance(lane, (list, tuple)) and len(lane) == 1:
+            lane = lane[0]
+        lanes.append(as_name(lane, f"{base}.lane", loc))
         path = f"{base}.state.object_state"
         states.append(_signal_codes(require(state, "object_state", path, loc), num_steps, path, loc))
         stop = require(entry, "stop_point", f"{base}.stop_point", loc)
@@ -221,17 +249,16 @@ def _targets(raw: Any, row_of: Mapping[str, int], loc: Loc) -> NDArrayInt:
     """``tracks_to_predict`` (dict id → info, or a list of ids) → ``[n]`` int64 track rows."""
     if raw is None:
         return np.zeros(0, np.int64)
+    path = "metadata.tracks_to_predict"
     if isinstance(raw, Mapping):
         ids = [
-            str(info.get("track_id", key)) if isinstance(info, Mapping) else str(key)
+            as_name(info.get("track_id", key) if isinstance(info, Mapping) else key, f"{path}.<id>", loc)
             for key, info in raw.items()
         ]
     elif isinstance(raw, (list, tuple, np.ndarray)):
-        ids = [str(x) for x in np.asarray(raw, dtype=object).reshape(-1)]
+        ids = [as_name(x, f"{path}.<id>", loc) for x in as_array(raw, path, loc, object).reshape(-1)]
     else:
-        raise InvalidValueError(
-            f"expected a dict or list, found {type(raw).__name__}", field="metadata.tracks_to_predict", **loc
-        )
+        raise InvalidValueError(f"expected a dict or list, found {describe(raw)}", field=path, **loc)
     for tid in ids:
         if tid not in row_of:
             raise InvalidValueError(
@@ -243,7 +270,14 @@ def _targets(raw: Any, row_of: Mapping[str, int], loc: Loc) -> NDArrayInt:
 def _timestamps(metadata: Mapping, num_steps: int, loc: Loc) -> NDArrayFloat:
     """``[T]`` seconds since the first step."""
     if metadata.get("ts") is None:
-        rate = float(as_float(metadata.get("sample_rate", 0.1), "metadata.sample_rate", loc))
+        rate = metadata.get("sample_rate")
+        rate = 0.1 if rate is None else as_scalar(rate, "metadata.sample_rate", loc)
+        if not MIN_STEP_S <= rate <= MAX_DURATION_S:  # NaN fails too
+            raise InvalidValueError(
+                f"sample_rate {describe(rate)} s outside [{MIN_STEP_S:g}, {MAX_DURATION_S:g}] "
+                "(apekit.data.bounds)", field="metadata.sample_rate", **loc,
+            )
+        zeros((num_steps,), "metadata.ts", loc)  # charge the time axis to the budget
         return np.arange(num_steps, dtype=np.float64) * rate
     ts = per_step(metadata["ts"], num_steps, "metadata.ts", loc)
     if not np.isfinite(ts).all():
@@ -253,72 +287,82 @@ def _timestamps(metadata: Mapping, num_steps: int, loc: Loc) -> NDArrayFloat:
 
 def _num_steps(raw: Mapping, metadata: Mapping, raw_tracks: Mapping, loc: Loc) -> int:
     """``T``: the top-level ``length``, else the length of ``ts`` or of the first track."""
-    length = raw.get("length")
+    length, path = raw.get("length"), "length"
     if length is None:
+        series = None
         if metadata.get("ts") is not None:
-            length = len(metadata["ts"])
+            series, path = metadata["ts"], "metadata.ts"
         elif raw_tracks:
             first = next(iter(raw_tracks.values()))
-            length = len(first.get("state", {}).get("position", ())) if isinstance(first, Mapping) else 0
-        else:
-            length = 0
-    try:
-        length = int(length)
-    except (TypeError, ValueError):
-        raise InvalidValueError(f"length {length!r} is not an integer", field="length", **loc) from None
-    if length < 0:
-        raise InvalidValueError(f"negative length {length}", field="length", **loc)
-    return length
+            state = first.get("state") if isinstance(first, Mapping) else None
+            series, path = (state.get("position") if isinstance(state, Mapping) else None), "tracks"
+        if series is None:
+            return 0
+        if not isinstance(series, (list, tuple, np.ndarray)) or np.ndim(series) == 0:
+            raise InvalidValueError(f"expected a series, found {describe(series)}", field=path, **loc)
+        length = len(series)
+    return checked_steps(as_int(length, path, loc), path, loc)
 
 
 def _sdc_index(metadata: Mapping, row_of: Mapping[str, int], loc: Loc) -> int:
     """Row of ``metadata.sdc_id``, ``-1`` when absent."""
     if metadata.get("sdc_id") is None:
         return -1
-    sdc_id = str(metadata["sdc_id"])
+    sdc_id = as_name(metadata["sdc_id"], "metadata.sdc_id", loc)
     if sdc_id not in row_of:
         raise InvalidValueError(f"sdc_id {sdc_id!r} is not in tracks", field="metadata.sdc_id", **loc)
     return row_of[sdc_id]
 
 
 def _current_index(metadata: Mapping, loc: Loc) -> int:
-    try:
-        return int(metadata.get("current_time_index") or 0)
-    except (TypeError, ValueError):
-        raise InvalidValueError(
-            "current_time_index is not an integer", field="metadata.current_time_index", **loc
-        ) from None
+    value = metadata.get("current_time_index")
+    return 0 if value is None else as_int(value, "metadata.current_time_index", loc)
 
 
 # ----------------------------------------------------------------------------- scenario
 
 
-def scenario_from_dict(raw: Any, *, source: str = "") -> Scenario:
+def scenario_from_dict(raw: Any, *, source: str = "", budget: Optional[ValueBudget] = None) -> Scenario:
     """Convert an unpickled ScenarioNet scenario dict to a validated :class:`Scenario`.
 
     Args:
         raw: the unpickled object.
         source: the file it came from (named in errors and stored as ``Scenario.source``).
+        budget: values the conversion may materialise (:meth:`ValueBudget.for_file` of the
+            file's size; default :data:`~apekit.data.bounds.DEFAULT_VALUE_BUDGET`).
 
     Raises:
-        MissingFieldError, InvalidValueError, EmptyTrackError, UnknownMapFeatureError: naming
-        ``source``, the scenario id and the field path (``tracks.<id>.state.position``, ...).
+        MissingFieldError, InvalidValueError, EmptyTrackError, UnknownMapFeatureError,
+        LimitExceededError: naming ``source``, the scenario id and the field path
+        (``tracks.<id>.state.position``, ...). Nothing else escapes.
     """
-    loc: Loc = {"file": source, "record": None}
+    loc = Loc(source, budget=budget)
+    try:
+        with np.errstate(all="ignore"):  # non-finite values are refused explicitly
+            return _scenario(raw, source, loc)
+    except DataError:
+        raise
+    except UNTYPED_DATA_ERRORS as err:
+        raise untyped_to_data_error(err, "malformed scenario value", field=loc.field, **loc) from err
+
+
+def _scenario(raw: Any, source: str, loc: Loc) -> Scenario:
     if not isinstance(raw, Mapping):
-        raise InvalidValueError(
-            f"not a ScenarioNet scenario: the pickle holds a {type(raw).__name__}", **loc
-        )
-    loc["record"] = str(raw["id"]) if raw.get("id") is not None else (Path(source).stem or None)
+        raise InvalidValueError(f"not a ScenarioNet scenario: the pickle holds {describe(raw)}", **loc)
+    raw_id = raw.get("id")
+    loc["record"] = as_name(raw_id, "id", loc) if raw_id is not None else (Path(source).stem or None)
     metadata = required_dict(raw, "metadata", "metadata", loc)
     scenario_id = next(
-        (str(v) for v in (metadata.get("scenario_id"), metadata.get("id"), raw.get("id")) if v is not None),
+        (as_name(v, path, loc) for v, path in (
+            (metadata.get("scenario_id"), "metadata.scenario_id"), (metadata.get("id"), "metadata.id"),
+            (raw_id, "id")) if v is not None),
         Path(source).stem,
     )
     loc["record"] = scenario_id
     raw_tracks = required_dict(raw, "tracks", "tracks", loc)
     raw_map = required_dict(raw, "map_features", "map_features", loc)
-    raw_signals = require_dict(raw.get("dynamic_map_states") or {}, "dynamic_map_states", loc)
+    raw_signals = raw.get("dynamic_map_states")
+    raw_signals = {} if raw_signals is None else require_dict(raw_signals, "dynamic_map_states", loc)
 
     num_steps = _num_steps(raw, metadata, raw_tracks, loc)
     tracks = _read_tracks(raw_tracks, num_steps, loc)
@@ -327,15 +371,22 @@ def scenario_from_dict(raw: Any, *, source: str = "") -> Scenario:
     current_index = _current_index(metadata, loc)
     center = metadata.get("map_center")
     map_center = np.zeros(3) if center is None else point3(center, "metadata.map_center", loc)
+    dataset = metadata.get("dataset")
+    dataset = as_name(dataset, "metadata.dataset", loc) if dataset is not None else ""
+    timestamps = _timestamps(metadata, num_steps, loc)
+    map_features = _read_map(raw_map, loc)
+    signals = _read_signals(raw_signals, num_steps, loc)
+    targets = _targets(metadata.get("tracks_to_predict"), row_of, loc)
+    loc.field = None
     return Scenario(
         scenario_id=scenario_id,
-        dataset_name=str(metadata.get("dataset") or "scenarionet").lower(),
-        timestamps_s=_timestamps(metadata, num_steps, loc),
+        dataset_name=(dataset or "scenarionet").lower(),
+        timestamps_s=timestamps,
         current_index=current_index,
         tracks=tracks,
-        map_features=_read_map(raw_map, loc),
-        dynamic_map_states=_read_signals(raw_signals, num_steps, loc),
-        tracks_to_predict=_targets(metadata.get("tracks_to_predict"), row_of, loc),
+        map_features=map_features,
+        dynamic_map_states=signals,
+        tracks_to_predict=targets,
         sdc_index=sdc_index,
         map_center_m=map_center,
         source=source,

@@ -4,7 +4,10 @@ A ScenarioNet dataset is a directory of ``sd_*.pkl`` scenario files, either flat
 sub-directory deep, usually with a ``dataset_summary.pkl`` (scenario file name → summary) and a
 ``dataset_mapping.pkl`` (scenario file name → sub-directory relative to the summary). Every
 pickle, the two index files included, is read with
-:func:`apekit.data.safe_pickle.load_pickle_safely`.
+:func:`apekit.data.safe_pickle.load_pickle_safely`; a scenario may expand to at most
+:meth:`~apekit.data.bounds.ValueBudget.for_file` values of its file's size. Index files must map
+file names (strings) to summaries and sub-directories (strings); anything else is refused
+naming the index file and the entry.
 """
 
 from __future__ import annotations
@@ -12,8 +15,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator, List, Mapping
 
+from apekit.data.bounds import ValueBudget
 from apekit.data.readers.scenarionet.convert import scenario_from_dict
-from apekit.data.safe_pickle import load_pickle_safely
+from apekit.data.readers.scenarionet.fields import describe
+from apekit.data.safe_pickle import load_pickle_safely, loads_pickle_safely, read_file_bytes
 from apekit.data.schema import Scenario
 from apekit.data.sources import ScenarioSource, register_source
 from apekit.errors import InvalidValueError
@@ -25,8 +30,15 @@ _INDEX_FILES = (SUMMARY_FILE, MAPPING_FILE)
 
 
 def load_scenarionet_scenario(path: PathLike) -> Scenario:
-    """Read one ScenarioNet scenario pickle (safely) into a validated :class:`Scenario`."""
-    return scenario_from_dict(load_pickle_safely(path), source=str(path))
+    """Read one ScenarioNet scenario pickle (safely) into a validated :class:`Scenario`.
+
+    Raises:
+        DataError: a typed error naming the file, the scenario and the field; nothing else.
+    """
+    source = str(path)
+    data = read_file_bytes(path)
+    raw = loads_pickle_safely(data, source=source)
+    return scenario_from_dict(raw, source=source, budget=ValueBudget.for_file(len(data)))
 
 
 def _scenario_files(directory: Path) -> List[Path]:
@@ -39,16 +51,32 @@ def _load_index(path: Path) -> Mapping:
     """An index pickle, which must hold a dict."""
     index = load_pickle_safely(path)
     if not isinstance(index, Mapping):
-        raise InvalidValueError(f"expected a dict, found {type(index).__name__}", file=str(path))
+        raise InvalidValueError(f"expected a dict, found {describe(index)}", file=str(path))
     return index
+
+
+def _index_name(value: object, path: Path, key: object) -> str:
+    """A file name or sub-directory in an index file: a string (``None`` for "here")."""
+    if value is None:
+        return ""
+    if not isinstance(value, str):
+        where = key if isinstance(key, str) else "<key>"
+        raise InvalidValueError(f"expected a file name, found {describe(value)}", file=str(path), field=where)
+    return value
 
 
 def _summary_items(directory: Path) -> List[str]:
     """Scenario files named by ``dataset_summary.pkl``, placed by ``dataset_mapping.pkl``."""
-    summary = _load_index(directory / SUMMARY_FILE)
+    summary_path = directory / SUMMARY_FILE
+    summary = _load_index(summary_path)
     mapping_path = directory / MAPPING_FILE
     mapping = _load_index(mapping_path) if mapping_path.is_file() else {}
-    return [str(directory / str(mapping.get(name) or "") / str(name)) for name in summary]
+    items = []
+    for name in summary:
+        name = _index_name(name, summary_path, name)
+        sub = _index_name(mapping.get(name), mapping_path, name)
+        items.append(str(directory / sub / name))
+    return items
 
 
 @register_source
