@@ -62,6 +62,8 @@ def aggregate_rows(per_seed: Sequence[List[Dict[str, Any]]]) -> List[Dict[str, A
         rs = groups[key]
         row: Dict[str, Any] = {k: v for k, v in rs[0].items() if k not in METRICS}
         for m in METRICS:
+            if not any(m in r for r in rs):
+                continue  # e.g. "gap closed" of a single expert's row
             vals = [r.get(m) for r in rs if r.get(m) is not None]
             if vals:
                 row[m] = float(np.mean(vals))
