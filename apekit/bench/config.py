@@ -3,10 +3,10 @@ any field).
 
 Defaults are the embedded run: the synthetic ``urban`` and ``highway`` domains both ways, the
 ``small`` builder preset (11 past / 80 future steps at 10 Hz: the paper's 8 s horizon) and the
-``small`` expert variants; 250 scenarios per domain split 45/10/45 by scenario so that each
-in-distribution test split holds ≥ 500 samples (zero-shot domains are scored on all samples).
-``quick`` shrinks data and epochs (about 1 minute on 2 CPU cores). Sizes are compute budgets;
-nothing is tuned on the reported domains (``benchmarks/dev_protocol.py``).
+``small`` expert variants; 120 scenarios per domain split 70/10/20 by scenario (zero-shot
+domains are scored on all their samples). With the 3 bootstrap members that is 6 trainings.
+``quick`` shrinks data and epochs (about 1.5 minutes a seed on 2 CPU cores). Sizes are compute
+budgets; nothing is tuned on the reported domains (``benchmarks/dev_protocol.py``).
 """
 
 from __future__ import annotations
@@ -61,9 +61,9 @@ class BenchConfig:
     test: Tuple[str, ...] = ()
     both_ways: bool = False
     builder_preset: str = "small"
-    synthetic_scenarios: int = 250
+    synthetic_scenarios: int = 120
     val_fraction: float = 0.1
-    test_fraction: float = 0.45
+    test_fraction: float = 0.2
     epochs: int = 6
     batch_size: int = 32
     training: TrainingConfig = field(default_factory=lambda: TrainingConfig(lr=1e-3, router_lr=1e-3,
@@ -84,7 +84,7 @@ class BenchConfig:
     @staticmethod
     def quick() -> "BenchConfig":
         """The ``--quick`` sizes (about 2 minutes on 2 cores)."""
-        return BenchConfig(synthetic_scenarios=60, test_fraction=0.2, epochs=3, bootstrap_members=2,
+        return BenchConfig(synthetic_scenarios=60, epochs=3, bootstrap_members=2,
                            expert_config={"mtr": {"variant": "small", "d_model": 32, "num_decoder_layers": 1},
                                           "wayformer": {"variant": "small"}})
 
