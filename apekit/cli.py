@@ -272,9 +272,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ApekitError as err:
         if args.debug:
             raise
+        line = _one_line(err)
         if isinstance(err, DataError) and err.file is None and len(paths) == 1:
-            err = err.located(file=paths[0])
-        print(f"apekit: error: {_one_line(err)}", file=sys.stderr)
+            line = _one_line(err.located(file=paths[0]))
+        elif len(paths) == 1 and paths[0] not in line:
+            line = f"{paths[0]}: {line}"  # e.g. a missing file an index inside the input names
+        print(f"apekit: error: {line}", file=sys.stderr)
         return 2
     except (OSError, ValueError) as err:
         if args.debug:

@@ -12,11 +12,12 @@ from typing import Final, Iterator, List, Tuple
 
 import numpy as np
 
+from apekit.data.bounds import UNTYPED_DATA_ERRORS, untyped_to_data_error
 from apekit.data.readers.av2.tracks import build_tracks, read_table
 from apekit.data.readers.av2.vector_map import load_av2_map
 from apekit.data.schema import DynamicMapStates, Scenario
 from apekit.data.sources import ScenarioSource, register_source
-from apekit.errors import InvalidValueError, MissingFieldError
+from apekit.errors import DataError, InvalidValueError, MissingFieldError
 
 SCENARIO_PREFIX: Final = "scenario_"
 MAP_PREFIX: Final = "log_map_archive_"
@@ -102,9 +103,19 @@ def load_av2_scenario(scenario_dir) -> Scenario:
     """
     source = str(scenario_dir)
     parquet, map_json, file_id = _scenario_files(source)
-    table = read_table(parquet, file_id)
-    tracks, timestamps_s, current, to_predict, sdc, sid = build_tracks(table, parquet, file_id)
-    map_features = load_av2_map(map_json, sid)
+    # The reader's one error-mapping boundary: what bad values still raise untyped inside numpy
+    # or pyarrow becomes a DataError naming the file being read, the scenario and the part.
+    where = [parquet, file_id, "tracks"]
+    try:
+        table = read_table(parquet, file_id)
+        tracks, timestamps_s, current, to_predict, sdc, sid = build_tracks(table, parquet, file_id)
+        where = [map_json, sid, "map"]
+        map_features = load_av2_map(map_json, sid)
+    except DataError:
+        raise
+    except UNTYPED_DATA_ERRORS as err:
+        raise untyped_to_data_error(err, "cannot read AV2 scenario", file=str(where[0]), record=where[1],
+                                    field=where[2]) from err
     return Scenario(
         scenario_id=sid,
         dataset_name="av2",

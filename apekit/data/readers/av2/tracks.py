@@ -7,7 +7,9 @@
 * Tracks to predict: the focal track, then the other scored tracks (``object_category`` 2 or
   3) in track order; rows follow each ``track_id``'s first appearance in the file.
 * A NaN or null state, a duplicate ``(track_id, timestep)`` row or a timestep outside
-  ``[0, num_timestamps)`` raises :class:`~apekit.errors.InvalidValueError`.
+  ``[0, num_timestamps)`` raises :class:`~apekit.errors.InvalidValueError`; so do sizes past
+  the documented bounds (:data:`MAX_NUM_TIMESTAMPS`, :data:`MAX_TRACK_STEPS`,
+  :data:`apekit.data.bounds.MAX_DURATION_S`), checked before anything is allocated from them.
 
 Details: ``docs/data.md`` (Argoverse 2).
 """
@@ -21,7 +23,8 @@ from typing import Dict, Final, Mapping, Optional, Tuple
 import numpy as np
 
 from apekit.data.schema import ObjectType, Tracks
-from apekit.errors import CorruptFileError, DataError, InvalidValueError, MissingFieldError
+from apekit.data.bounds import MAX_DURATION_S
+from apekit.errors import CorruptFileError, DataError, InvalidValueError, LimitExceededError, MissingFieldError
 
 AV_TRACK_ID: Final = "AV"
 
@@ -48,6 +51,14 @@ NOMINAL_SIZE_M: Final[Dict[str, Tuple[float, float, float]]] = {
     "motorcyclist": (2.0, 0.7, 1.7),
 }
 DEFAULT_SIZE_M: Final = (1.0, 1.0, 1.0)
+
+#: Bounds on the sizes a parquet file declares, checked before the dense ``[A, T]`` arrays are
+#: allocated (:class:`~apekit.errors.LimitExceededError`). AV2 motion-forecasting scenarios are
+#: 11 s at 10 Hz (110 timestamps) with tens to a few hundred tracks: 10x margin on the length.
+#: The time span is held to :data:`apekit.data.bounds.MAX_DURATION_S`.
+MAX_NUM_TIMESTAMPS: Final = 1_100
+#: At most this many track-steps (tracks x timestamps) in one scenario (~150 MB of dense arrays).
+MAX_TRACK_STEPS: Final = 2_000_000
 
 _STRING_COLUMNS: Final = ("track_id", "object_type", "scenario_id", "focal_track_id")
 _INT_COLUMNS: Final = ("object_category", "timestep", "num_timestamps")
@@ -78,8 +89,21 @@ def read_table(parquet: Path, scenario_id: str):
     except DataError:
         raise
     except (pa.ArrowException, OSError, ValueError) as err:
-        raise CorruptFileError(f"cannot read parquet ({type(err).__name__}: {err})", **loc) from err
+        raise CorruptFileError(f"cannot read parquet ({type(err).__name__}: {_one_line(err)})", **loc) from err
+    # Decoding does not check that string columns are UTF-8; a bad byte would surface later as
+    # an ArrowException from ``to_numpy``. Check every column fully while the field is known.
+    for name in table.column_names:
+        try:
+            table.column(name).validate(full=True)
+        except (pa.ArrowException, ValueError) as err:
+            raise CorruptFileError(f"cannot read parquet ({type(err).__name__}: {_one_line(err)})", field=name,
+                                   **loc) from err
     return table
+
+
+def _one_line(err: BaseException) -> str:
+    """pyarrow's messages span lines; DataError messages are one line."""
+    return " ".join(str(err).split())
 
 
 def _is_text(t) -> bool:
@@ -179,8 +203,12 @@ def _check_rows(rows: _Rows, loc: _Loc) -> None:
                 field=c, **loc,
             )
     num_steps = rows.num_steps
-    if num_steps < 1:
-        raise InvalidValueError(f"num_timestamps is {num_steps}", field="num_timestamps", **loc)
+    if not 1 <= num_steps <= MAX_NUM_TIMESTAMPS:
+        error = InvalidValueError if num_steps < 1 else LimitExceededError
+        raise error(
+            f"num_timestamps is {num_steps}, expected 1 to {MAX_NUM_TIMESTAMPS} (AV2 scenarios have 110)",
+            field="num_timestamps", **loc,
+        )
     out = (rows.timestep < 0) | (rows.timestep >= num_steps)
     if out.any():
         row = int(np.flatnonzero(out)[0])
@@ -190,6 +218,13 @@ def _check_rows(rows: _Rows, loc: _Loc) -> None:
         )
     if num_steps > 1 and not rows.end_ns > rows.start_ns:
         raise InvalidValueError("end_timestamp is not after start_timestamp", field="end_timestamp", **loc)
+    span_s = (rows.end_ns - rows.start_ns) * 1e-9
+    if num_steps > 1 and not span_s <= MAX_DURATION_S:
+        raise LimitExceededError(
+            f"end_timestamp - start_timestamp is {span_s:.6g} s, more than {MAX_DURATION_S:g} s "
+            "(AV2 scenarios last 11 s)",
+            field="end_timestamp", **loc,
+        )
     if not rows.observed.any():
         raise InvalidValueError("no row is observed", field="observed", **loc)
 
@@ -197,6 +232,11 @@ def _check_rows(rows: _Rows, loc: _Loc) -> None:
 def _track_order(rows: _Rows, loc: _Loc) -> Tuple[Tuple[str, ...], np.ndarray, np.ndarray]:
     """``(track ids in order of first appearance, [rows] track row of each row, [A] first row)``."""
     uniq, first, inverse = np.unique(rows.track_id, return_index=True, return_inverse=True)
+    if uniq.size * rows.num_steps > MAX_TRACK_STEPS:
+        raise LimitExceededError(
+            f"{uniq.size} tracks x {rows.num_steps} timestamps exceed {MAX_TRACK_STEPS} track-steps",
+            field="track_id", **loc,
+        )
     order = np.argsort(first, kind="stable")
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)

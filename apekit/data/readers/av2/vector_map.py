@@ -24,11 +24,21 @@ import numpy as np
 
 from apekit.data.preprocess import arclength, resample_polylines
 from apekit.data.schema import MapFeatures, MapFeatureType
-from apekit.errors import CorruptFileError, InvalidValueError, MissingFieldError, UnknownMapFeatureError
+from apekit.errors import (
+    CorruptFileError,
+    InvalidValueError,
+    LimitExceededError,
+    MissingFieldError,
+    UnknownMapFeatureError,
+)
 from apekit.typing import NDArrayFloat, NDArrayInt
 
 #: Spacing (metres) aimed at when resampling lane boundaries to compute centre lines.
 CENTERLINE_SPACING_M: Final = 1.0
+#: Longest lane boundary accepted (metres). AV2 lane segments end at every intersection and
+#: lane change (the longest in the test scenario is 63 m); the bound caps the centre-line
+#: points a file can ask for (about one per metre) before they are allocated.
+MAX_LANE_LENGTH_M: Final = 2_000.0
 
 #: AV2 ``lane_type`` → centre-line feature type.
 LANE_TYPE_MAP: Final[Dict[str, MapFeatureType]] = {
@@ -101,6 +111,18 @@ def lane_centerlines(
     return centre, np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
 
+def _polyline_lengths(points: NDArrayFloat, offsets: NDArrayInt) -> NDArrayFloat:
+    """``[N]`` 3-D length of each polyline (each with at least 2 points); ``inf`` where the
+    coordinates are too large to measure, so one huge polyline does not spill into the next."""
+    if len(offsets) < 2:
+        return np.zeros(0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        d[offsets[1:-1] - 1] = 0.0  # the step from one polyline's end to the next one's start
+        out = np.add.reduceat(d, offsets[:-1])
+    return np.where(np.isnan(out), np.inf, out)
+
+
 def _closed(points: NDArrayFloat) -> NDArrayFloat:
     """``points`` with the first point appended unless the ring is already closed."""
     if len(points) and not np.array_equal(points[0], points[-1]):
@@ -115,11 +137,15 @@ def _load_json(path: Path, scenario_id: str) -> dict:
     loc = dict(file=str(path), record=scenario_id)
     try:
         with open(path, "rb") as fh:
-            data = json.loads(fh.read())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CorruptFileError(f"cannot decode map json ({err})", field="json", **loc) from err
+            raw = fh.read()
     except OSError as err:
         raise CorruptFileError(f"cannot read map json ({err})", **loc) from err
+    try:
+        data = json.loads(raw)
+    except RecursionError:
+        raise CorruptFileError("cannot decode map json (nested too deeply)", field="json", **loc) from None
+    except ValueError as err:  # JSONDecodeError, UnicodeDecodeError, an integer of > 4300 digits
+        raise CorruptFileError(f"cannot decode map json ({err})", field="json", **loc) from None
     if not isinstance(data, dict):
         raise InvalidValueError("map json is not an object", field="json", **loc)
     for key in ("lane_segments", "pedestrian_crossings", "drivable_areas"):
@@ -149,13 +175,15 @@ def _polyline_points(
     try:
         lengths = np.fromiter((len(p) for p in lists), dtype=np.int64, count=len(lists))
         flat = np.array(list(map(_XYZ, chain.from_iterable(lists))), dtype=np.float64).reshape(-1, 3)
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):
+        # OverflowError: a JSON integer past float64's range (json reads 1e400 written as
+        # digits as an int).
         for pts, field in zip(lists, fields):
             try:
                 np.array([_XYZ(p) for p in pts], dtype=np.float64).reshape(-1, 3)
             except KeyError as err:
                 raise MissingFieldError(f"map point lacks {err}", field=field, **loc) from None
-            except (TypeError, ValueError) as err:
+            except (TypeError, ValueError, OverflowError) as err:
                 raise InvalidValueError(f"bad map point ({err})", field=field, **loc) from None
         raise
     short = lengths < min_points
@@ -202,6 +230,15 @@ def _lane_features(lanes: Mapping[str, object], loc) -> List[_Block]:
         lists = [_get(r, f"{side}_lane_boundary", fld, loc) for r, fld in zip(recs, fields)]
         bounds[side] = _polyline_points(lists, fields, 2, loc)
     (lp, lo), (rp, ro) = bounds["left"], bounds["right"]
+    for side, (pts, off) in bounds.items():
+        length = _polyline_lengths(pts, off)
+        long = ~(length <= MAX_LANE_LENGTH_M)
+        if long.any():
+            i = int(np.flatnonzero(long)[0])
+            raise LimitExceededError(
+                f"lane boundary is {float(length[i]):.6g} m long, more than {MAX_LANE_LENGTH_M:g} m",
+                field=f"{f[i]}.{side}_lane_boundary", **loc,
+            )
     centre, co = lane_centerlines(lp, lo, rp, ro) if keys else (np.zeros((0, 3)), np.zeros(1, np.int64))
     return [
         (tuple(f"lane:{k}" for k in keys), np.array(centre_types, np.int8), centre, co),

@@ -54,7 +54,12 @@ class WireError(ValueError):
 
 
 def read_varint(buf: memoryview, pos: int) -> Tuple[int, int]:
-    """Decode a varint at ``buf[pos]``; returns ``(value, next_pos)``."""
+    """Decode a varint at ``buf[pos]``; returns ``(value, next_pos)``.
+
+    At most 10 bytes and 64 bits: a longer varint, or a 10th byte above 1, is a
+    :class:`WireError` (protobuf varints are 64-bit; a larger value would overflow the int64
+    arrays it ends up in).
+    """
     result = 0
     shift = 0
     end = len(buf)
@@ -65,6 +70,8 @@ def read_varint(buf: memoryview, pos: int) -> Tuple[int, int]:
         pos += 1
         result |= (b & 0x7F) << shift
         if b < 0x80:
+            if result >> 64:
+                raise WireError(f"varint ending at byte {pos} overflows 64 bits")
             return result, pos
         shift += 7
         if shift >= 70:
@@ -249,8 +256,11 @@ def decode_packed_varints(buf) -> np.ndarray:
         raise WireError("packed varints end inside a varint")
     ends = np.flatnonzero(last)
     starts = np.concatenate([[0], ends[:-1] + 1])
-    if (ends - starts).max() >= 10:
+    width = ends - starts
+    if width.max() >= 10:
         raise WireError("packed varint longer than 10 bytes")
+    if (arr[ends[width == 9]] > 1).any():
+        raise WireError("packed varint overflows 64 bits")
     group = np.repeat(np.arange(ends.size), ends - starts + 1)
     shifts = (7 * (np.arange(arr.size) - starts[group])).astype(np.uint64)
     parts = (arr & 0x7F).astype(np.uint64) << shifts

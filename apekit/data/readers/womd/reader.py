@@ -15,6 +15,7 @@ from typing import Iterator, List
 
 import numpy as np
 
+from apekit.data.bounds import UNTYPED_DATA_ERRORS, untyped_to_data_error
 from apekit.data.readers.womd import protowire as pw
 from apekit.data.readers.womd.decode import (
     Loc,
@@ -45,8 +46,26 @@ def decode_scenario(data: bytes, *, file: str = "", index: int = 0) -> Scenario:
         data: the record bytes.
         file: the file it came from (for error messages and ``Scenario.source``).
         index: the record's index in the file (errors name it ``#<index>``).
+
+    Raises:
+        DataError: a :class:`~apekit.errors.CorruptFileError` for malformed protobuf bytes, or
+            another DataError for valid bytes holding bad values; each names the file, the
+            record and the field. This is the reader's one error-mapping boundary: anything
+            untyped that bad bytes still raise inside numpy (``apekit.data.bounds
+            .UNTYPED_DATA_ERRORS``) becomes a DataError naming the part being decoded.
     """
     loc: Loc = dict(file=file, record=f"#{index}")
+    part = ["scenario"]
+    try:
+        return _decode(data, file, index, loc, part)
+    except DataError:
+        raise
+    except UNTYPED_DATA_ERRORS as err:
+        raise untyped_to_data_error(err, "cannot decode WOMD scenario", file=file, record=loc["record"],
+                                    field=part[0]) from err
+
+
+def _decode(data: bytes, file: str, index: int, loc: Loc, part: List[str]) -> Scenario:
     with wire_errors(loc, "scenario"):
         msg = pw.parse_message(data)
         sid_raw = last(msg, ScenarioField.SCENARIO_ID)
@@ -68,19 +87,25 @@ def decode_scenario(data: bytes, *, file: str = "", index: int = 0) -> Scenario:
     if timestamps.size == 0:
         raise MissingFieldError("scenario has no timestamps", field="timestamps_seconds", **loc)
     num_steps = int(timestamps.size)
+    part[0] = "tracks"
     tracks = decode_tracks(msg, num_steps, loc)
     if not -1 <= sdc < tracks.num_tracks:
         raise InvalidValueError(
             f"sdc_track_index {sdc} outside [0, {tracks.num_tracks})", field="sdc_track_index", **loc
         )
+    part[0] = "map_features"
+    map_features = decode_map(msg, loc)
+    part[0] = "dynamic_map_states"
+    signals = decode_signals(msg, num_steps, loc)
+    part[0] = "scenario"
     scenario = Scenario(
         scenario_id=scenario_id,
         dataset_name=DATASET_NAME,
         timestamps_s=timestamps - timestamps[0],
         current_index=int(current),
         tracks=tracks,
-        map_features=decode_map(msg, loc),
-        dynamic_map_states=decode_signals(msg, num_steps, loc),
+        map_features=map_features,
+        dynamic_map_states=signals,
         tracks_to_predict=to_predict,
         sdc_index=int(sdc),
         source=file,

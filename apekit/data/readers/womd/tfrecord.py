@@ -203,10 +203,18 @@ _FOOTER = struct.Struct("<I")
 
 
 def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tuple[int, int, bytes]]:
-    """Yield ``(offset, length, data)`` per record (``data`` empty when not ``with_data``)."""
+    """Yield ``(offset, length)`` and the data per record (``data`` empty when neither
+    ``with_data`` nor ``verify``).
+
+    Every declared length is checked against the bytes left in the file before anything is
+    read or allocated, so a corrupt length (``2**40``, ``2**63``) is a :class:`CorruptFileError`
+    and never a ``MemoryError`` or ``OverflowError``. With ``verify`` both CRCs are checked,
+    whether or not the data is returned.
+    """
     name = os.fspath(path)
     try:
         fh = open(name, "rb")
+        size = os.fstat(fh.fileno()).st_size
     except OSError as err:
         raise CorruptFileError(f"cannot open TFRecord file ({err.strerror})", file=name) from err
     with fh:
@@ -221,34 +229,36 @@ def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tupl
                 raise CorruptFileError(
                     f"truncated record header at byte {offset}: {len(header)} of "
                     f"{_HEADER.size} bytes",
-                    **loc,
+                    field="header", **loc,
                 )
             length, length_crc = _HEADER.unpack(header)
             if verify and masked_crc32c(header[:8]) != length_crc:
                 raise CorruptFileError(
                     f"bad CRC of the record length at byte {offset} "
                     f"(stored {length_crc:#010x}, computed {masked_crc32c(header[:8]):#010x})",
-                    **loc,
+                    field="length_crc", **loc,
+                )
+            left = size - offset - _HEADER.size
+            if length > left:
+                raise CorruptFileError(
+                    f"truncated record data: {left} of {length} bytes (the length at byte {offset} "
+                    f"runs past the end of the file)",
+                    field="data", **loc,
                 )
             if with_data or verify:
                 data = fh.read(length)
-                if len(data) < length:
+                if len(data) < length:  # the file shrank while being read
                     raise CorruptFileError(
-                        f"truncated record data: {len(data)} of {length} bytes", **loc
+                        f"truncated record data: {len(data)} of {length} bytes", field="data", **loc
                     )
             else:
                 data = b""
-                here = fh.tell()
-                end = fh.seek(0, os.SEEK_END)
-                if end - here < length:
-                    raise CorruptFileError(
-                        f"truncated record data: {end - here} of {length} bytes", **loc
-                    )
-                fh.seek(here + length)
+                fh.seek(length, os.SEEK_CUR)
             footer = fh.read(_FOOTER.size)
             if len(footer) < _FOOTER.size:
                 raise CorruptFileError(
-                    f"truncated record: data CRC has {len(footer)} of {_FOOTER.size} bytes", **loc
+                    f"truncated record: data CRC has {len(footer)} of {_FOOTER.size} bytes",
+                    field="data_crc", **loc,
                 )
             if verify:
                 (data_crc,) = _FOOTER.unpack(footer)
@@ -257,9 +267,9 @@ def _iter_frames(path: PathLike, verify: bool, with_data: bool) -> Iterator[Tupl
                     raise CorruptFileError(
                         f"bad CRC of the record data ({length} bytes; stored {data_crc:#010x}, "
                         f"computed {computed:#010x})",
-                        **loc,
+                        field="data_crc", **loc,
                     )
-            yield offset, length, data
+            yield offset, length, data if with_data else b""
             offset += _HEADER.size + length + _FOOTER.size
             index += 1
 
@@ -284,7 +294,9 @@ def read_record_index(path: PathLike, verify: bool = False) -> List[Tuple[int, i
     ``length`` the number of data bytes (which begin at ``offset + 12``).
 
     Without ``verify`` only the headers are read and the data is skipped with seeks (no CRC is
-    checked); with ``verify`` both CRCs are checked. Truncation is always detected.
+    checked); with ``verify`` the data is read too and both CRCs are checked, so a flipped
+    data byte raises :class:`CorruptFileError`. Truncation and lengths running past the end of
+    the file are always detected.
     """
     return [(off, n) for off, n, _ in _iter_frames(path, verify, with_data=False)]
 
