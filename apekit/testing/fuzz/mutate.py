@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from apekit.data.readers.womd.protowire import encode_varint  # any int, also past 64 bits
 
 Hot = List[Tuple[int, int]]
 
@@ -294,20 +295,6 @@ def _varint(buf: bytes, pos: int) -> Tuple[int, int]:
         shift += 7
 
 
-def encode_varint(value: int) -> bytes:
-    """Varint of any non-negative int (also past 64 bits: a deliberately overlong varint)."""
-    value = int(value)
-    if value < 0:
-        value &= (1 << 64) - 1
-    out = bytearray()
-    while True:
-        b = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
 
 
 @dataclass
