@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+
 from apekit.data.readers.womd.protowire import encode_varint  # any int, also past 64 bits
 
 Hot = List[Tuple[int, int]]
