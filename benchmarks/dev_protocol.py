@@ -7,7 +7,8 @@ zero-shot on ``urban_lht``, ``arterial``, ``stopgo``, ``junction`` and ``noisy``
 (``docs/synthetic.md``). Each variant runs through ``apekit bench`` (the same training path a
 user gets) at the ``--quick`` sizes over ``--seeds``; the script prints, per variant and test
 domain, the mean per-sample minADE_K of the deep expert, constant velocity, each APE row and
-the oracle, and a summary: mean regret of each APE row against the best single expert.
+the oracle, and a summary: mean regret of each APE row against the best single expert (m), and
+its worst regret over every test set and seed.
 
     python benchmarks/dev_protocol.py --seeds 100,101 --out dev-protocol.json
 """
@@ -72,7 +73,7 @@ def main() -> None:
             tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS]
             support = [s for s in args.support.split(",") if s]
             cfg = base.replace(train=f"synthetic:urban?n={base.synthetic_scenarios}&seed={seed}", test=tests,
-                               routers=["learned"] + (["bootstrap"] if "bs" in support else []), support=support,
+                               routers=["learned"] + (["bootstrap"] if any("bs" in e.split("+") for e in support) else []), support=support,
                                seed=seed, **VARIANTS[name])
             per_seed.append(summarise(run_bench(cfg, progress=False)))
         merged = []
@@ -88,8 +89,10 @@ def main() -> None:
             print(m["test"].ljust(10) + f"{m['n']:12d}" + "".join(f"{m[c]:12.3f}" for c in ["deep", "rule", *routers, "oracle"]))
         for r in routers:
             regret = [m[r] - min(m["deep"], m["rule"]) for m in merged]
+            worst = max(p[r] - min(p["deep"], p["rule"]) for ps in per_seed for p in ps)
             wins = sum(x <= 1e-9 for x in regret)
-            print(f"  {r}: mean regret vs best single {np.mean(regret):+.3f} m; ≤ best single on {wins}/{len(regret)} sets")
+            print(f"  {r}: mean regret vs best single {np.mean(regret):+.3f} m; worst set×seed {worst:+.3f} m; "
+                  f"≤ best single on {wins}/{len(regret)} sets")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(report, f, indent=2)

@@ -110,7 +110,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 #: The default APE's router, in order of preference (``benchmarks/dev_protocol.py`` chose it).
-DEFAULT_ROUTERS = ("learned+bs", "learned+net", "learned")
+DEFAULT_ROUTERS = ("learned+cons", "learned+bs", "learned")
 
 
 def default_router(data) -> str:

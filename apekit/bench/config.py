@@ -3,8 +3,9 @@ any field).
 
 Defaults are the embedded run: the synthetic ``urban`` and ``highway`` domains both ways, the
 ``small`` builder preset (11 past / 80 future steps at 10 Hz: the paper's 8 s horizon) and the
-``small`` expert variants; 120 scenarios per domain split 70/10/20 by scenario (zero-shot
-domains are scored on all their samples). With the 3 bootstrap members that is 6 trainings.
+``small`` expert variants; 240 scenarios per domain split 40/5/55 by scenario — 96 to train,
+12 to validate and calibrate, 132 to test, so every in-distribution test split holds over 500
+samples (zero-shot domains are scored on all their samples). With the 3 bootstrap members that is 6 trainings.
 ``quick`` shrinks data and epochs (about 1.5 minutes a seed on 2 CPU cores). Sizes are compute
 budgets; nothing is tuned on the reported domains (``benchmarks/dev_protocol.py``).
 """
@@ -27,10 +28,10 @@ class BenchConfig:
         experts: registry names; deep ones are trained, rule ones are not.
         routers: ``learned`` and/or ``bootstrap`` (the oracle is always reported).
         support: novelty scores of the support-aware learned-router rows (``knn``, ``kin``,
-            ``net``, ``bs``; :mod:`apekit.routing.novelty`); each is one
-            ``APE (<deep>, learned+<name>)`` row. ``learned+bs`` is the default APE (chosen on the
-            development shifts of ``benchmarks/dev_protocol.py``; ``learned+net`` is the best
-            single-model one).
+            ``net``, ``bs``, ``cons``, or several joined by ``+``; :mod:`apekit.routing.novelty`);
+            each is one ``APE (<deep>, learned+<name>)`` row. ``learned+cons`` is the default APE
+            (chosen on the development shifts of ``benchmarks/dev_protocol.py``: the lowest worst
+            regret over every development set and seed).
         support_quantile: their threshold, a quantile of the score on the source's validation split.
         train: training source (any path/spec the data layer reads); None = embedded default.
         test: test sources evaluated zero-shot.
@@ -55,15 +56,15 @@ class BenchConfig:
 
     experts: Tuple[str, ...] = ("mtr", "constvel")
     routers: Tuple[str, ...] = ("learned", "bootstrap")
-    support: Tuple[str, ...] = ("knn", "kin", "net", "bs")
+    support: Tuple[str, ...] = ("knn", "kin", "net", "bs", "cons")
     support_quantile: float = 0.95
     train: Optional[str] = None
     test: Tuple[str, ...] = ()
     both_ways: bool = False
     builder_preset: str = "small"
-    synthetic_scenarios: int = 120
-    val_fraction: float = 0.1
-    test_fraction: float = 0.2
+    synthetic_scenarios: int = 240
+    val_fraction: float = 0.05
+    test_fraction: float = 0.55
     epochs: int = 6
     batch_size: int = 32
     training: TrainingConfig = field(default_factory=lambda: TrainingConfig(lr=1e-3, router_lr=1e-3,
@@ -84,7 +85,8 @@ class BenchConfig:
     @staticmethod
     def quick() -> "BenchConfig":
         """The ``--quick`` sizes (about 2 minutes on 2 cores)."""
-        return BenchConfig(synthetic_scenarios=60, epochs=3, bootstrap_members=2,
+        return BenchConfig(synthetic_scenarios=60, val_fraction=0.1, test_fraction=0.2, epochs=3,
+                           bootstrap_members=2,
                            expert_config={"mtr": {"variant": "small", "d_model": 32, "num_decoder_layers": 1},
                                           "wayformer": {"variant": "small"}})
 

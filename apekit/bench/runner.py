@@ -29,7 +29,7 @@ from apekit.data.dataset import SampleDataset
 from apekit.data.geometry import BatchGeometry
 from apekit.routing.ensemble import APE
 from apekit.routing.mixing import mix_candidates
-from apekit.routing.novelty import SupportAwareRouter, make_novelty
+from apekit.routing.novelty import support_aware
 from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
@@ -173,7 +173,7 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
         train_ape(ape, source, cfg, seed=seed, desc=f"train {deep_name}+router on {source.name}", progress=progress,
                   out_dir=train_dir)
         bootstrap = (_bootstrap_router(deep, deep_name, rules, source, builder, cfg, seed, progress)
-                     if "bootstrap" in cfg.routers or "bs" in cfg.support else None)
+                     if "bootstrap" in cfg.routers or _needs_bootstrap(cfg.support) else None)
         routers = build_routers(ape, source, cfg, bootstrap)
         result.apes[deep_name] = ape
         for test in tests:
@@ -184,6 +184,11 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
     if len(deep_names) > 1 and "learned" in cfg.routers:
         _run_all_deep(source, tests, deep_names, rule_names, builder, cfg, result, progress)
     return result
+
+
+def _needs_bootstrap(support: Sequence[str]) -> bool:
+    """Whether a support entry uses the bootstrap members' disagreement (``bs``)."""
+    return any("bs" in str(entry).split("+") for entry in support)
 
 
 def _scored_split(domain: Domain, source: Domain) -> SampleDataset:
@@ -198,18 +203,13 @@ def build_routers(ape: APE, source: Domain, cfg: BenchConfig, bootstrap) -> Dict
     routers: Dict[str, Any] = {}
     if "bootstrap" in cfg.routers:
         routers["bootstrap"] = bootstrap
-    learned = ape.router
     if "learned" in cfg.routers:
-        routers["learned"] = learned
-        deep = ape.primary
-        encode = deep.encode
-        with torch.no_grad():
-            for name in cfg.support:
-                novelty = make_novelty(name, bootstrap)
-                novelty.fit(encode, _batches(source.train, 256))
-                guarded = SupportAwareRouter(learned, novelty, quantile=cfg.support_quantile)
-                guarded.calibrate(encode, _batches(source.val, 256))
-                routers[guarded.name] = guarded
+        routers["learned"] = ape.router
+        for spec in cfg.support:
+            guarded = support_aware(ape, spec, train_batches=lambda: _batches(source.train, 256),
+                                    val_batches=lambda: _batches(source.val, 256), bootstrap_router=bootstrap,
+                                    quantile=cfg.support_quantile)
+            routers[guarded.name] = guarded
     routers["oracle"] = create_router("oracle")
     return routers
 

@@ -11,7 +11,13 @@ wherever the score exceeds it. Families:
 - :class:`KinematicRange`: how far the centre agent's history kinematics (speed, acceleration,
   yaw rate, path length) lie outside the range seen in training, in training standard
   deviations (single model, model-free);
-- :class:`EnsembleDisagreement`: the bootstrapped-variance statistic of N seeded deep experts.
+- :class:`EnsembleDisagreement`: the bootstrapped-variance statistic of N seeded deep experts;
+- :class:`ForecastConsistency`: how far the deep expert's own forecast departs from the motion it
+  was shown — the speed its modes imply over the first second against the centre agent's
+  noise-robust net history speed (single model, output space).
+
+A support entry may join families with ``+`` (``"cons+bs"``): the sample is outside the support
+when *any* of them exceeds its own calibrated threshold.
 """
 
 from __future__ import annotations
@@ -175,47 +181,99 @@ class EnsembleDisagreement(NoveltyScore):
         return self.router.variance(batch).float()
 
 
+class ForecastConsistency(NoveltyScore):
+    """``min_k |v_k − v| / (v + 1 m/s)`` (dimensionless): ``v_k`` is the speed mode k of the deep
+    expert's forecast implies over its first ``horizon_s`` seconds (distance from the centre
+    agent's current position, centre frame, over the elapsed time), ``v`` the agent's net history
+    speed (:func:`net_kinematics`, robust to position noise). A model asked about motion it never
+    saw (a highway for an urban model) forecasts speeds it knows, not the one it is shown, so no
+    mode continues the observed motion; in distribution some mode nearly always does. Needs no
+    reference set: only the calibrated threshold."""
+
+    name = "cons"
+
+    def __init__(self, expert, horizon_s: float = 1.0) -> None:
+        if not float(horizon_s) > 0.0:
+            raise ValueError(f"horizon_s must be > 0 seconds, got {horizon_s!r}")
+        self.expert = expert
+        self.horizon_s = float(horizon_s)
+
+    @torch.no_grad()
+    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+        from apekit.data.layout import dt_s
+
+        if features is None:
+            raise ValueError("ForecastConsistency needs the deep expert's SceneFeatures")
+        traj = self.expert.decode(features, batch).trajectories.detach().float()  # [B, K, F, 2]
+        dt = dt_s(batch).to(traj.device).float()  # [B]
+        steps = torch.clamp(torch.round(self.horizon_s / dt).long(), 1, traj.shape[2])  # [B]
+        ar = torch.arange(traj.shape[0], device=traj.device)
+        implied = traj[ar, :, steps - 1].norm(dim=-1) / (steps * dt)[:, None]  # [B, K] m/s
+        observed = net_kinematics(batch)[:, 0].to(traj.device).float()  # [B] m/s
+        gap = (implied - observed[:, None]).abs() / (observed[:, None] + 1.0)
+        return gap.amin(dim=1).cpu()
+
+
 class SupportAwareRouter(Router):
-    """``inner``'s choice where ``novelty`` ≤ the calibrated threshold, else the rule expert
-    (the last candidate: APE orders rule experts after deep ones).
+    """``inner``'s choice where every novelty score ≤ its calibrated threshold, else the rule
+    expert (the last candidate: APE orders rule experts after deep ones).
 
     Args:
         inner: the router deciding inside the support (e.g. the learned router).
-        novelty: a fitted :class:`NoveltyScore`.
-        quantile: :meth:`calibrate` sets the threshold to this quantile of the scores on the
+        novelty: a fitted :class:`NoveltyScore`, or several (outside the support when any
+            exceeds its threshold).
+        quantile: :meth:`calibrate` sets each threshold to this quantile of its scores on the
             source's validation split (so about ``1 − quantile`` of in-distribution samples
-            fall back).
+            fall back per score).
     """
 
     trainable = False
 
-    def __init__(self, inner: Router, novelty: NoveltyScore, *, quantile: float = 0.95) -> None:
+    def __init__(self, inner: Router, novelty, *, quantile: float = 0.95) -> None:
         super().__init__()
         if not 0.0 <= float(quantile) <= 1.0:
             raise ValueError(f"quantile must be in [0, 1], got {quantile!r}")
+        scores = list(novelty) if isinstance(novelty, (list, tuple)) else [novelty]
+        if not scores:
+            raise ValueError("SupportAwareRouter needs at least one novelty score")
         self.inner = inner
-        self.novelty = novelty
+        self.novelties: List[NoveltyScore] = scores
         self.quantile = float(quantile)
-        self.threshold: Optional[float] = None
-        self.name = f"{inner.name}+{novelty.name}"
-        self.config = {"quantile": self.quantile, "novelty": novelty.name}
+        self.thresholds: Optional[List[float]] = None
+        joined = "+".join(n.name for n in scores)
+        self.name = f"{inner.name}+{joined}"
+        self.config = {"quantile": self.quantile, "novelty": joined}
+
+    @property
+    def novelty(self) -> NoveltyScore:
+        """The (first) novelty score."""
+        return self.novelties[0]
+
+    @property
+    def threshold(self) -> Optional[float]:
+        """The (first) calibrated threshold; None before :meth:`calibrate`."""
+        return None if self.thresholds is None else self.thresholds[0]
 
     @torch.no_grad()
     def calibrate(self, propose, batches: Iterable[Batch]) -> "SupportAwareRouter":
-        """Threshold = ``quantile`` of the scores over ``batches`` (``propose(batch) ->
+        """Each threshold = ``quantile`` of its scores over ``batches`` (``propose(batch) ->
         features``, e.g. the primary deep expert's ``encode``)."""
-        scores: List[torch.Tensor] = [self.novelty.score(propose(b), b).float().cpu() for b in batches]
-        v = torch.cat(scores) if scores else torch.zeros(0)
-        if v.numel() == 0:
+        scores: List[List[torch.Tensor]] = [[] for _ in self.novelties]
+        for b in batches:
+            features = propose(b)
+            for acc, novelty in zip(scores, self.novelties):
+                acc.append(novelty.score(features, b).float().cpu())
+        if not scores[0]:
             raise ValueError("SupportAwareRouter.calibrate got no samples")
-        self.threshold = float(torch.quantile(v.double(), self.quantile))
+        self.thresholds = [float(torch.quantile(torch.cat(acc).double(), self.quantile)) for acc in scores]
         return self
 
     def novel(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
-        """``[B]`` bool: outside the calibrated support."""
-        if self.threshold is None:
+        """``[B]`` bool: outside the calibrated support (any score above its threshold)."""
+        if self.thresholds is None:
             raise RuntimeError(f"router {self.name!r} is not calibrated: call calibrate() first")
-        return self.novelty.score(features, batch) > self.threshold
+        flags = [n.score(features, batch).cpu() > t for n, t in zip(self.novelties, self.thresholds)]
+        return torch.stack(flags).any(dim=0)
 
     def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
         scores = self.inner.score(features, batch, candidates).clone()
@@ -225,12 +283,54 @@ class SupportAwareRouter(Router):
         return scores
 
 
+def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootstrap_router=None,
+                  quantile: float = 0.95) -> SupportAwareRouter:
+    """The calibrated support-aware router over ``ape.router`` (the default APE of ``apekit
+    bench`` is ``support_aware(ape, "cons", ...)``).
+
+    Args:
+        ape: a trained :class:`~apekit.routing.ensemble.APE` (its primary deep expert encodes).
+        spec: novelty families, one name or several joined by ``+`` (:data:`NOVELTY_SCORES`).
+        train_batches: the source's training batches (the reference set of ``knn``/``kin``/
+            ``net``); a list, or a zero-argument callable returning a fresh iterable.
+        val_batches: the source's validation batches (each threshold is ``quantile`` of its
+            scores there); same forms.
+        bootstrap_router: a fitted bootstrap router (needed by ``bs``).
+
+    Use it as ``APE(ape.experts, support_aware(ape, ...))``.
+    """
+    deep = ape.primary
+    if deep is None:
+        raise ValueError("support-aware routing needs a deep expert in the ensemble (it encodes the scene)")
+    fresh = lambda batches: batches() if callable(batches) else batches  # noqa: E731
+    train = train_batches if callable(train_batches) else list(train_batches)
+    novelties = make_novelties(spec, bootstrap_router, deep)
+    with torch.no_grad():
+        for novelty in novelties:
+            novelty.fit(deep.encode, fresh(train))
+        return SupportAwareRouter(ape.router, novelties, quantile=quantile).calibrate(deep.encode, fresh(val_batches))
+
+
 #: The novelty families by name (``make_novelty``).
-NOVELTY_SCORES = ("knn", "kin", "net", "bs")
+NOVELTY_SCORES = ("knn", "kin", "net", "bs", "cons")
 
 
-def make_novelty(name: str, bootstrap_router=None) -> NoveltyScore:
-    """A fresh :class:`NoveltyScore` by name; ``"bs"`` needs the fitted bootstrap router."""
+def make_novelties(spec: str, bootstrap_router=None, expert=None) -> List[NoveltyScore]:
+    """The fresh scores of a support entry: one family name or several joined by ``+``
+    (``"cons+bs"``)."""
+    names = [n for n in str(spec).split("+")]
+    if not names or any(not n for n in names):
+        raise ValueError(f"bad support entry {spec!r}: family names joined by '+', known: {NOVELTY_SCORES}")
+    return [make_novelty(n, bootstrap_router, expert) for n in names]
+
+
+def make_novelty(name: str, bootstrap_router=None, expert=None) -> NoveltyScore:
+    """A fresh :class:`NoveltyScore` by name; ``"bs"`` needs the fitted bootstrap router,
+    ``"cons"`` the deep expert."""
+    if name == "cons":
+        if expert is None:
+            raise ValueError("novelty 'cons' needs the deep expert (its own forecast is scored)")
+        return ForecastConsistency(expert)
     if name == "knn":
         return EmbeddingKNN()
     if name == "kin":

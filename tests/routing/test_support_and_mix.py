@@ -99,3 +99,60 @@ def test_net_kinematics_shrug_off_position_noise_that_inflates_step_speeds():
     path_err = (history_kinematics(noisy)[:, 4] - history_kinematics(clean)[:, 4]).abs().median()
     assert net_err < 1.0  # m/s: noise of 0.5 m over ~1 s of history
     assert path_err > 3.0  # m: the summed step lengths pick up the noise at every step
+
+
+class _ForecastAt:
+    """A stand-in deep expert whose modes all move along +x at ``speed`` m/s."""
+
+    def __init__(self, speed, K=3, F=20, dt=0.1):
+        self.speed, self.K, self.F, self.dt = speed, K, F, dt
+
+    def decode(self, features, batch):
+        from apekit.interfaces import Prediction
+
+        B = features.center.shape[0]
+        t = torch.arange(1, self.F + 1, dtype=torch.float32) * self.dt
+        traj = torch.zeros(B, self.K, self.F, 2)
+        traj[..., 0] = self.speed[:, None, None] * t
+        return Prediction(traj, torch.full((B, self.K), 1.0 / self.K), expert="stub")
+
+
+def test_forecast_consistency_flags_forecasts_that_ignore_the_observed_speed():
+    from apekit.routing.novelty import ForecastConsistency, net_kinematics
+
+    batch = random_batch(16, past_len=11, future_len=20, seed=2)
+    observed = net_kinematics(batch)[:, 0]
+    feats = SceneFeatures(center=torch.zeros(16, 4))
+    follows = ForecastConsistency(_ForecastAt(observed)).score(feats, batch)
+    assert follows.max() < 1e-3  # some mode continues the observed speed: consistent
+    slow = ForecastConsistency(_ForecastAt(observed * 0.3)).score(feats, batch)
+    expected = 0.7 * observed / (observed + 1.0)
+    assert torch.allclose(slow, expected, atol=1e-4)  # dimensionless: |v_k − v| / (v + 1 m/s)
+    with pytest.raises(ValueError, match="horizon_s"):
+        ForecastConsistency(_ForecastAt(observed), horizon_s=0.0)
+    with pytest.raises(ValueError, match="SceneFeatures"):
+        ForecastConsistency(_ForecastAt(observed)).score(None, batch)
+
+
+class _Fixed:
+    def __init__(self, name, values):
+        self.name, self.values = name, values
+
+    def score(self, features, batch):
+        return self.values
+
+
+def test_joined_support_falls_back_when_any_score_is_outside():
+    from apekit.routing.novelty import make_novelties
+
+    a = _Fixed("a", torch.tensor([0.0, 5.0, 0.0, 0.0]))
+    b = _Fixed("b", torch.tensor([0.0, 0.0, 5.0, 0.0]))
+    router = SupportAwareRouter(PreferDeep(), [a, b], quantile=1.0)
+    assert router.name == "deep+a+b"
+    router.thresholds = [1.0, 1.0]
+    assert router.select(None, None, _cands(4)).choice.tolist() == [0, 1, 1, 0]
+    with pytest.raises(ValueError, match="known"):
+        make_novelties("kin+")
+    with pytest.raises(ValueError, match="unknown novelty"):
+        make_novelties("kin+nope")
+    assert [n.name for n in make_novelties("kin+net")] == ["kin", "net"]
