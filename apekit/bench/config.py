@@ -3,9 +3,9 @@ any field).
 
 Defaults are the embedded run: the synthetic ``urban`` and ``highway`` domains both ways, the
 ``small`` builder preset (11 past / 80 future steps at 10 Hz: the paper's 8 s horizon) and the
-``small`` expert variants; 240 scenarios per domain split 40/5/55 by scenario — 96 to train,
-12 to validate and calibrate, 132 to test, so every in-distribution test split holds over 500
-samples (zero-shot domains are scored on all their samples). With the 3 bootstrap members that is 6 trainings.
+``small`` expert variants; 240 scenarios per synthetic domain split 40/5/55 by scenario — 96 to
+train, 12 to validate and calibrate, 132 to test, so every in-distribution test split holds over
+500 samples (other sources: 70/10/20; zero-shot domains are scored on all their samples). With the 3 bootstrap members that is 6 trainings.
 ``quick`` shrinks data and epochs (about 1.5 minutes a seed on 2 CPU cores). Sizes are compute
 budgets; nothing is tuned on the reported domains (``benchmarks/dev_protocol.py``).
 """
@@ -39,6 +39,9 @@ class BenchConfig:
         builder_preset: :mod:`apekit.data.config` preset.
         synthetic_scenarios: scenarios drawn per synthetic domain.
         val_fraction, test_fraction: held-out shares of the training source, split by scenario.
+        synthetic_fractions: ``(val, test)`` shares for synthetic sources instead (None: the two
+            above); the default 5%/55% of 240 scenarios holds over 500 test samples per domain
+            while training on 96 scenarios.
         epochs, batch_size: training length and per-step batch size.
         training: Algorithm 1's hyper-parameters, the same :class:`~apekit.routing.config.TrainingConfig`
             a user's ``fit_ape`` takes (its ``seed`` is set per trained model from ``seed``). The
@@ -63,8 +66,9 @@ class BenchConfig:
     both_ways: bool = False
     builder_preset: str = "small"
     synthetic_scenarios: int = 240
-    val_fraction: float = 0.05
-    test_fraction: float = 0.55
+    val_fraction: float = 0.1
+    test_fraction: float = 0.2
+    synthetic_fractions: Optional[Tuple[float, float]] = (0.05, 0.55)
     epochs: int = 6
     batch_size: int = 32
     training: TrainingConfig = field(default_factory=lambda: TrainingConfig(lr=1e-3, router_lr=1e-3,
@@ -85,17 +89,23 @@ class BenchConfig:
     @staticmethod
     def quick() -> "BenchConfig":
         """The ``--quick`` sizes (about 2 minutes on 2 cores)."""
-        return BenchConfig(synthetic_scenarios=60, val_fraction=0.1, test_fraction=0.2, epochs=3,
-                           bootstrap_members=2,
+        return BenchConfig(synthetic_scenarios=60, synthetic_fractions=None, epochs=3, bootstrap_members=2,
                            expert_config={"mtr": {"variant": "small", "d_model": 32, "num_decoder_layers": 1},
                                           "wayformer": {"variant": "small"}})
+
+    def split_fractions(self, source: str) -> Tuple[float, float]:
+        """``(val, test)`` shares of a source's scenarios."""
+        if self.synthetic_fractions is not None and str(source).startswith("synthetic:"):
+            val, test = self.synthetic_fractions
+            return float(val), float(test)
+        return float(self.val_fraction), float(self.test_fraction)
 
     def replace(self, **changes: Any) -> "BenchConfig":
         known = {f.name for f in dataclasses.fields(self)}
         unknown = set(changes) - known
         if unknown:
             raise ValueError(f"unknown bench config field(s): {sorted(unknown)}; known: {sorted(known)}")
-        for key in ("experts", "routers", "test", "support", "seeds"):
+        for key in ("experts", "routers", "test", "support", "seeds", "synthetic_fractions"):
             if key in changes and changes[key] is not None:
                 changes[key] = tuple(changes[key])
         if isinstance(changes.get("training"), dict):

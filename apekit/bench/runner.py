@@ -98,8 +98,9 @@ def split_domain(source: str, builder: BuilderConfig, cfg: BenchConfig, *, progr
         raise ValueError(f"source {source} yields no sample with builder preset {cfg.builder_preset}")
     rng = np.random.default_rng(cfg.seed)
     order = rng.permutation(store.num_scenes)
-    n_test = max(1, int(round(cfg.test_fraction * store.num_scenes)))
-    n_val = max(1, int(round(cfg.val_fraction * store.num_scenes))) if store.num_scenes > 2 else 0
+    val_fraction, test_fraction = cfg.split_fractions(source)
+    n_test = max(1, int(round(test_fraction * store.num_scenes)))
+    n_val = max(1, int(round(val_fraction * store.num_scenes))) if store.num_scenes > 2 else 0
     test_s, val_s = order[:n_test], order[n_test : n_test + n_val]
     train_s = order[n_test + n_val :]
     if train_s.size == 0:

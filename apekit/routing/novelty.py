@@ -182,21 +182,24 @@ class EnsembleDisagreement(NoveltyScore):
 
 
 class ForecastConsistency(NoveltyScore):
-    """``min_k |v_k − v| / (v + 1 m/s)`` (dimensionless): ``v_k`` is the speed mode k of the deep
-    expert's forecast implies over its first ``horizon_s`` seconds (distance from the centre
-    agent's current position, centre frame, over the elapsed time), ``v`` the agent's net history
-    speed (:func:`net_kinematics`, robust to position noise). A model asked about motion it never
-    saw (a highway for an urban model) forecasts speeds it knows, not the one it is shown, so no
-    mode continues the observed motion; in distribution some mode nearly always does. Needs no
+    """``max_h min_k |v_k(h) − v| / (v + 1 m/s)`` (dimensionless): ``v_k(h)`` is the mean speed
+    mode k of the deep expert's forecast implies over its first ``h`` seconds (distance from the
+    centre agent's current position, centre frame, over ``h``), for each ``h`` of
+    ``horizons_s`` (capped at the forecast's horizon); ``v`` is the agent's net history speed
+    (:func:`net_kinematics`, robust to position noise). A model asked about motion it never saw
+    (a highway for an urban model) forecasts speeds it knows, not the one it is shown, so no mode
+    continues the observed motion; in distribution some mode nearly always does. Needs no
     reference set: only the calibrated threshold."""
 
     name = "cons"
 
-    def __init__(self, expert, horizon_s: float = 1.0) -> None:
-        if not float(horizon_s) > 0.0:
-            raise ValueError(f"horizon_s must be > 0 seconds, got {horizon_s!r}")
+    def __init__(self, expert, horizons_s=(1.0,), name: str = "cons") -> None:
+        horizons = tuple(float(h) for h in (horizons_s if isinstance(horizons_s, (tuple, list)) else (horizons_s,)))
+        if not horizons or not all(h > 0.0 for h in horizons):
+            raise ValueError(f"horizons_s must be > 0 seconds, got {horizons_s!r}")
         self.expert = expert
-        self.horizon_s = float(horizon_s)
+        self.horizons_s = horizons
+        self.name = name
 
     @torch.no_grad()
     def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
@@ -206,12 +209,15 @@ class ForecastConsistency(NoveltyScore):
             raise ValueError("ForecastConsistency needs the deep expert's SceneFeatures")
         traj = self.expert.decode(features, batch).trajectories.detach().float()  # [B, K, F, 2]
         dt = dt_s(batch).to(traj.device).float()  # [B]
-        steps = torch.clamp(torch.round(self.horizon_s / dt).long(), 1, traj.shape[2])  # [B]
         ar = torch.arange(traj.shape[0], device=traj.device)
-        implied = traj[ar, :, steps - 1].norm(dim=-1) / (steps * dt)[:, None]  # [B, K] m/s
-        observed = net_kinematics(batch)[:, 0].to(traj.device).float()  # [B] m/s
-        gap = (implied - observed[:, None]).abs() / (observed[:, None] + 1.0)
-        return gap.amin(dim=1).cpu()
+        observed = net_kinematics(batch)[:, 0].to(traj.device).float()[:, None]  # [B, 1] m/s
+        worst = torch.zeros(traj.shape[0], device=traj.device)
+        for h in self.horizons_s:
+            steps = torch.clamp(torch.round(h / dt).long(), 1, traj.shape[2])  # [B]
+            implied = traj[ar, :, steps - 1].norm(dim=-1) / (steps * dt)[:, None]  # [B, K] m/s
+            gap = ((implied - observed).abs() / (observed + 1.0)).amin(dim=1)
+            worst = torch.maximum(worst, gap)
+        return worst.cpu()
 
 
 class SupportAwareRouter(Router):

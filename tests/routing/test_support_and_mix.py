@@ -128,8 +128,8 @@ def test_forecast_consistency_flags_forecasts_that_ignore_the_observed_speed():
     slow = ForecastConsistency(_ForecastAt(observed * 0.3)).score(feats, batch)
     expected = 0.7 * observed / (observed + 1.0)
     assert torch.allclose(slow, expected, atol=1e-4)  # dimensionless: |v_k − v| / (v + 1 m/s)
-    with pytest.raises(ValueError, match="horizon_s"):
-        ForecastConsistency(_ForecastAt(observed), horizon_s=0.0)
+    with pytest.raises(ValueError, match="horizons_s"):
+        ForecastConsistency(_ForecastAt(observed), horizons_s=0.0)
     with pytest.raises(ValueError, match="SceneFeatures"):
         ForecastConsistency(_ForecastAt(observed)).score(None, batch)
 
