@@ -302,3 +302,24 @@ def test_summary_naming_a_path_with_a_nul_byte(tmp_path):
     with pytest.raises(DataError) as exc:
         list(iter_scenarios(str(tmp_path)))
     assert "bad" in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["/etc/passwd.pkl", "../outside.pkl", "sub/inner.pkl", "notes.txt", ".."])
+def test_summary_names_must_be_bare_pkl_file_names(tmp_path, name):
+    (tmp_path / SUMMARY_FILE).write_bytes(pickle.dumps({name: {}}))
+    with pytest.raises(InvalidValueError) as exc:
+        ScenarioNetSource.list_items(str(tmp_path))
+    assert exc.value.file == str(tmp_path / SUMMARY_FILE) and "bare .pkl file name" in str(exc.value)
+
+
+def test_mapping_directories_are_relative_and_may_name_sibling_datasets(tmp_path):
+    (tmp_path / SUMMARY_FILE).write_bytes(pickle.dumps({"sd_a.pkl": {}, "sd_b.pkl": {}}))
+    # ScenarioNet's combine_dataset writes sibling datasets as ../<dir>: allowed
+    (tmp_path / MAPPING_FILE).write_bytes(pickle.dumps({"sd_a.pkl": "../waymo_0", "sd_b.pkl": ""}))
+    items = ScenarioNetSource.list_items(str(tmp_path))
+    assert items == [str(tmp_path / "../waymo_0" / "sd_a.pkl"), str(tmp_path / "sd_b.pkl")]
+    for absolute in ("/data/elsewhere", "C:\\data"):
+        (tmp_path / MAPPING_FILE).write_bytes(pickle.dumps({"sd_a.pkl": absolute, "sd_b.pkl": ""}))
+        with pytest.raises(InvalidValueError) as exc:
+            ScenarioNetSource.list_items(str(tmp_path))
+        assert exc.value.field == "sd_a.pkl" and "relative directory" in str(exc.value)

@@ -12,7 +12,7 @@ naming the index file and the entry.
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Iterator, List, Mapping
 
 from apekit.data.bounds import ValueBudget
@@ -65,16 +65,36 @@ def _index_name(value: object, path: Path, key: object) -> str:
     return value
 
 
+def _scenario_file_name(name: str, path: Path) -> str:
+    """A summary key: a bare ``.pkl`` file name (no directory part, no NUL)."""
+    bare = name not in ("", ".", "..") and "/" not in name and "\\" not in name and "\0" not in name
+    if not bare or not name.endswith(".pkl"):
+        raise InvalidValueError(f"a scenario in the summary must be a bare .pkl file name, found {describe(name)}",
+                                file=str(path), field="<key>")
+    return name
+
+
+def _mapping_directory(sub: str, path: Path, name: str) -> str:
+    """A mapping value: a directory relative to the index. ``..`` is allowed (ScenarioNet's
+    ``combine_dataset`` writes sibling datasets as ``../<dir>``); absolute paths are not."""
+    absolute = PurePosixPath(sub).is_absolute() or bool(PureWindowsPath(sub).drive or PureWindowsPath(sub).root)
+    if "\0" in sub or absolute:
+        raise InvalidValueError(f"a mapping entry must be a relative directory, found {describe(sub)}",
+                                file=str(path), field=name)
+    return sub
+
+
 def _summary_items(directory: Path) -> List[str]:
-    """Scenario files named by ``dataset_summary.pkl``, placed by ``dataset_mapping.pkl``."""
+    """Scenario files named by ``dataset_summary.pkl``, placed by ``dataset_mapping.pkl``
+    (bare file names; relative sub-directories)."""
     summary_path = directory / SUMMARY_FILE
     summary = _load_index(summary_path)
     mapping_path = directory / MAPPING_FILE
     mapping = _load_index(mapping_path) if mapping_path.is_file() else {}
     items = []
     for name in summary:
-        name = _index_name(name, summary_path, name)
-        sub = _index_name(mapping.get(name), mapping_path, name)
+        name = _scenario_file_name(_index_name(name, summary_path, name), summary_path)
+        sub = _mapping_directory(_index_name(mapping.get(name), mapping_path, name), mapping_path, name)
         items.append(str(directory / sub / name))
     return items
 
