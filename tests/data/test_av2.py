@@ -11,19 +11,18 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa  # a hard dependency of the AV2 reader: missing, these tests fail
+import pyarrow.parquet as pq
 import pytest
 
-pa = pytest.importorskip("pyarrow")
-pq = pytest.importorskip("pyarrow.parquet")
-
-from apekit.data.preprocess import resample_polylines  # noqa: E402
-from apekit.data.readers.av2 import (  # noqa: E402
+from apekit.data.preprocess import resample_polylines
+from apekit.data.readers.av2 import (
     AV2Source,
     lane_centerlines,
     load_av2_scenario,
 )
-from apekit.data.schema import MapFeatureType, ObjectType  # noqa: E402
-from apekit.errors import (  # noqa: E402
+from apekit.data.schema import MapFeatureType, ObjectType
+from apekit.errors import (
     CorruptFileError,
     InvalidValueError,
     MissingFieldError,

@@ -528,8 +528,9 @@ def test_registered_under_its_name():
 
 
 def test_registry_resolves_scenarionet_directories(shared_data):
-    for mod in ("apekit.data.readers.synthetic", "apekit.data.readers.womd", "apekit.data.readers.av2"):
-        pytest.importorskip(mod)
+    import apekit.data.readers.av2  # noqa: F401 - register every reader: resolution must still pick scenarionet
+    import apekit.data.readers.synthetic  # noqa: F401
+    import apekit.data.readers.womd  # noqa: F401
     from apekit.data.sources import get_source, iter_scenarios, resolve_source
 
     assert get_source("scenarionet") is ScenarioNetSource

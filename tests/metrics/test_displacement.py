@@ -26,7 +26,11 @@ torch.set_num_threads(1)
 def _import_av2_metrics():
     """``av2.datasets.motion_forecasting.eval.metrics`` (numpy only), installed by
     ``scripts/install.sh`` with ``--no-deps``; its absence is an error, not a skip."""
-    return importlib.import_module("av2.datasets.motion_forecasting.eval.metrics")
+    try:
+        return importlib.import_module("av2.datasets.motion_forecasting.eval.metrics")
+    except ImportError as err:
+        pytest.fail(f"the AV2 cross-checks need the av2 package ({err}); install it with "
+                    "`bash scripts/install.sh` (av2==0.3.6 with --no-deps, as the script does)")
 
 
 @pytest.fixture(scope="module")
