@@ -306,3 +306,12 @@ def test_bootstrap_router_inside_ape():
     assert torch.equal(out.choice, (router.variance(b) > router.threshold_).long())
     rows = torch.arange(8)
     assert torch.equal(out.prediction.trajectories, out.candidates.trajectories[rows, out.choice])
+
+
+def test_default_calibration_quantile_is_the_documented_0_9():
+    import inspect
+
+    assert inspect.signature(BootstrapRouter).parameters["quantile"].default == 0.9
+    router = BootstrapRouter([ShiftMember(0.0), ShiftMember(1.0)])
+    router.fit_threshold(_disagreement_batch(torch.linspace(0.0, 1.0, 101)))
+    assert router.quantile_ == 0.9

@@ -128,3 +128,50 @@ def test_ape_concurrent_step_updates_both_and_fills_buffer():
     assert torch.equal(chosen, out.prediction.trajectories)
     with pytest.raises(ValueError, match="at least 2"):
         APE([cv], router)
+
+
+def test_buffer_samples_only_filled_rows_of_a_large_capacity():
+    buf = FootprintBuffer(capacity=64)
+    g = torch.Generator().manual_seed(0)
+    buf.add(g, step=torch.arange(1, 9, dtype=torch.float32)[:, None])  # 8 rows, values 1..8
+    drawn = buf.sample(64, g)["step"]
+    assert drawn.shape == (64, 1)
+    assert ((drawn >= 1) & (drawn <= 8)).all()  # never an unfilled (zero) row of the capacity
+    assert len(torch.unique(drawn)) > 4  # and spread over the filled rows
+
+
+class _RecordingLoss:
+    """Wraps a router's loss to record every minibatch it is given."""
+
+    def __init__(self, router):
+        self.router, self.seen = router, []
+        self.inner = router.loss
+
+    def __call__(self, features, trajectories, probabilities, min_ade):
+        self.seen.append(min_ade.detach().clone())
+        return self.inner(features, trajectories, probabilities, min_ade)
+
+
+def test_every_router_update_uses_the_current_batch_plus_replay():
+    from apekit.routing.concurrent import RouterTrainer
+
+    torch.manual_seed(0)
+    batch = random_batch(8, past_len=11, future_len=12, seed=3)
+    deep = apekit.create_expert("mtr", variant="small", future_len=12, num_input_attr_agent=29, d_model=32,
+                                num_encoder_layers=1, num_decoder_layers=1, num_intention_points=16)
+    cv = apekit.create_expert("constvel", future_len=12)
+    router = apekit.create_router("learned", embedding_dim=deep.embedding_dim, future_len=12, num_modes=6, width=32)
+    ape = APE([deep, cv], router)
+    cfg = TrainingConfig(router_updates_per_step=3, router_batch_size=5)
+    trainer = RouterTrainer(router, cfg)
+    recorder = _RecordingLoss(router)
+    router.loss = recorder
+    out = ape(batch)
+    trainer.step(batch, out.features.center, out.candidates)
+    assert len(recorder.seen) == 3
+    from apekit.data.layout import ground_truth
+
+    fresh = candidate_min_ade(out.candidates.detach(), *ground_truth(batch))
+    for mb in recorder.seen:
+        assert mb.shape[0] == 8 + 5  # the whole current batch, then the replayed minibatch
+        assert torch.allclose(mb[:8], fresh)
