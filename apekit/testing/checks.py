@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import io
 import math
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Optional
 
 import torch
 
@@ -35,6 +35,30 @@ def _predict(expert: Expert, batch) -> Prediction:
         with torch.no_grad():
             return expert(batch)
     return expert.predict(batch)
+
+
+def applies_when(predicate: Callable[[object], bool], reason: str):
+    """Mark a check as applying only where ``predicate(obj)``; elsewhere
+    :func:`not_applicable` gives ``reason`` (tests skip it saying so; the runners leave it out)."""
+
+    def mark(fn):
+        fn.applies = predicate
+        fn.not_applicable_reason = reason
+        return fn
+
+    return mark
+
+
+def not_applicable(check: Callable, obj: object) -> Optional[str]:
+    """Why ``check`` does not apply to ``obj`` (None: it applies)."""
+    applies = getattr(check, "applies", None)
+    if applies is None or applies(obj):
+        return None
+    return f"not applicable to {type(obj).__name__} ({getattr(obj, 'name', '?')}): {check.not_applicable_reason}"
+
+
+def _is_deep(expert: object) -> bool:
+    return isinstance(expert, DeepExpert)
 
 
 def _fail(expert: Expert, check: str, msg: str) -> None:
@@ -110,6 +134,7 @@ def check_rigid_motion_consistency(expert: Expert) -> None:
         _fail(expert, "rigid_motion_consistency", "prediction changed when only world-frame fields moved")
 
 
+@applies_when(_is_deep, "a rule expert has no weights to save")
 def check_save_load_round_trip(expert: Expert) -> None:
     """Deep experts: weights + config through ``torch.save``/``torch.load(weights_only=True)``
     rebuild an identical model through the registry."""
@@ -128,6 +153,7 @@ def check_save_load_round_trip(expert: Expert) -> None:
         _fail(expert, "save_load_round_trip", "reloaded expert predicts differently")
 
 
+@applies_when(_is_deep, "a rule expert has no parameters")
 def check_gradients_reach_every_parameter(expert: Expert) -> None:
     """Deep experts: one loss.backward() gives every parameter a finite gradient."""
     if not isinstance(expert, DeepExpert):
@@ -162,8 +188,12 @@ EXPERT_CHECKS: Dict[str, Callable[[Expert], None]] = {
 
 
 def check_expert(expert: Expert) -> List[str]:
-    """Run every check in :data:`EXPERT_CHECKS`; return their names (raises on the first failure)."""
+    """Run every check in :data:`EXPERT_CHECKS` that applies to ``expert``; return their names
+    (raises on the first failure)."""
     torch.manual_seed(0)
-    for fn in EXPERT_CHECKS.values():
-        fn(expert)
-    return list(EXPERT_CHECKS)
+    ran = []
+    for name, fn in EXPERT_CHECKS.items():
+        if not_applicable(fn, expert) is None:
+            fn(expert)
+            ran.append(name)
+    return ran

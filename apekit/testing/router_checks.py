@@ -3,7 +3,8 @@
 that raises ``AssertionError`` naming the router and the check; ``ctx`` is a
 :class:`RouterCheckContext` (:func:`default_context` when omitted).
 
-``check_router(router)`` runs them all and returns the names that ran, for E = 2 and, where the
+``check_router(router)`` runs every one that applies (:func:`~apekit.testing.checks.not_applicable`)
+and returns the names that ran, for E = 2 and, where the
 router's ``max_experts`` allows, E = 3 candidates ``[B, K, F, 2]`` and scene features ``[B, D]``
 (or ``None``). What the defaults build: ``docs/routing.md`` (Router conformance checks).
 """
@@ -18,6 +19,7 @@ from typing import Callable, Dict, List, Optional
 import torch
 
 from apekit.interfaces import SceneFeatures
+from apekit.testing.checks import applies_when, not_applicable
 from apekit.routing.base import Candidates, Router
 from apekit.routing.ranking import candidate_min_ade, ground_truth
 from apekit.testing.batches import mask_to_centre_agent_only, random_batch
@@ -162,6 +164,8 @@ def check_no_nan_on_masked_inputs(router: Router, ctx: RouterCheckContext) -> No
         _fail(router, "no_nan_on_masked_inputs", f"scores {tuple(s0.shape)} for an empty batch, expected [0, 2]")
 
 
+@applies_when(lambda r: not getattr(r, "needs_ground_truth", False),
+              "an analysis router that declares needs_ground_truth = True reads the future by design")
 def check_does_not_read_the_future(router: Router, ctx: RouterCheckContext) -> None:
     """Routers with ``needs_ground_truth = False`` score identically without the batch's future
     (every ground-truth key removed)."""
@@ -179,6 +183,7 @@ def check_does_not_read_the_future(router: Router, ctx: RouterCheckContext) -> N
         _fail(router, "does_not_read_the_future", "scores change when the ground truth is removed")
 
 
+@applies_when(lambda r: bool(getattr(r, "trainable", False)), "the router is not trainable")
 def check_loss_and_gradients(router: Router, ctx: RouterCheckContext) -> None:
     """Trainable routers: ``loss(center, trajectories, probabilities, min_ade)`` (the concurrent
     trainer's call) is a finite scalar and gives every parameter a finite gradient."""
@@ -283,6 +288,9 @@ def check_router(router: Router, *, make_batch=None, make_candidates=None, make_
     """
     torch.manual_seed(0)
     ctx = default_context(router, make_batch=make_batch, make_candidates=make_candidates, make_features=make_features)
-    for fn in ROUTER_CHECKS.values():
-        fn(router, ctx)
-    return list(ROUTER_CHECKS)
+    ran = []
+    for name, fn in ROUTER_CHECKS.items():
+        if not_applicable(fn, router) is None:
+            fn(router, ctx)
+            ran.append(name)
+    return ran

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import apekit
-from apekit.testing.checks import EXPERT_CHECKS
+from apekit.testing.checks import EXPERT_CHECKS, not_applicable
 
 # Deep experts are built in their small variant with a short horizon to keep CI fast.
 SMALL = {"mtr": {"variant": "small", "future_len": 20}, "wayformer": {"variant": "small", "future_len": 20}}
@@ -28,6 +28,9 @@ def test_expert_conformance(name, check, experts):
     torch.set_num_threads(1)
     if name not in experts:
         experts[name] = _make(name)
+    reason = not_applicable(EXPERT_CHECKS[check], experts[name])
+    if reason:
+        pytest.skip(reason)
     EXPERT_CHECKS[check](experts[name])
 
 

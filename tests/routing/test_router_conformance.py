@@ -13,6 +13,7 @@ from apekit.routing.base import Router
 from apekit.routing.ensemble import APE
 from apekit.routing.persistence import load_ape, save_ape
 from apekit.testing.batches import random_batch
+from apekit.testing.checks import not_applicable
 from apekit.testing.router_checks import ROUTER_CHECKS, check_router, default_context
 from apekit_plugins.bootstrap_router import BootstrapRouter
 
@@ -51,6 +52,9 @@ def _get(routers, name):
 @pytest.mark.parametrize("name", apekit.list_routers())
 def test_router_conformance(name, check, routers):
     router = _get(routers, name)
+    reason = not_applicable(ROUTER_CHECKS[check], router)
+    if reason:
+        pytest.skip(reason)
     ROUTER_CHECKS[check](router, default_context(router))
 
 
@@ -73,8 +77,10 @@ def test_router_round_trips_through_load_ape(name, tmp_path):
     assert torch.equal(before.choice, again.choice) and torch.equal(before.scores, again.scores)
 
 
-def test_check_router_runs_every_check(routers):
-    assert check_router(_get(routers, "oracle")) == list(ROUTER_CHECKS)
+def test_check_router_runs_every_check_that_applies(routers):
+    ran = check_router(_get(routers, "oracle"))  # not trainable, reads the ground truth by design
+    assert ran == [c for c in ROUTER_CHECKS if c not in ("loss_and_gradients", "does_not_read_the_future")]
+    assert check_router(_get(routers, "learned")) == list(ROUTER_CHECKS)
 
 
 # ------------------------------------------------------------------ broken routers
