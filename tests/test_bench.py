@@ -67,9 +67,15 @@ def test_ablations_from_the_same_pass(tiny_result):
     assert all(np.isfinite(r["gain_minADE"]) for r in rows)
     h = horizon_curve(ood_data, router="learned", deep="mtr")
     assert [r["horizon_steps"] for r in h] == list(range(1, 81))
-    # APE routes per sample: where it chose the deep expert everywhere the gain is exactly 0.
-    if (ood_data.choices["learned"] == 0).all():
-        assert all(abs(r["gain_minADE"]) < 1e-9 for r in h)
+    # APE routes per sample: choosing the deep expert everywhere gains exactly 0 at every
+    # horizon; the oracle's choice (lowest minADE over the whole horizon) gains >= 0 there.
+    import copy
+
+    forced = copy.copy(ood_data)
+    forced.choices = {**ood_data.choices, "learned": np.zeros_like(ood_data.choices["learned"])}
+    assert all(abs(r["gain_minADE"]) < 1e-9 for r in horizon_curve(forced, router="learned", deep="mtr"))
+    forced.choices = {**ood_data.choices, "learned": ood_data.choices["oracle"]}
+    assert horizon_curve(forced, router="learned", deep="mtr")[-1]["gain_minADE"] >= -1e-9
 
 
 def test_ape_checkpoint_round_trip_and_viz(tiny_result, tmp_path):

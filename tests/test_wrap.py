@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import pytest
@@ -28,7 +29,7 @@ def test_example_runs_and_its_apekit_part_is_short():
     torch.set_num_threads(1)
     mod = _example()
     loss = mod.main(steps=8)
-    assert loss == loss and loss >= 0  # finite
+    assert math.isfinite(loss) and loss >= 0
     text = EXAMPLE.read_text()
     part = text.split("# --- the apekit part")[1].split("# -----")[0]
     lines = [l for l in part.splitlines()[1:] if l.strip()]

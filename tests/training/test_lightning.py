@@ -181,6 +181,9 @@ def test_training_fills_buffer_from_first_step_and_router_learns(trained):
     assert last["val/oracle_minADE6"] <= last["val/minADE6"] + 1e-9  # no router beats the oracle
     assert last["val/oracle_minADE6"] <= min(last["val/mtr_minADE6"], last["val/constvel_minADE6"]) + 1e-9
     assert last["val/share_mtr"] + last["val/share_constvel"] == pytest.approx(1.0)
+    # ... and it learns the right way round: a flipped loss sign would rank the worse candidate
+    # first (accuracy well below one half on this easy signal)
+    assert last["val/routing_accuracy"] > 0.6
 
 
 def test_router_update_never_moves_the_deep_expert(tmp_path, trained):
