@@ -20,8 +20,10 @@ from typing import Dict, Iterable, List, Optional, Tuple
 import numpy as np
 import torch
 
-from apekit.routing.ensemble import APE
+from apekit.devices import module_device, move_batch
+from apekit.metrics.inputs import to_numpy
 from apekit.metrics.suite import MetricResult, evaluate
+from apekit.routing.ensemble import APE
 from apekit.routing.base import Candidates, Router
 from apekit.routing.ranking import candidate_min_ade, ground_truth
 from apekit.typing import Batch
@@ -97,15 +99,15 @@ def _truth(batch: Batch) -> Dict[str, np.ndarray]:
     gt, valid = ground_truth(batch)
     heading = d["center_gt_trajs_src"][:, T:, WORLD.heading] - d["center_objects_world"][:, WORLD.heading, None]
     heading = torch.remainder(heading + torch.pi, 2 * torch.pi) - torch.pi
+    rows = torch.arange(gt.shape[0], device=gt.device)
     return {
-        "gt": gt.numpy().astype(np.float32),
-        "gt_valid": valid.numpy(),
-        "gt_heading": heading.numpy().astype(np.float32),
-        "gt_velocity": d["center_gt_trajs"][..., FUTURE.velocity].numpy().astype(np.float32),
-        "current_velocity":
-            d["obj_trajs"][torch.arange(gt.shape[0]), d["track_index_to_predict"], -1, cols.velocity].numpy(),
-        "object_type": d["center_objects_type"].numpy(),
-        "trajectory_type": d["trajectory_type"].numpy(),
+        "gt": to_numpy(gt).astype(np.float32),
+        "gt_valid": to_numpy(valid),
+        "gt_heading": to_numpy(heading).astype(np.float32),
+        "gt_velocity": to_numpy(d["center_gt_trajs"][..., FUTURE.velocity]).astype(np.float32),
+        "current_velocity": to_numpy(d["obj_trajs"][rows, d["track_index_to_predict"], -1, cols.velocity]),
+        "object_type": to_numpy(d["center_objects_type"]),
+        "trajectory_type": to_numpy(d["trajectory_type"]),
         "dataset": np.asarray(d["dataset_name"]),
     }
 
@@ -113,25 +115,28 @@ def _truth(batch: Batch) -> Dict[str, np.ndarray]:
 @torch.no_grad()
 def collect(ape: APE, batches: Iterable[Batch], routers: Optional[Dict[str, Router]] = None) -> Collected:
     """Run ``ape``'s experts once per batch and every router in ``routers`` (default: the
-    APE's own router under its name) on the same candidates."""
+    APE's own router under its name) on the same candidates. Batches are moved to the APE's
+    device; what is collected is numpy (CPU)."""
     ape.eval()
+    device = module_device(ape)
     routers = routers if routers is not None else {ape.router.name: ape.router}
     parts: List[Collected] = []
     dt = 0.1
     for batch in batches:
+        batch = move_batch(batch, device)
         features, _, cands = ape.propose(batch)
         t = _truth(batch)
-        gt = torch.from_numpy(t["gt"])
-        ade = candidate_min_ade(cands, gt, torch.from_numpy(t["gt_valid"]))
+        gt, valid = ground_truth(batch)
+        ade = candidate_min_ade(cands, gt.to(cands.trajectories.dtype), valid)
         choices, scores = {}, {}
         for name, router in routers.items():
             router.eval()
             dec = router.select(features, batch, cands)
-            choices[name] = dec.choice.numpy()
-            scores[name] = dec.scores.float().numpy()
+            choices[name] = to_numpy(dec.choice)
+            scores[name] = to_numpy(dec.scores.float())
         dt = float(batch["input_dict"]["dt_s"][0]) if "dt_s" in batch["input_dict"] else dt
         parts.append(Collected(
-            cands.names, cands.trajectories.numpy(), cands.probabilities.numpy(), ade.numpy(),
+            cands.names, to_numpy(cands.trajectories), to_numpy(cands.probabilities), to_numpy(ade),
             t["gt"], t["gt_valid"], t["gt_heading"], t["gt_velocity"], t["current_velocity"], t["object_type"],
             t["trajectory_type"], t["dataset"], dt, choices, scores,
         ))

@@ -17,7 +17,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="global seed")
     p.add_argument("--seeds", help="comma-separated seeds: run once per seed, report mean ± std and paired "
                                    "95%% intervals (e.g. 0,1,2)")
-    p.add_argument("--device", choices=("cpu", "gpu", "auto"), help="Lightning accelerator for training (default cpu)")
+    p.add_argument("--device", choices=("cpu", "gpu", "auto"),
+                   help="Lightning accelerator for training (default auto: a GPU where CUDA is available, else the CPU)")
     p.add_argument("--convention", choices=("waymo", "av2"), help="metric convention (default waymo)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 

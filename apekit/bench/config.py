@@ -47,7 +47,8 @@ class BenchConfig:
             a user's ``fit_ape`` takes (its ``seed`` is set per trained model from ``seed``). The
             bench's compute budget (6 epochs, not the paper's 30) overrides two defaults:
             ``lr = router_lr = 1e-3`` (instead of 1e-4) and ``buffer_capacity = 20000``.
-        accelerator: Lightning accelerator for training (``"cpu"``, ``"gpu"``, ``"auto"``).
+        accelerator: Lightning accelerator for training (``"auto"``: a GPU where CUDA is available,
+            else the CPU; ``"cpu"``, ``"gpu"``).
         bootstrap_members: deep experts per bootstrap router; bootstrap_quantile: its threshold.
         expert_config: per-expert factory keywords (merged over the defaults).
         convention: metric convention (``waymo`` or ``av2``); k: modes scored.
@@ -73,7 +74,7 @@ class BenchConfig:
     batch_size: int = 32
     training: TrainingConfig = field(default_factory=lambda: TrainingConfig(lr=1e-3, router_lr=1e-3,
                                                                             buffer_capacity=20000))
-    accelerator: str = "cpu"
+    accelerator: str = "auto"
     bootstrap_members: int = 3
     bootstrap_quantile: float = 0.9
     expert_config: Dict[str, Dict[str, Any]] = field(default_factory=lambda: {

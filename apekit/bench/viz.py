@@ -13,6 +13,8 @@ import numpy as np
 import torch
 
 from apekit.data.dataset import SampleDataset
+from apekit.devices import module_device, move_batch
+from apekit.metrics.inputs import to_numpy
 from apekit.routing.ensemble import APE
 from apekit.routing.ranking import candidate_min_ade, ground_truth, oracle_choice
 
@@ -23,12 +25,14 @@ def _pick(ape: APE, ds: SampleDataset, per_kind: int, max_batches: int = 20):
     """Samples where the deep expert wins and where a rule expert wins (first found)."""
     picks = {"deep": [], "rule": []}
     loader = ds.loader(batch_size=64, shuffle=True, seed=0)
+    device = module_device(ape)
     for i, batch in enumerate(loader):
         if i >= max_batches or all(len(v) >= per_kind for v in picks.values()):
             break
+        batch = move_batch(batch, device)
         out = ape.predict(batch)
         gt, valid = ground_truth(batch)
-        ade = candidate_min_ade(out.candidates, gt.float(), valid)
+        ade = candidate_min_ade(out.candidates, gt.to(out.candidates.trajectories.dtype), valid)
         best = oracle_choice(ade)
         margin = (ade[:, 0] - ade[:, 1:].min(dim=1).values).abs()
         for b in torch.argsort(margin, descending=True).tolist():
@@ -40,7 +44,7 @@ def _pick(ape: APE, ds: SampleDataset, per_kind: int, max_batches: int = 20):
 
 def _draw_one(ax, batch, out, ade, b: int) -> None:
     d = batch["input_dict"]
-    mp, mm = d["map_polylines"][b].numpy(), d["map_polylines_mask"][b].numpy()
+    mp, mm = to_numpy(d["map_polylines"][b]), to_numpy(d["map_polylines_mask"][b])
     types = mp[..., 9:].argmax(-1)
     for r in range(mp.shape[0]):
         pts = mp[r][mm[r]]
@@ -48,7 +52,7 @@ def _draw_one(ax, batch, out, ade, b: int) -> None:
             continue
         lane = types[r][mm[r]][0] <= 3
         ax.plot(pts[:, 0], pts[:, 1], color="0.8" if lane else "0.6", lw=0.6 if lane else 0.4, zorder=1)
-    obj, om = d["obj_trajs"][b].numpy(), d["obj_trajs_mask"][b].numpy()
+    obj, om = to_numpy(d["obj_trajs"][b]), to_numpy(d["obj_trajs_mask"][b])
     for a in range(1, obj.shape[0]):
         h = obj[a][om[a]]
         if len(h):
@@ -56,20 +60,20 @@ def _draw_one(ax, batch, out, ade, b: int) -> None:
             ax.scatter(h[-1:, 0], h[-1:, 1], s=6, color="0.45", zorder=2)
     h = obj[0][om[0]]
     ax.plot(h[:, 0], h[:, 1], color="black", lw=1.6, zorder=4, label="history")
-    gt = d["center_gt_trajs"][b, :, :2].numpy()[d["center_gt_trajs_mask"][b].numpy()]
+    gt = to_numpy(d["center_gt_trajs"][b, :, :2])[to_numpy(d["center_gt_trajs_mask"][b])]
     ax.plot(gt[:, 0], gt[:, 1], color="tab:green", lw=2.0, zorder=5, label="ground truth")
     cands = out.candidates
     choice = int(out.choice[b])
     for e, name in enumerate(cands.names):
-        tr = cands.trajectories[b, e].numpy()
-        pr = cands.probabilities[b, e].numpy()
+        tr = to_numpy(cands.trajectories[b, e])
+        pr = to_numpy(cands.probabilities[b, e])
         for k in range(tr.shape[0]):
             if pr[k] <= 0:
                 continue
             ax.plot(tr[k, :, 0], tr[k, :, 1], color=COLOURS[e % len(COLOURS)], lw=0.6 + 2.5 * float(pr[k]),
                     alpha=0.9 if e == choice else 0.45, ls="-" if e == choice else "--", zorder=3,
                     label=f"{name}{' (routed)' if e == choice else ''}" if k == int(pr.argmax()) else None)
-    allpts = np.concatenate([gt, h[:, :2], cands.trajectories[b].reshape(-1, 2).numpy()], axis=0)
+    allpts = np.concatenate([gt, h[:, :2], to_numpy(cands.trajectories[b].reshape(-1, 2))], axis=0)
     lo, hi = allpts.min(axis=0) - 10, allpts.max(axis=0) + 10
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])

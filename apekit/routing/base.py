@@ -68,7 +68,8 @@ def _pad_modes(p: Prediction, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
 
 
 def stack_candidates(predictions: Sequence[Prediction], num_modes: Optional[int] = None) -> Candidates:
-    """Stack E predictions (same B and F) into :class:`Candidates`, padding modes to a common K."""
+    """Stack E predictions (same B and F) into :class:`Candidates`, padding modes to a common K;
+    the dtype is the widest of the experts' (at least float32)."""
     if len(predictions) < 2:
         raise ValueError("routing needs at least 2 candidate predictions")
     F = {p.future_len for p in predictions}
@@ -76,9 +77,12 @@ def stack_candidates(predictions: Sequence[Prediction], num_modes: Optional[int]
         raise ValueError(f"candidates disagree on the horizon: {[(p.expert, p.future_len) for p in predictions]}")
     k = num_modes or max(p.num_modes for p in predictions)
     padded = [_pad_modes(p, k) for p in predictions]
+    dtype = torch.float32  # at least float32; float64 when any expert predicts in float64
+    for p in predictions:
+        dtype = torch.promote_types(dtype, p.trajectories.dtype)
     return Candidates(
-        trajectories=torch.stack([t for t, _ in padded], dim=1).float(),
-        probabilities=torch.stack([q for _, q in padded], dim=1).float(),
+        trajectories=torch.stack([t.to(dtype) for t, _ in padded], dim=1),
+        probabilities=torch.stack([q.to(dtype) for _, q in padded], dim=1),
         names=tuple(p.expert for p in predictions),
     )
 

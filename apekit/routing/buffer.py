@@ -39,7 +39,8 @@ class FootprintBuffer:
         return min(self.seen, self.capacity)
 
     def _allocate(self, example: Dict[str, torch.Tensor]) -> None:
-        self._data = {k: torch.zeros((self.capacity,) + tuple(v.shape[1:]), dtype=v.dtype) for k, v in example.items()}
+        self._data = {k: torch.zeros((self.capacity,) + tuple(v.shape[1:]), dtype=v.dtype, device="cpu")
+                      for k, v in example.items()}
 
     def add(self, generator: torch.Generator, **fields: torch.Tensor) -> None:
         """Add a batch: every field has a leading batch dimension (``features``,
@@ -50,14 +51,14 @@ class FootprintBuffer:
             self._allocate(fields)
         elif set(fields) != set(self._data):
             raise ValueError(f"buffer fields {sorted(self._data)} differ from {sorted(fields)}")
-        positions = self.seen + torch.arange(n)
+        positions = self.seen + torch.arange(n, device="cpu")  # the buffer lives in CPU memory
         if self.policy == "fifo":
             slots = positions % self.capacity
-            keep = torch.ones(n, dtype=torch.bool)
+            keep = torch.ones(n, dtype=torch.bool, device="cpu")
         else:
             fill = positions < self.capacity
             # Algorithm R: sample j ~ U[0, position]; keep if j < capacity.
-            j = (torch.rand(n, generator=generator) * (positions + 1).double()).long()
+            j = (torch.rand(n, generator=generator, device="cpu") * (positions + 1).double()).long()
             slots = torch.where(fill, positions, j)
             keep = fill | (j < self.capacity)
         slots, src = slots[keep], torch.nonzero(keep).flatten()
@@ -70,7 +71,7 @@ class FootprintBuffer:
         size = len(self)
         if size == 0:
             raise ValueError("the footprint buffer is empty")
-        idx = torch.randint(0, size, (batch_size,), generator=generator)
+        idx = torch.randint(0, size, (batch_size,), generator=generator, device="cpu")
         return {k: v[idx].to(self.device) for k, v in self._data.items()}
 
     def field(self, name: str):

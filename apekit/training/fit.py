@@ -75,6 +75,14 @@ class APEDataModule(pl.LightningDataModule):
         return self._loader(self.val_dataset, self.val_batch_size, shuffle=False, even=False)
 
 
+def resolve_accelerator(accelerator: str) -> str:
+    """``"auto"`` → ``"gpu"`` where CUDA is available, else ``"cpu"``; any other name as given
+    (Lightning's own names: ``"cpu"``, ``"gpu"``, ``"cuda"``, ...)."""
+    if accelerator == "auto":
+        return "gpu" if torch.cuda.is_available() else "cpu"
+    return accelerator
+
+
 def resolve_strategy(strategy: Any, *, accelerator: str, devices: Any, num_nodes: int) -> Any:
     """Lightning strategy for apekit: DDP names become a ``DDPStrategy`` with the right start
     method (gloo on CPU); ``"auto"`` with several devices or nodes becomes ``"ddp"``."""
@@ -106,7 +114,7 @@ def _is_spawn(strategy: Any) -> bool:
 
 
 def build_trainer(*, out_dir: Union[str, Path], max_epochs: Optional[int] = None, devices: Any = 1,
-                  num_nodes: int = 1, strategy: Any = "auto", accelerator: str = "cpu",
+                  num_nodes: int = 1, strategy: Any = "auto", accelerator: str = "auto",
                   callbacks: Sequence[pl.Callback] = (), logger: Union[bool, Any] = True,
                   enable_progress_bar: bool = False, save_epoch_files: bool = True,
                   log_every_n_steps: int = 10, check_val_every_n_epoch: int = 1, has_val: bool = True,
@@ -120,6 +128,7 @@ def build_trainer(*, out_dir: Union[str, Path], max_epochs: Optional[int] = None
     cbs = [c for c in callbacks if not isinstance(c, APECheckpoint)]
     ckpt = next((c for c in callbacks if isinstance(c, APECheckpoint)), None) or APECheckpoint(
         out_dir, save_epoch_files=save_epoch_files)
+    accelerator = resolve_accelerator(accelerator)
     kwargs = dict(
         accelerator=accelerator, devices=devices, num_nodes=num_nodes,
         strategy=resolve_strategy(strategy, accelerator=accelerator, devices=devices, num_nodes=num_nodes),
@@ -143,7 +152,7 @@ def _reload(module: APELightningModule, path: Path) -> None:
 def fit_ape(ape: Union[APE, APELightningModule], train_dataset: Dataset, val_dataset: Optional[Dataset] = None, *,
             config: Optional[TrainingConfig] = None, max_epochs: int, batch_size: int,
             out_dir: Union[str, Path], devices: Any = 1, num_nodes: int = 1, strategy: Any = "auto",
-            accelerator: str = "cpu", resume: bool = True, val_batch_size: Optional[int] = None,
+            accelerator: str = "auto", resume: bool = True, val_batch_size: Optional[int] = None,
             num_workers: int = 0, shuffle: bool = True, enable_progress_bar: bool = False,
             logger: Union[bool, Any] = True, callbacks: Sequence[pl.Callback] = (), save_epoch_files: bool = True,
             log_every_n_steps: int = 10, check_val_every_n_epoch: int = 1,
@@ -159,7 +168,8 @@ def fit_ape(ape: Union[APE, APELightningModule], train_dataset: Dataset, val_dat
         batch_size: per-process batch size.
         out_dir: where ``last.ckpt``, ``epoch=NNN.ckpt`` and ``logs/`` go.
         devices, num_nodes, strategy, accelerator: as for ``pl.Trainer`` (see the module
-            docstring for DDP).
+            docstring for DDP); ``accelerator="auto"`` (default) trains on a GPU where CUDA is
+            available, else on the CPU (:func:`resolve_accelerator`).
         resume: continue from ``out_dir/last.ckpt`` if it exists.
         trainer_kwargs: extra ``pl.Trainer`` arguments (override the defaults).
 
@@ -192,7 +202,7 @@ def fit_ape(ape: Union[APE, APELightningModule], train_dataset: Dataset, val_dat
 
 
 def validate_ape(module: APELightningModule, dataset: Dataset, *, batch_size: int, devices: Any = 1,
-                 num_nodes: int = 1, strategy: Any = "auto", accelerator: str = "cpu", num_workers: int = 0,
+                 num_nodes: int = 1, strategy: Any = "auto", accelerator: str = "auto", num_workers: int = 0,
                  out_dir: Union[str, Path, None] = None, trainer_kwargs: Optional[Dict[str, Any]] = None
                  ) -> Dict[str, float]:
     """Evaluate ``module`` on ``dataset`` (sharded over processes without padding; sums and
@@ -200,6 +210,7 @@ def validate_ape(module: APELightningModule, dataset: Dataset, *, batch_size: in
     ``val/minFDE{K}`` (routed), ``val/oracle_...``, ``val/routing_accuracy``, per expert
     ``val/<name>_minADE{K}``, ``val/<name>_minFDE{K}``, ``val/share_<name>``, ``val/num_samples``."""
     data = APEDataModule(None, dataset, batch_size=batch_size, num_workers=num_workers)
+    accelerator = resolve_accelerator(accelerator)
     kwargs = dict(accelerator=accelerator, devices=devices, num_nodes=num_nodes,
                   strategy=resolve_strategy(strategy, accelerator=accelerator, devices=devices, num_nodes=num_nodes),
                   deterministic=True, use_distributed_sampler=False, logger=False, enable_checkpointing=False,
