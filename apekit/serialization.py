@@ -69,9 +69,14 @@ def expert_from_state(payload: Dict[str, Any], *, source: str = "<memory>"):
 
     if not isinstance(payload, dict) or payload.get("format") != EXPERT_FORMAT:
         raise CheckpointError(f"{source} is not an apekit expert checkpoint ({EXPERT_FORMAT})")
-    expert = create_expert(payload["name"], **payload["config"])
     try:
-        expert.load_state_dict(payload["state_dict"])
+        weights = payload["state_dict"]
+        expert = create_expert(payload["name"], **payload["config"])
+    except Exception as err:  # noqa: BLE001 - a missing field; registry/plugins raise many kinds
+        raise CheckpointError(f"{source}: cannot rebuild the expert from its checkpoint: "
+                              f"{type(err).__name__}: {err}") from err
+    try:
+        expert.load_state_dict(weights)
     except RuntimeError as err:
         raise CheckpointError(f"{source}: weights do not match expert {payload['name']!r}: {err}") from err
     return expert

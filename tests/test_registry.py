@@ -88,7 +88,37 @@ def test_broken_plugin_is_reported_by_name_and_does_not_break_others():
     with pytest.warns(RuntimeWarning, match="broken.*shiny-plugin.*no module named shiny"):
         r = reg.load_registry(entry_points=eps)
     assert [e.name for e in r.entries("expert")] == ["g1"]
-    assert any("broken" in m for m in reg._errors)
+
+
+def test_plugin_errors_reports_a_broken_entry_point(monkeypatch):
+    """Public API: with a broken and a good third-party entry point installed beside apekit's
+    (``importlib.metadata.entry_points`` faked), ``apekit.plugin_errors()`` on the process-wide
+    registry reports exactly the broken one with its name, distribution and error; the good
+    plugin and the built-ins are still registered; after a clean reload the list is empty."""
+    eps = [FakeEntryPoint("broken", error=ImportError("no module named shiny"), dist="shiny-plugin"),
+           FakeEntryPoint("good", _plugin(("g1",)))]
+    real = metadata.entry_points
+
+    def entry_points(**kw):
+        found = real(**kw)
+        return list(found) + eps if kw.get("group") == "apekit" else found
+
+    try:
+        with monkeypatch.context() as m:
+            m.setattr(metadata, "entry_points", entry_points)
+            reg.reset_registry()
+            with pytest.warns(RuntimeWarning, match="broken"):
+                errors = apekit.plugin_errors()
+            assert len(errors) == 1, errors
+            assert "'broken'" in errors[0] and "shiny-plugin 1.0" in errors[0]
+            assert "ImportError" in errors[0] and "no module named shiny" in errors[0]
+            assert {"g1", "constvel", "mtr"} <= set(apekit.list_experts())
+            errors.clear()  # a copy: the registry's record is not changed through it
+            assert len(apekit.plugin_errors()) == 1
+        reg.reset_registry()
+        assert apekit.plugin_errors() == []
+    finally:
+        reg.reset_registry()
 
 
 def test_plugin_whose_hook_raises_is_named():

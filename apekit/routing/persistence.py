@@ -85,20 +85,23 @@ def save_ape(ape: APE, path: Union[str, Path]) -> Path:
 def _spec_and_weights(payload: Any, source: str):
     fmt = payload.get("format") if isinstance(payload, dict) else None
     training = payload.get("apekit") if isinstance(payload, dict) else None
-    if fmt == APE_FORMAT:
-        return payload["spec"], payload["state_dict"]
-    if isinstance(training, dict) and training.get("format") == TRAINING_FORMAT:
-        weights = {k[len("ape."):]: v for k, v in payload["state_dict"].items() if k.startswith("ape.")}
-        return training["spec"], weights
-    if fmt == LEGACY_APE_FORMAT:
-        experts = payload["deep_experts"] + payload["rule_experts"]
-        spec = {"experts": [{"name": e["name"], "config": e["config"]} for e in experts],
-                "router": {"name": payload["router"]["name"], "config": payload["router"]["config"]}}
-        weights = {f"deep_experts.{i}.{k}": v for i, e in enumerate(payload["deep_experts"])
-                   for k, v in e["state_dict"].items()}
-        weights.update({f"router.{k}": v for k, v in payload["router"]["state_dict"].items()})
-        return spec, weights
     found = training.get("format") if isinstance(training, dict) else fmt
+    try:
+        if fmt == APE_FORMAT:
+            return payload["spec"], payload["state_dict"]
+        if isinstance(training, dict) and training.get("format") == TRAINING_FORMAT:
+            weights = {k[len("ape."):]: v for k, v in payload["state_dict"].items() if k.startswith("ape.")}
+            return training["spec"], weights
+        if fmt == LEGACY_APE_FORMAT:
+            experts = payload["deep_experts"] + payload["rule_experts"]
+            spec = {"experts": [{"name": e["name"], "config": e["config"]} for e in experts],
+                    "router": {"name": payload["router"]["name"], "config": payload["router"]["config"]}}
+            weights = {f"deep_experts.{i}.{k}": v for i, e in enumerate(payload["deep_experts"])
+                       for k, v in e["state_dict"].items()}
+            weights.update({f"router.{k}": v for k, v in payload["router"]["state_dict"].items()})
+            return spec, weights
+    except (KeyError, TypeError, AttributeError) as err:  # a missing or mistyped field
+        raise CheckpointError(f"{source}: malformed {found} checkpoint: {type(err).__name__}: {err}") from err
     raise CheckpointError(f"{source} is not an apekit ensemble checkpoint: format {found!r}, "
                           f"readable formats {list(READABLE_FORMATS)}")
 
