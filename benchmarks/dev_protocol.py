@@ -84,9 +84,11 @@ def main() -> None:
         report[name] = {"seconds": round(time.perf_counter() - t0, 1), "per_test": merged, "per_seed": per_seed}
         print(f"== {name}  ({report[name]['seconds']} s, seeds {seeds}; mean per-sample minADE_K, m)")
         routers = [k for k in merged[0] if k not in ("test", "n", "deep", "rule", "oracle")]
-        print("test".ljust(10) + "".join(c.rjust(12) for c in ["n", "deep", "rule", *routers, "oracle"]))
+        cols = ["deep", "rule", *routers, "oracle"]
+        width = {c: max(12, len(c) + 2) for c in cols}
+        print("test".ljust(10) + "n".rjust(8) + "".join(c.rjust(width[c]) for c in cols))
         for m in merged:
-            print(m["test"].ljust(10) + f"{m['n']:12d}" + "".join(f"{m[c]:12.3f}" for c in ["deep", "rule", *routers, "oracle"]))
+            print(m["test"].ljust(10) + f"{m['n']:8d}" + "".join(f"{m[c]:{width[c]}.3f}" for c in cols))
         for r in routers:
             regret = [m[r] - min(m["deep"], m["rule"]) for m in merged]
             worst = max(p[r] - min(p["deep"], p["rule"]) for ps in per_seed for p in ps)
