@@ -61,6 +61,8 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=40, help="scenarios per zero-shot development domain")
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS))
     ap.add_argument("--support", default="knn,kin", help="novelty scores of the support-aware rows")
+    ap.add_argument("--quantile", type=float, default=None,
+                    help="support_quantile of the support-aware rows (default: the bench's)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -75,6 +77,8 @@ def main() -> None:
             cfg = base.replace(train=f"synthetic:urban?n={base.synthetic_scenarios}&seed={seed}", test=tests,
                                routers=["learned"] + (["bootstrap"] if any("bs" in e.split("+") for e in support) else []), support=support,
                                seed=seed, **VARIANTS[name])
+            if args.quantile is not None:
+                cfg = cfg.replace(support_quantile=args.quantile)
             per_seed.append(summarise(run_bench(cfg, progress=False)))
         merged = []
         for i, entry in enumerate(per_seed[0]):

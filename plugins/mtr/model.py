@@ -14,6 +14,7 @@ departures from UniTraj's MTR: ``docs/experts.md`` (MTR).
 from __future__ import annotations
 
 import copy
+import warnings
 from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
 
 import numpy as np
@@ -29,6 +30,9 @@ from .decoder import MTRDecoder, nms_select
 from .encoder import EncodedScene, MTREncoder
 from .intention import default_intention_points, endpoints_from_batches, fit_intention_points
 from .loss import mtr_loss
+
+#: k-means needs this many training endpoints per intention point (else the fan is kept).
+MIN_ENDPOINTS_PER_POINT = 5
 
 __all__ = ["PRESETS", "MTRExpert", "create_mtr", "resolve_config"]
 
@@ -239,7 +243,8 @@ class MTRExpert(DeepExpert):
         return BatchGeometry.coerce(self.config.get("geometry"))
 
     # ------------------------------------------------------------------ intention points
-    def fit_data_priors(self, batches: Iterable[Mapping[str, Any]], *, seed: int = 0) -> "MTRExpert":
+    def fit_data_priors(self, batches: Iterable[Mapping[str, Any]], *, seed: int = 0,
+                        min_endpoints_per_point: int = MIN_ENDPOINTS_PER_POINT) -> "MTRExpert":
         """Fit the intention points on training data, as MTR does: k-means
         (:func:`~.intention.fit_intention_points`: scikit-learn ``KMeans(n_clusters=
         num_intention_points, random_state=seed, n_init=10)``, centres sorted by x then y) over
@@ -249,8 +254,11 @@ class MTRExpert(DeepExpert):
         Deterministic for the same batches and ``seed``. Installs them with
         :meth:`set_intention_points` (buffer and ``config``) and returns ``self``.
 
-        Fewer distinct endpoints than intention points: the centres are padded deterministically
-        (see :func:`~.intention.fit_intention_points`).
+        Too few endpoints for k-means to mean anything — fewer than ``min_endpoints_per_point``
+        (default :data:`MIN_ENDPOINTS_PER_POINT` = 5) per intention point, e.g. 107 endpoints
+        for 64 points on the 4 nuScenes Boston scenes: the centres would be the training
+        endpoints themselves, clustered where those few scenes went. The intention points are
+        then left as they are (the default fan until fitted) and a warning says so.
 
         Raises:
             InvalidValueError: no batch has a sample with a valid endpoint.
@@ -263,8 +271,13 @@ class MTRExpert(DeepExpert):
             raise InvalidValueError(
                 "MTR.fit_data_priors found no sample whose last future step is valid: no endpoint to "
                 "fit intention points on", field="center_gt_trajs_mask")
-        return self.set_intention_points(
-            fit_intention_points(endpoints, k=self.config["num_intention_points"], seed=seed))
+        k = self.config["num_intention_points"]
+        if endpoints.shape[0] < min_endpoints_per_point * k:
+            warnings.warn(f"MTR.fit_data_priors: {endpoints.shape[0]} training endpoints for {k} intention points "
+                          f"(fewer than {min_endpoints_per_point} per point): keeping the current intention points "
+                          "instead of fitting k-means to so few", stacklevel=2)
+            return self
+        return self.set_intention_points(fit_intention_points(endpoints, k=k, seed=seed))
 
     def set_intention_points(self, points: Any) -> "MTRExpert":
         """Install intention points [num_intention_points, 2] (metres), e.g. from

@@ -462,7 +462,7 @@ def test_fit_data_priors_fits_kmeans_intention_points():
     default = m.intention_points.clone()
     assert np.allclose(default.numpy(), default_intention_points(16, F_TEST))  # the fan until fitted
     batches = _endpoint_batches()
-    assert m.fit_data_priors(iter(batches)) is m  # one pass over an iterator
+    assert m.fit_data_priors(iter(batches), min_endpoints_per_point=2) is m  # one pass over an iterator
     ends = np.concatenate([b["input_dict"]["center_gt_trajs"][b["input_dict"]["center_gt_trajs_mask"][:, -1], -1, :2]
                            .numpy() for b in batches])
     assert ends.shape == (35, 2)
@@ -473,10 +473,20 @@ def test_fit_data_priors_fits_kmeans_intention_points():
     np.testing.assert_allclose(got, direct, atol=1e-4)
     assert np.array_equal(np.asarray(m.config["intention_points"], np.float32), got)  # config follows
     torch.manual_seed(1)
-    again = tiny().fit_data_priors(_endpoint_batches())
+    again = tiny().fit_data_priors(_endpoint_batches(), min_endpoints_per_point=2)
     assert torch.equal(again.intention_points, m.intention_points)  # deterministic
     rebuilt = MTRExpert(**json.loads(json.dumps(m.config)))  # a checkpoint's config carries them
     assert torch.equal(rebuilt.intention_points, m.intention_points)
+
+
+def test_fit_data_priors_keeps_the_fan_with_too_few_endpoints_per_point():
+    m = tiny()  # 16 intention points; 35 endpoints are fewer than 5 per point
+    default = m.intention_points.clone()
+    with pytest.warns(UserWarning, match="35 training endpoints for 16 intention points"):
+        assert m.fit_data_priors(_endpoint_batches()) is m
+    assert torch.equal(m.intention_points, default)
+    m.fit_data_priors(_endpoint_batches(), min_endpoints_per_point=2)  # 35 >= 2 x 16: fitted
+    assert not torch.equal(m.intention_points, default)
 
 
 def test_fit_data_priors_without_endpoints_raises():
