@@ -5,7 +5,10 @@ Designs and defaults are chosen here, on development shifts only — never on th
 disjoint from the reported runs' seeds 0-2), test in distribution on its held-out split and
 zero-shot on ``urban_lht``, ``arterial``, ``stopgo``, ``junction`` and ``noisy``
 (``docs/synthetic.md``). Each variant runs through ``apekit bench`` (the same training path a
-user gets) at the ``--quick`` sizes over ``--seeds``; the script prints, per variant and test
+user gets) at the default bench sizes (``--sizes quick``: the ``--quick`` ones) over ``--seeds``.
+The sizes matter: at the ``--quick`` sizes the training split holds too few endpoints for MTR's
+k-means intention points (fewer than 5 per point), so MTR keeps its default fan there and is
+a different model from the default bench's. The script prints, per variant and test
 domain, the mean per-sample minADE_K of the deep expert, constant velocity, each APE row and
 the oracle, and a summary: mean regret of each APE row against the best single expert (m), and
 its worst regret over every test set and seed.
@@ -61,6 +64,8 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=40, help="scenarios per zero-shot development domain")
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS))
     ap.add_argument("--support", default="knn,kin", help="novelty scores of the support-aware rows")
+    ap.add_argument("--sizes", choices=("default", "quick"), default="default",
+                    help="bench sizes of the training domain (default: the default bench's)")
     ap.add_argument("--quantile", type=float, default=None,
                     help="support_quantile of the support-aware rows (default: the bench's)")
     ap.add_argument("--out", default=None)
@@ -71,7 +76,7 @@ def main() -> None:
         per_seed = []
         t0 = time.perf_counter()
         for seed in seeds:
-            base = BenchConfig.quick()
+            base = BenchConfig.quick() if args.sizes == "quick" else BenchConfig()
             tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS]
             support = [s for s in args.support.split(",") if s]
             cfg = base.replace(train=f"synthetic:urban?n={base.synthetic_scenarios}&seed={seed}", test=tests,
