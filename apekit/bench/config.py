@@ -30,8 +30,8 @@ class BenchConfig:
         support: novelty scores of the support-aware learned-router rows (``knn``, ``kin``,
             ``net``, ``bs``, ``cons``, or several joined by ``+``; :mod:`apekit.routing.novelty`);
             each is one ``APE (<deep>, learned+<name>)`` row. ``learned+cons`` is the default APE
-            (chosen on the development shifts of ``benchmarks/dev_protocol.py``: the lowest worst
-            regret over every development set and seed).
+            (chosen on the development shifts of ``benchmarks/dev_protocol.py``; README,
+            "Development protocol").
         support_quantile: their threshold, a quantile of the score on the source's validation split.
         train: training source (any path/spec the data layer reads); None = embedded default.
         test: test sources evaluated zero-shot.
