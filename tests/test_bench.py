@@ -46,11 +46,17 @@ def test_table_rows_both_ways(tiny_result, tmp_path):
     for r in rows:
         assert r["convention"] == "waymo" and r["num_samples"] > 0
         assert r["minADE"] is not None and np.isfinite(r["minADE"])
-    # The oracle is never worse than any single expert or APE on minADE (UniTraj ranking ≈ metric).
-    by = {(r["method"], r["test"], r["train"]): r for r in rows}
-    for train, test in (("urban", "urban"), ("urban", "highway")):
-        oracle = by[("Oracle (mtr)", test, train)]["minADE"]
-        assert oracle <= by[("constvel", test, train)]["minADE"] + 1e-6
+    # The oracle is never worse than any candidate on the ranking metric it minimises (per-sample
+    # minADE_K over every valid step; the table's Waymo-convention minADE samples 2 Hz points,
+    # so it may rank two close candidates the other way).
+    for test in ("urban", "highway"):
+        data = tiny_result.directions[0].collected[("mtr", test)]
+        ok = np.isfinite(data.min_ade).all(axis=1)
+        ade, choice = data.min_ade[ok], data.choices["oracle"][ok]
+        routed = ade[np.arange(ade.shape[0]), choice]
+        assert np.all(routed <= ade.min(axis=1) + 1e-6)
+        for e in range(ade.shape[1]):
+            assert routed.mean() <= ade[:, e].mean() + 1e-6
     text = render(tiny_result)
     assert "Method" in text and "Miss Rate" in text and "routing accuracy" in text
     paths = write_outputs(tiny_result, str(tmp_path))
