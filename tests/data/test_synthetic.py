@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
 from contextlib import nullcontext
-from functools import lru_cache
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from apekit.data.readers.synthetic import SyntheticSource, parse_spec
-from apekit.data.schema import MapFeatureType, ObjectType, Scenario
+from apekit.data.schema import MapFeatureType, ObjectType
 from apekit.data.synthetic import (
     generate,
     generate_scenario,
@@ -24,23 +22,11 @@ from apekit.data.synthetic import (
 from apekit.data.synthetic.roads import SignalState, TurnKind
 from apekit.errors import UnknownSourceError
 
+from synthetic_helpers import generated, scenario_digest
+
 N_STAT = 6  # scenarios per preset for the statistics tests
 
 
-@lru_cache(maxsize=None)
-def _gen(preset: str, index: int, seed: int = 0):
-    return generate(preset, seed, index)
-
-
-def _digest(sc: Scenario) -> str:
-    h = hashlib.sha256()
-    tr, mf = sc.tracks, sc.map_features
-    for arr in (tr.position_m, tr.heading_rad, tr.velocity_mps, tr.size_m, tr.valid,
-                tr.object_type, mf.points_m, mf.feature_type, mf.offsets,
-                sc.dynamic_map_states.state, sc.tracks_to_predict):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    h.update(repr((tr.track_id, mf.feature_id, sc.sdc_index, sc.scenario_id)).encode())
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
@@ -68,17 +54,17 @@ def test_same_seed_and_index_give_identical_scenarios():
     a = generate_scenario("urban", 0, 4)
     _ = generate_scenario("urban", 0, 5)  # generating others in between changes nothing
     b = generate_scenario("urban", 0, 4)
-    assert _digest(a) == _digest(b)
+    assert scenario_digest(a) == scenario_digest(b)
     np.testing.assert_array_equal(a.tracks.position_m, b.tracks.position_m)
     np.testing.assert_array_equal(a.map_features.points_m, b.map_features.points_m)
 
 
 def test_different_index_seed_or_preset_differ():
-    base = _digest(_gen("highway", 0).scenario)
-    assert _digest(_gen("highway", 1).scenario) != base
-    assert _digest(_gen("highway", 0, seed=1).scenario) != base
-    assert _gen("highway", 0, seed=1).scenario.scenario_id == "highway-s1-000000"
-    assert _digest(_gen("urban", 0).scenario) != _digest(_gen("urban_lht", 0).scenario)
+    base = scenario_digest(generated("highway", 0).scenario)
+    assert scenario_digest(generated("highway", 1).scenario) != base
+    assert scenario_digest(generated("highway", 0, seed=1).scenario) != base
+    assert generated("highway", 0, seed=1).scenario.scenario_id == "highway-s1-000000"
+    assert scenario_digest(generated("urban", 0).scenario) != scenario_digest(generated("urban_lht", 0).scenario)
 
 
 def test_scenario_is_the_same_in_another_process(tmp_path):
@@ -110,7 +96,7 @@ def test_scenario_is_the_same_in_another_process(tmp_path):
 def test_scenarios_follow_the_schema(preset):
     p = get_preset(preset)
     for i in range(2):
-        sc = _gen(preset, i).scenario
+        sc = generated(preset, i).scenario
         assert sc.validate() is sc
         assert sc.scenario_id == f"{preset}-{i:06d}"
         assert sc.dataset_name == f"synthetic-{preset}"
@@ -172,7 +158,7 @@ def test_length_and_current_index_are_configurable():
 def _stats(preset: str):
     speeds, turned, tracked, curvy, junction = [], 0, 0, [], []
     for i in range(N_STAT):
-        g = _gen(preset, i)
+        g = generated(preset, i)
         tr = g.scenario.tracks
         veh = tr.object_type == ObjectType.VEHICLE
         speeds.append(np.linalg.norm(tr.velocity_mps, axis=-1)[veh[:, None] & tr.valid])
@@ -210,7 +196,7 @@ def test_left_hand_traffic_keeps_left_of_the_centre_line():
         """Mean sign of (heading x offset from the nearest centre-line point): +1 = left."""
         signs = []
         for i in range(3):
-            sc = _gen(preset, i).scenario
+            sc = generated(preset, i).scenario
             mf = sc.map_features
             centre = np.concatenate([mf.polyline(m)[:, :2] for m in range(mf.num_features)
                                      if mf.feature_type[m] == MapFeatureType.ROAD_LINE_SOLID_DOUBLE_YELLOW])
@@ -238,7 +224,7 @@ def test_left_hand_traffic_keeps_left_of_the_centre_line():
 def test_vehicles_stay_near_lane_centres(preset):
     far = []
     for i in range(3):
-        g = _gen(preset, i)
+        g = generated(preset, i)
         lanes = g.network.lanes.points_m
         tr = g.scenario.tracks
         veh = np.flatnonzero(tr.object_type == ObjectType.VEHICLE)
@@ -261,7 +247,7 @@ def test_no_collisions_on_a_lane(preset):
     """Bumper-to-bumper gaps between consecutive vehicles on each lane stay positive."""
     worst = np.inf
     for i in range(4):
-        trace = _gen(preset, i).trace
+        trace = generated(preset, i).trace
         act = trace.active
         length = trace.size_m[:, 0]
         for k in range(act.shape[1]):
@@ -280,21 +266,21 @@ def test_vehicles_turn_at_junctions_and_change_lanes():
     """Urban routes use turning connectors; highway vehicles change lanes."""
     turns = 0
     for i in range(3):
-        g = _gen("urban", i)
+        g = generated("urban", i)
         on = g.trace.lane[g.trace.active]
         turns += int(np.isin(g.network.turn[on], [TurnKind.LEFT, TurnKind.RIGHT]).sum())
     assert turns > 0
-    starts = sum(int((np.diff(_gen("highway", i).trace.changing_lane.astype(int), axis=1) == 1).sum())
+    starts = sum(int((np.diff(generated("highway", i).trace.changing_lane.astype(int), axis=1) == 1).sum())
                  for i in range(3))
     assert starts > 0
 
 
 def test_pedestrians_and_cyclists_in_the_city_only():
-    kinds_u = np.concatenate([_gen("urban", i).scenario.tracks.object_type for i in range(3)])
-    kinds_h = np.concatenate([_gen("highway", i).scenario.tracks.object_type for i in range(3)])
+    kinds_u = np.concatenate([generated("urban", i).scenario.tracks.object_type for i in range(3)])
+    kinds_h = np.concatenate([generated("highway", i).scenario.tracks.object_type for i in range(3)])
     assert (kinds_u == ObjectType.PEDESTRIAN).any() and (kinds_u == ObjectType.CYCLIST).any()
     assert set(np.unique(kinds_h)) == {ObjectType.VEHICLE}
-    tr = _gen("urban", 0).scenario.tracks
+    tr = generated("urban", 0).scenario.tracks
     ped = tr.object_type == ObjectType.PEDESTRIAN
     speed = np.linalg.norm(tr.velocity_mps, axis=-1)[ped[:, None] & tr.valid]
     assert speed.max() < 2.5
@@ -302,7 +288,7 @@ def test_pedestrians_and_cyclists_in_the_city_only():
 
 def test_observation_noise_dropouts_and_sensor_range():
     p = get_preset("highway")
-    sc = _gen("highway", 1).scenario
+    sc = generated("highway", 1).scenario
     tr = sc.tracks
     ego = tr.position_m[sc.sdc_index, :, :2]
     dist = np.linalg.norm(tr.position_m[:, :, :2] - ego[None], axis=-1)
@@ -313,7 +299,7 @@ def test_observation_noise_dropouts_and_sensor_range():
     gaps = tr.valid[:, :-2] & ~tr.valid[:, 1:-1] & tr.valid[:, 2:]  # a lone missing step
     assert gaps.any()
     # Finite-difference velocities are noisier than the true ones but centred on them.
-    g = _gen("highway", 1)
+    g = generated("highway", 1)
     from apekit.data.synthetic.traffic import vehicle_poses
 
     _, _, v_true = vehicle_poses(g.network, g.trace, g.vehicle_rows)
@@ -360,7 +346,7 @@ def test_reader_items_read_the_named_scenario():
     items = SyntheticSource.list_items("synthetic:highway?n=3&seed=0&steps=91")
     assert items[2] == "synthetic:highway?seed=0&index=2&steps=91"
     (sc,) = list(SyntheticSource.read_item(items[2]))
-    assert _digest(sc) == _digest(_gen("highway", 2).scenario)
+    assert scenario_digest(sc) == scenario_digest(generated("highway", 2).scenario)
     (short,) = list(SyntheticSource.read_item("synthetic:urban?index=1&steps=30&current=4"))
     assert short.num_steps == 30 and short.current_index == 4
     assert short.source == "synthetic:urban?seed=0&index=1&steps=30&current=4"
@@ -385,7 +371,7 @@ def test_reader_is_registered():
 
 @pytest.mark.parametrize("preset", ["urban", "highway"])
 def test_lane_graph_is_connected_and_neighbours_are_a_lane_apart(preset):
-    net = _gen(preset, 0).network
+    net = generated(preset, 0).network
     lanes = net.lanes
     ends = lanes.points_m[lanes.offsets[1:] - 1]
     starts = lanes.points_m[lanes.offsets[:-1]]
@@ -408,7 +394,7 @@ def test_lane_graph_is_connected_and_neighbours_are_a_lane_apart(preset):
 
 
 def test_signals_never_give_two_groups_green_at_once():
-    plan = _gen("urban", 0).network.signals
+    plan = generated("urban", 0).network.signals
     times = np.arange(0.0, 200.0, 0.5)
     st = plan.states(times)  # [C, T]
     for j in np.unique(plan.junction):

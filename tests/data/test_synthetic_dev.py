@@ -4,8 +4,6 @@ is meant to shift relative to ``urban`` (measured here)."""
 
 from __future__ import annotations
 
-import hashlib
-from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -13,36 +11,24 @@ import torch
 
 from apekit.data.dataset import load_dataset
 from apekit.data.readers.synthetic import SyntheticSource, parse_spec
-from apekit.data.schema import ObjectType, Scenario
+from apekit.data.schema import ObjectType
 from apekit.data.sources import iter_scenarios
 from apekit.data.synthetic import generate, generate_scenario, get_preset, list_presets
 from apekit.data.synthetic.roads import TurnKind
 from apekit.data.synthetic.traffic import vehicle_poses
 
+from synthetic_helpers import generated, scenario_digest
+
 DEV = ["arterial", "stopgo", "junction", "noisy"]
 N_STAT = 6  # scenarios per preset for the statistics
 
 
-@lru_cache(maxsize=None)
-def _gen(preset: str, index: int, seed: int = 0):
-    return generate(preset, seed, index)
-
-
-def _digest(sc: Scenario) -> str:
-    h = hashlib.sha256()
-    tr, mf = sc.tracks, sc.map_features
-    for arr in (tr.position_m, tr.heading_rad, tr.velocity_mps, tr.size_m, tr.valid,
-                tr.object_type, mf.points_m, mf.feature_type, sc.dynamic_map_states.state,
-                sc.tracks_to_predict):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    h.update(repr((tr.track_id, mf.feature_id, sc.sdc_index, sc.scenario_id)).encode())
-    return h.hexdigest()
 
 
 def _vehicle_speeds(preset: str) -> np.ndarray:
     out = []
     for i in range(N_STAT):
-        tr = _gen(preset, i).scenario.tracks
+        tr = generated(preset, i).scenario.tracks
         veh = (tr.object_type == ObjectType.VEHICLE)[:, None] & tr.valid
         out.append(np.linalg.norm(tr.velocity_mps, axis=-1)[veh])
     return np.concatenate(out)
@@ -70,7 +56,7 @@ def test_dev_presets_are_registered_and_described():
 def test_dev_scenarios_are_valid(preset):
     p = get_preset(preset)
     for i in range(2):
-        sc = _gen(preset, i).scenario
+        sc = generated(preset, i).scenario
         assert sc.validate() is sc
         assert sc.scenario_id == f"{preset}-{i:06d}" and sc.dataset_name == f"synthetic-{preset}"
         assert sc.num_steps == 91 and sc.current_index == 10
@@ -92,9 +78,9 @@ def test_dev_scenarios_are_valid(preset):
 def test_dev_presets_are_deterministic_per_seed(preset):
     a = generate_scenario(preset, 2, 3)
     generate_scenario(preset, 2, 4)
-    assert _digest(generate_scenario(preset, 2, 3)) == _digest(a)
-    assert _digest(generate_scenario(preset, 5, 3)) != _digest(a)
-    assert _digest(_gen(preset, 0).scenario) != _digest(_gen("urban", 0).scenario)
+    assert scenario_digest(generate_scenario(preset, 2, 3)) == scenario_digest(a)
+    assert scenario_digest(generate_scenario(preset, 5, 3)) != scenario_digest(a)
+    assert scenario_digest(generated(preset, 0).scenario) != scenario_digest(generated("urban", 0).scenario)
 
 
 def test_dev_presets_read_through_iter_scenarios():
@@ -115,7 +101,7 @@ def test_dev_presets_build_batches_without_nan(preset, tmp_path):
 
 @pytest.mark.parametrize("preset", ["arterial", "junction", "stopgo"])
 def test_dev_lane_graph_is_connected_and_vehicles_do_not_collide(preset):
-    g = _gen(preset, 0)
+    g = generated(preset, 0)
     net, trace = g.network, g.trace
     lanes = net.lanes
     rows, cols = np.nonzero(net.successors >= 0)
@@ -152,7 +138,7 @@ def test_arterial_is_faster_than_urban_and_slower_than_highway():
     assert a.mean() > 1.8 * u.mean() and a.mean() < 0.5 * h.mean(), (u.mean(), a.mean(), h.mean())
     assert moving[0] * 1.5 < moving[1] < moving[2], moving
     assert p90[0] * 1.4 < p90[1] < p90[2], p90
-    lanes_per_dir = [(_gen("arterial", i).network.left_neighbor >= 0).sum() for i in range(2)]
+    lanes_per_dir = [(generated("arterial", i).network.left_neighbor >= 0).sum() for i in range(2)]
     assert min(lanes_per_dir) > 0
     assert (get_preset("arterial").traffic.speed_mean_mps - get_preset("urban").traffic.speed_mean_mps) >= 4
 
@@ -161,7 +147,7 @@ def _hard_braking_share(preset: str) -> float:
     """Share of moving-vehicle time (true states) decelerating harder than 3 m/s^2 (over 0.5 s)."""
     hard = total = 0
     for i in range(N_STAT):
-        t = _gen(preset, i).trace
+        t = generated(preset, i).trace
         v, act = t.speed_mps, t.active
         ok = act[:, 5:] & act[:, :-5] & (v[:, :-5] > 0.5)
         acc = (v[:, 5:] - v[:, :-5]) / 0.5
@@ -174,7 +160,7 @@ def _restarts_per_vehicle_minute(preset: str) -> float:
     """Standstill (< 0.5 m/s) to moving (> 2 m/s within 3 s) transitions per vehicle-minute."""
     starts = minutes = 0
     for i in range(N_STAT):
-        t = _gen(preset, i).trace
+        t = generated(preset, i).trace
         stopped = (t.speed_mps < 0.5) & t.active
         go = stopped[:, :-30] & ~stopped[:, 1:-29] & (t.speed_mps[:, 30:] > 2.0) & t.active[:, 30:]
         starts += int(go.sum())
@@ -194,7 +180,7 @@ def _junction_geometry(preset: str):
     and the largest number of approaches of any junction."""
     oblique, arms = [], []
     for i in range(N_STAT):
-        net = _gen(preset, i).network
+        net = generated(preset, i).network
         lanes, j = net.lanes, np.flatnonzero(net.is_junction)
         dh = np.degrees(np.abs(np.angle(np.exp(1j * (lanes.heading_rad[lanes.offsets[j + 1] - 1]
                                                      - lanes.heading_rad[lanes.offsets[j]])))))
@@ -218,7 +204,7 @@ def test_junction_has_oblique_and_many_armed_junctions():
     (ou, au), (oj, aj) = _junction_geometry("urban"), _junction_geometry("junction")
     assert ou < 0.05 and oj > 0.25, (ou, oj)
     assert au == 4 and aj >= 5, (au, aj)
-    turns = [np.isin(_gen("junction", i).network.turn, [TurnKind.LEFT, TurnKind.RIGHT]).sum()
+    turns = [np.isin(generated("junction", i).network.turn, [TurnKind.LEFT, TurnKind.RIGHT]).sum()
              for i in range(2)]
     assert min(turns) > 0
 
@@ -229,7 +215,7 @@ def _sensor_stats(preset: str):
     track's observed span."""
     d2, err, miss = [], [], []
     for i in range(N_STAT):
-        g = _gen(preset, i)
+        g = generated(preset, i)
         tr = g.scenario.tracks
         veh = tr.object_type == ObjectType.VEHICLE
         v3 = tr.valid[:, 2:] & tr.valid[:, 1:-1] & tr.valid[:, :-2] & veh[:, None]
@@ -252,4 +238,4 @@ def test_noisy_has_heavier_noise_and_more_dropouts_than_urban():
     assert hn > 4.0 * hu, (hu, hn)
     assert 0.35 < en < 0.65 and eu < 0.15, (eu, en)
     assert mn > 0.15 and mu < 0.05, (mu, mn)
-    assert sum(_gen("noisy", i).scenario.tracks_to_predict.size for i in range(N_STAT)) > 0
+    assert sum(generated("noisy", i).scenario.tracks_to_predict.size for i in range(N_STAT)) > 0
