@@ -14,7 +14,6 @@ from scipy.spatial import cKDTree
 from apekit.data.readers.synthetic import SyntheticSource, parse_spec
 from apekit.data.schema import MapFeatureType, ObjectType
 from apekit.data.synthetic import (
-    generate,
     generate_scenario,
     get_preset,
     list_presets,

@@ -13,7 +13,7 @@ from apekit.data.dataset import load_dataset
 from apekit.data.readers.synthetic import SyntheticSource, parse_spec
 from apekit.data.schema import ObjectType
 from apekit.data.sources import iter_scenarios
-from apekit.data.synthetic import generate, generate_scenario, get_preset, list_presets
+from apekit.data.synthetic import generate_scenario, get_preset, list_presets
 from apekit.data.synthetic.roads import TurnKind
 from apekit.data.synthetic.traffic import vehicle_poses
 
