@@ -27,7 +27,7 @@ Columns (an ``int`` names one column, a ``slice`` a range; index the last dimens
 Accessors (each takes a collated batch ``{"batch_size", "input_dict"}`` or its ``input_dict``):
 
 - :func:`ground_truth` → ``(xy [B, F, 2], valid [B, F] bool)``, the centre agent's future
-  (the canonical one; ``apekit.routing.ranking.ground_truth`` is to delegate here).
+  (the one accessor; ``apekit.routing.ranking`` re-exports it).
 - :func:`centre_state` → :class:`CentreState`, the centre agent's last observed (or current)
   state in the centre frame.
 - :func:`dt_s` → ``[B]`` step length (s) from the ``dt_s`` key; a batch without the key (a batch

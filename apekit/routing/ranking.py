@@ -13,10 +13,10 @@ from typing import Optional, Tuple
 
 import torch
 
+from apekit.data.layout import ground_truth  # noqa: F401 - re-exported: routing's ground-truth accessor
 from apekit.metrics import torch_displacement as tdisp
 from apekit.metrics.ties import beats, best_index
 from apekit.routing.base import Candidates
-from apekit.typing import Batch
 
 
 def candidate_min_ade(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:
@@ -36,12 +36,6 @@ def candidate_min_fde(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: tor
     Same arguments as :func:`candidate_min_ade`.
     """
     return tdisp.min_fde(candidates.trajectories, gt_xy[:, None], gt_valid[:, None])
-
-
-def ground_truth(batch: Batch) -> Tuple[torch.Tensor, torch.Tensor]:
-    """``(gt_xy [B, F, 2], gt_valid [B, F])`` from a UniTraj batch."""
-    d = batch["input_dict"]
-    return d["center_gt_trajs"][..., :2], d["center_gt_trajs_mask"].bool()
 
 
 def oracle_choice(ade: torch.Tensor) -> torch.Tensor:

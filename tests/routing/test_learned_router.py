@@ -175,3 +175,27 @@ def test_every_router_update_uses_the_current_batch_plus_replay():
     for mb in recorder.seen:
         assert mb.shape[0] == 8 + 5  # the whole current batch, then the replayed minibatch
         assert torch.allclose(mb[:8], fresh)
+
+
+def test_buffer_refuses_fields_other_than_its_own():
+    buf = FootprintBuffer(capacity=8)
+    g = torch.Generator().manual_seed(0)
+    buf.add(g, a=torch.zeros(2, 1), b=torch.zeros(2, 1))
+    for fields in ({"a": torch.zeros(2, 1)}, {"a": torch.zeros(2, 1), "b": torch.zeros(2, 1), "c": torch.zeros(2, 1)}):
+        with pytest.raises(ValueError, match="differ"):
+            buf.add(g, **fields)
+
+
+def test_reservoir_keeps_every_footprint_with_equal_probability():
+    """Algorithm R: after a stream of 2,000 footprints into 200 slots, early and late ones are
+    kept alike — the kept steps average the stream's mean (a biased reservoir, e.g. keeping new
+    footprints twice as often, shifts it by hundreds)."""
+    means = []
+    for seed in range(5):
+        buf = FootprintBuffer(capacity=200, policy="reservoir")
+        g = torch.Generator().manual_seed(seed)
+        for start in range(0, 2000, 50):
+            buf.add(g, step=torch.arange(start, start + 50, dtype=torch.float32)[:, None])
+        means.append(float(buf.field("step").mean()))
+    # uniform over 0..1999: mean 999.5, sd of a 200-sample mean ≈ 41; over 5 runs ≈ 18
+    assert abs(sum(means) / len(means) - 999.5) < 60
