@@ -199,3 +199,58 @@ def test_reservoir_keeps_every_footprint_with_equal_probability():
         means.append(float(buf.field("step").mean()))
     # uniform over 0..1999: mean 999.5, sd of a 200-sample mean ≈ 41; over 5 runs ≈ 18
     assert abs(sum(means) / len(means) - 999.5) < 60
+
+
+def _tiny_ape(F=12):
+    torch.manual_seed(0)
+    mtr = apekit.create_expert("mtr", variant="small", future_len=F, num_input_attr_agent=29, d_model=32,
+                               num_encoder_layers=1, num_decoder_layers=1, num_intention_points=16)
+    cv = apekit.create_expert("constvel", future_len=F)
+    router = apekit.create_router("learned", embedding_dim=mtr.embedding_dim, future_len=F, num_modes=6, width=32)
+    return APE([mtr, cv], router), mtr, router
+
+
+def test_router_step_logs_the_oracle_and_predicted_shares_of_the_batch():
+    from apekit.data.layout import ground_truth
+    from apekit.routing.concurrent import RouterTrainer
+
+    ape, _, router = _tiny_ape()
+    batch = random_batch(10, past_len=11, future_len=12, seed=5)
+    out = ape(batch)
+    with torch.no_grad():
+        before = router.select(out.features, batch, out.candidates).choice  # the choice before the update
+    best = oracle_choice(candidate_min_ade(out.candidates.detach(), *ground_truth(batch)))
+    trainer = RouterTrainer(router, TrainingConfig())
+    logs = trainer.step(batch, out.features.center, out.candidates)
+    for i, name in enumerate(out.candidates.names):
+        assert logs[f"rank/best_{name}"] == pytest.approx(float((best == i).float().mean()))
+        assert logs[f"rank/predicted_{name}"] == pytest.approx(float((before == i).float().mean()))
+    assert sum(logs[f"rank/best_{n}"] for n in out.candidates.names) == pytest.approx(1.0)
+    shares = trainer.buffer_best_shares(out.candidates.names)
+    assert shares == {n: pytest.approx(logs[f"rank/best_{n}"]) for n in out.candidates.names}  # buffer = this batch
+    empty = RouterTrainer(router, TrainingConfig())
+    assert all(v != v for v in empty.buffer_best_shares(["mtr", "constvel"]).values())  # NaN before any footprint
+    assert empty.update(8) == {}  # nothing to replay: no update
+
+
+def test_untrainable_router_logs_no_prediction_share_and_is_not_updated():
+    from apekit.routing.concurrent import RouterTrainer
+
+    ape, mtr, _ = _tiny_ape()
+    oracle = apekit.create_router("oracle")
+    batch = random_batch(6, past_len=11, future_len=12, seed=6)
+    out = ape(batch)
+    logs = RouterTrainer(oracle, TrainingConfig()).step(batch, out.features.center, out.candidates)
+    assert not any(k.startswith("rank/predicted_") for k in logs) and "router/loss" not in logs
+    assert {k for k in logs if k.startswith("rank/best_")} == {"rank/best_mtr", "rank/best_constvel"}
+
+
+def test_propose_returns_the_primary_deep_prediction_and_predict_has_no_graph():
+    ape, mtr, _ = _tiny_ape()
+    batch = random_batch(4, past_len=11, future_len=12, seed=7)
+    ape.eval()
+    features, deep_pred, cands = ape.propose(batch)
+    assert deep_pred is not None and deep_pred.expert == "mtr"
+    assert torch.allclose(deep_pred.trajectories, cands.trajectories[:, 0, : deep_pred.num_modes])
+    out = ape.predict(batch)
+    assert not out.prediction.trajectories.requires_grad and not out.scores.requires_grad
