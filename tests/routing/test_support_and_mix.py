@@ -156,3 +156,94 @@ def test_joined_support_falls_back_when_any_score_is_outside():
     with pytest.raises(ValueError, match="unknown novelty"):
         make_novelties("kin+nope")
     assert [n.name for n in make_novelties("kin+net")] == ["kin", "net"]
+
+
+def _loop_history(batch):
+    """Plain-loop reference of history_kinematics and net_kinematics for the centre agents."""
+    import math
+
+    from apekit.data.layout import AgentColumns, dt_s
+
+    d = batch["input_dict"]
+    cols = AgentColumns.of(d["obj_trajs"])
+    dts = dt_s(batch)
+    hist, net = [], []
+    for b in range(d["obj_trajs"].shape[0]):
+        i = int(d["track_index_to_predict"][b])
+        rows, valid, dt = d["obj_trajs"][b, i], d["obj_trajs_mask"][b, i].bool(), float(dts[b])
+        T = rows.shape[0]
+        v = [float(rows[t, cols.velocity].norm()) if valid[t] else 0.0 for t in range(T)]
+        ts = [t for t in range(T) if valid[t]]
+        current = v[ts[-1]] if ts else v[0]
+        pairs = [t for t in range(1, T) if valid[t] and valid[t - 1]]
+        acc = sum(abs(v[t] - v[t - 1]) / dt for t in pairs) / max(len(pairs), 1)
+        h = [math.atan2(float(rows[t, cols.heading_sin]), float(rows[t, cols.heading_cos])) for t in range(T)]
+        yaw = max([abs((h[t] - h[t - 1] + math.pi) % (2 * math.pi) - math.pi) / dt
+                   for t in pairs if v[t] > 0.5 and v[t - 1] > 0.5] or [0.0])
+        path = sum(float((rows[t, cols.xy] - rows[t - 1, cols.xy]).norm()) for t in pairs)
+        hist.append([current, max(v), acc, yaw, path])
+        first, last = (ts[0], ts[-1]) if ts else (T - 1, 0)
+        first, last = min(first, T - 1), max(last, 0)
+        mids = [t for t in ts if t <= (first + last) // 2]
+        mid = mids[-1] if mids else 0
+        p0, pm, p1 = rows[first, cols.xy], rows[mid, cols.xy], rows[last, cols.xy]
+        elapsed = max(last - first, 1) * dt
+        a, c = pm - p0, p1 - pm
+        turn = abs(math.atan2(float(a[0] * c[1] - a[1] * c[0]), float((a * c).sum())))
+        if not (float(a.norm()) > 0.5 and float(c.norm()) > 0.5):
+            turn = 0.0
+        net.append([float((p1 - p0).norm()) / elapsed, turn / elapsed])
+    return torch.tensor(hist), torch.tensor(net)
+
+
+def test_history_and_net_kinematics_match_a_plain_loop():
+    from apekit.routing.novelty import net_kinematics
+
+    batch = random_batch(12, past_len=11, future_len=8, seed=9)
+    d = batch["input_dict"]
+    mask = d["obj_trajs_mask"].clone()
+    mask[0, :, :3] = False  # late start
+    mask[1, :, -2:] = False  # early end: the last valid step is not the current one
+    mask[2, :, 4] = False  # a hole
+    d["obj_trajs_mask"] = mask
+    d["dt_s"] = torch.full((12,), 0.2)
+    hist, net = _loop_history(batch)
+    assert torch.allclose(history_kinematics(batch), hist, atol=1e-4, rtol=1e-4)
+    assert torch.allclose(net_kinematics(batch), net, atol=1e-4, rtol=1e-4)
+
+
+def test_consistency_reads_the_forecast_at_each_horizon_in_steps_of_dt():
+    from apekit.routing.novelty import ForecastConsistency, net_kinematics
+
+    batch = random_batch(6, past_len=11, future_len=40, seed=2)
+    batch["input_dict"]["dt_s"] = torch.full((6,), 0.2)
+    v = net_kinematics(batch)[:, 0]
+
+    class Accelerating(_ForecastAt):  # speed v for 1 s, then twice as fast
+        def decode(self, features, batch):
+            p = super().decode(features, batch)
+            t = torch.arange(1, self.F + 1, dtype=torch.float32) * self.dt
+            x = torch.where(t <= 1.0, self.speed[:, None] * t, self.speed[:, None] * (2 * t - 1.0))
+            p.trajectories[..., 0] = x[:, None, :]
+            return p
+
+    expert = Accelerating(v, F=40, dt=0.2)
+    feats = SceneFeatures(center=torch.zeros(6, 4))
+    assert ForecastConsistency(expert, horizons_s=(1.0,)).score(feats, batch).max() < 1e-4  # 5 steps of 0.2 s
+    at3 = ForecastConsistency(expert, horizons_s=(3.0,)).score(feats, batch)  # mean speed 5/3 v over 3 s
+    assert torch.allclose(at3, (2.0 / 3.0) * v / (v + 1.0), atol=1e-4)
+    both = ForecastConsistency(expert, horizons_s=(1.0, 3.0)).score(feats, batch)
+    assert torch.allclose(both, at3, atol=1e-6)  # the worst horizon counts
+
+
+def test_support_router_validates_quantile_and_calibration_input():
+    knn = EmbeddingKNN(k=2).fit(lambda b: SceneFeatures(center=b), [torch.randn(10, 3)])
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="quantile"):
+            SupportAwareRouter(PreferDeep(), knn, quantile=bad)
+    for ok in (0.0, 1.0):
+        SupportAwareRouter(PreferDeep(), knn, quantile=ok)
+    with pytest.raises(ValueError, match="no samples"):
+        SupportAwareRouter(PreferDeep(), [knn, knn]).calibrate(lambda b: SceneFeatures(center=b), [])
+    with pytest.raises(ValueError, match="at least one"):
+        SupportAwareRouter(PreferDeep(), [])
