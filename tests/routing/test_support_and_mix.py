@@ -247,3 +247,24 @@ def test_support_router_validates_quantile_and_calibration_input():
         SupportAwareRouter(PreferDeep(), [knn, knn]).calibrate(lambda b: SceneFeatures(center=b), [])
     with pytest.raises(ValueError, match="at least one"):
         SupportAwareRouter(PreferDeep(), [])
+
+
+def test_mix_weights_experts_by_the_tempered_softmax_times_mode_probability():
+    """Against a hand computation: joint weight softmax(scores / T)_e · p_ek (p renormalised per
+    expert), the k largest kept and renormalised; k is checked against E·K."""
+    traj = torch.arange(2 * 2 * 3 * 2, dtype=torch.float32).reshape(1, 2, 2, 3, 2)
+    probs = torch.tensor([[[0.6, 0.2], [0.9, 0.1]]])  # expert 0's modes sum to 0.8: renormalised
+    cands = Candidates(traj, probs, ("deep", "rule"))
+    scores = torch.tensor([[1.0, 0.0]])
+    for temperature in (1.0, 0.5, 3.0):
+        w = torch.softmax(scores / temperature, dim=1)[0]
+        joint = torch.stack([w[0] * 0.75, w[0] * 0.25, w[1] * 0.9, w[1] * 0.1])
+        order = joint.argsort(descending=True)[:3]
+        mixed = mix_candidates(cands, scores, 3, temperature=temperature)
+        assert torch.allclose(mixed.probabilities[0], joint[order] / joint[order].sum(), atol=1e-6)
+        assert torch.equal(mixed.trajectories[0], traj.reshape(4, 3, 2)[order])
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match=r"k must be in \[1, 4\]"):
+            mix_candidates(cands, scores, bad)
+    with pytest.raises(ValueError, match="temperature"):
+        mix_candidates(cands, scores, 2, temperature=0.0)
