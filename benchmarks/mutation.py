@@ -164,7 +164,19 @@ def main() -> None:
     finally:
         remove_worktree(tree)
         shutil.rmtree(tree.parent, ignore_errors=True)
-    print(f"wrote {out / 'mutation.json'} (survivors with their diffs)")
+    (out / "scores.md").write_text(score_table(rows, sample=args.sample, seed=args.seed))
+    print(f"wrote {out / 'mutation.json'} (survivors with their diffs) and {out / 'scores.md'}")
+
+
+def score_table(rows: Sequence[Dict], *, sample: int, seed: int) -> str:
+    """The per-module scores as a markdown table."""
+    head = (f"| module | mutants | tested (sample {sample or 'all'}, seed {seed}) | killed | survived | "
+            "score | 95% CI |\n|---|---|---|---|---|---|---|\n")
+    body = "".join(
+        f"| `{r['module']}` | {r['mutants']} | {r['tested']} | {r['killed'] + r['timeout_or_error']} | "
+        f"{r['survived']} | {100 * r['score']:.0f}% | {100 * r['ci95'][0]:.0f}–{100 * r['ci95'][1]:.0f}% |\n"
+        for r in rows)
+    return head + body
 
 
 if __name__ == "__main__":
