@@ -51,6 +51,9 @@ bound                             value       why
   most a few hundred).
 - :data:`MAX_ARRAY_BYTES`: no array the builder derives from one scene exceeds 1 GiB (the
   packed tracks of 1000 tracks over 600 s at 10 Hz take 240 MB).
+- :data:`MAX_FILE_BYTES`: a scenario file read whole (a ScenarioNet pickle, an index file)
+  holds at most 1 GiB (the real ones hold 1-30 MB); a larger one, or one that does not fit in
+  memory, is refused naming it.
 - :data:`CHUNK_ELEMENTS`: pairwise ``[samples, segments]`` / ``[samples, agents]`` matrices are
   computed in chunks of at most this many entries.
 
@@ -90,6 +93,7 @@ DEFAULT_VALUE_BUDGET: int = 1 << 26
 MAX_MAP_POINTS: int = 5_000_000
 MAX_SAMPLES_PER_SCENE: int = 100_000
 MAX_ARRAY_BYTES: int = 1 << 30
+MAX_FILE_BYTES: int = 1 << 30
 CHUNK_ELEMENTS: int = 1 << 22
 
 #: What bad data can raise inside numpy or the standard library. Each reader and the builder

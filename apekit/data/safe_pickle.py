@@ -52,7 +52,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from apekit.data.bounds import UNTYPED_DATA_ERRORS, one_line
-from apekit.errors import CorruptFileError, DataError, UnsafePickleError
+from apekit.errors import CorruptFileError, DataError, LimitExceededError, UnsafePickleError
 from apekit.typing import PathLike
 
 # ----------------------------------------------------------------------------- placeholders
@@ -522,10 +522,22 @@ def loads_pickle_safely(data: bytes, *, source: str = "<bytes>") -> Any:
 
 
 def read_file_bytes(path: PathLike) -> bytes:
-    """The bytes of the file at ``path``; :class:`CorruptFileError` naming it if unreadable."""
+    """The bytes of the file at ``path``; :class:`CorruptFileError` naming it if unreadable,
+    :class:`~apekit.errors.LimitExceededError` if it is larger than
+    :data:`~apekit.data.bounds.MAX_FILE_BYTES` or cannot be held in memory."""
+    from apekit.data.bounds import MAX_FILE_BYTES
+
     try:
+        size = Path(path).stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise LimitExceededError(f"the file is {size} bytes, more than the {MAX_FILE_BYTES} a scenario file "
+                                     "may have (apekit.data.bounds.MAX_FILE_BYTES)", file=str(path))
         return Path(path).read_bytes()
+    except MemoryError as err:
+        raise LimitExceededError(f"the file ({size} bytes) cannot be held in memory", file=str(path)) from err
     except (OSError, ValueError) as err:  # ValueError: a NUL byte in the path
+        if isinstance(err, DataError):
+            raise
         reason = f"{type(err).__name__}: {getattr(err, 'strerror', None) or err}"
         raise CorruptFileError(f"cannot open ({reason})", file=str(path)) from err
 

@@ -308,3 +308,30 @@ def test_huge_declared_lengths_are_typed(opcode, length):
     t0 = time.perf_counter()
     _corrupt(_pickle(opcode + struct.pack("<Q", length) + b"abc"))
     assert time.perf_counter() - t0 < 5
+
+
+def test_oversized_or_unholdable_files_are_refused_naming_them(tmp_path, monkeypatch):
+    """Issue 9's last fuzz failure: a 1000x1000-repeated array made a pickle too big to read
+    (MemoryError in read_file_bytes). Files over MAX_FILE_BYTES are refused before reading; a
+    MemoryError while reading is typed too."""
+    from pathlib import Path
+
+    from apekit.data import bounds
+    from apekit.data.safe_pickle import read_file_bytes
+    from apekit.errors import LimitExceededError
+
+    path = tmp_path / "sd_big.pkl"
+    path.write_bytes(b"\x80\x04" + b"\x00" * 4096)
+    monkeypatch.setattr(bounds, "MAX_FILE_BYTES", 1024)
+    with pytest.raises(LimitExceededError, match="MAX_FILE_BYTES") as exc:
+        read_file_bytes(path)
+    assert exc.value.file == str(path)
+    monkeypatch.setattr(bounds, "MAX_FILE_BYTES", 1 << 30)
+
+    def no_memory(self):
+        raise MemoryError
+
+    monkeypatch.setattr(Path, "read_bytes", no_memory)
+    with pytest.raises(LimitExceededError, match="cannot be held in memory") as exc:
+        read_file_bytes(path)
+    assert exc.value.file == str(path)
