@@ -254,3 +254,42 @@ def test_propose_returns_the_primary_deep_prediction_and_predict_has_no_graph():
     assert torch.allclose(deep_pred.trajectories, cands.trajectories[:, 0, : deep_pred.num_modes])
     out = ape.predict(batch)
     assert not out.prediction.trajectories.requires_grad and not out.scores.requires_grad
+
+
+def test_bradley_terry_loss_against_a_hand_computation():
+    import math
+
+    scores = torch.tensor([[0.5, -0.5, 0.0], [1.0, 2.0, 0.0]], requires_grad=True)
+    ade = torch.tensor([[1.0, 3.0, 2.0], [4.0, 1.0, 1.5]])
+    # pairs (chosen better): row 0: 0>1, 0>2, 2>1; row 1: 1>0, 1>2, 2>0
+    pairs = [(0, 0, 1), (0, 0, 2), (0, 2, 1), (1, 1, 0), (1, 1, 2), (1, 2, 0)]
+    per = [math.log1p(math.exp(-(float(scores[b, c]) - float(scores[b, r])))) for b, c, r in pairs]
+    w = [abs(float(ade[b, c]) - float(ade[b, r])) for b, c, r in pairs]
+    assert float(bradley_terry_loss(scores, ade)) == pytest.approx(sum(per) / len(per), rel=1e-5)
+    regret = float(bradley_terry_loss(scores, ade, pair_weighting="regret"))
+    assert regret == pytest.approx(sum(a * b for a, b in zip(w, per)) / sum(w), rel=1e-5)
+    with pytest.raises(ValueError, match="pair_weighting"):
+        bradley_terry_loss(scores, ade, pair_weighting="squared")
+    # no pair to learn from (every candidate tied or NaN): a zero that still backpropagates
+    none = bradley_terry_loss(scores, torch.full((2, 3), float("nan")))
+    assert float(none) == 0.0 and math.isfinite(float(none))
+    none.backward()
+    assert scores.grad is not None and torch.equal(scores.grad, torch.zeros_like(scores))
+
+
+def test_compare_candidates_scores_each_against_the_mean_of_the_others():
+    """With compare_candidates, a candidate's score depends on the others: changing one candidate
+    moves every other candidate's score too; without it, the other scores are unchanged."""
+    torch.manual_seed(0)
+    center = torch.randn(2, 8)
+    traj = torch.randn(2, 3, 6, 12, 2)
+    probs = torch.softmax(torch.randn(2, 3, 6), dim=-1)
+    moved = traj.clone()
+    moved[:, 2] += 5.0
+    for compare, others_move in ((True, True), (False, False)):
+        router = apekit.create_router("learned", embedding_dim=8, future_len=12, num_modes=6, num_experts=3,
+                                      width=16, compare_candidates=compare).eval()
+        with torch.no_grad():
+            a = router.score_from_embedding(center, traj, probs)
+            b = router.score_from_embedding(center, moved, probs)
+        assert (not torch.allclose(a[:, :2], b[:, :2], atol=1e-6)) == others_move
