@@ -142,3 +142,39 @@ def test_geometry_sets_horizon_and_step_and_round_trips(name):
     assert apekit.create_expert(name).get_config()["geometry"] is None
     p = e.predict(random_batch(2, geometry=g))
     assert p.trajectories.shape == (2, 1, 7, 2)
+
+
+def test_constturn_circle_for_a_velocity_not_along_x():
+    """The turn starts along the velocity's direction th0 (here 0.7 rad, not the frame's +x):
+    every point lies on the circle of radius v/w around the centre to the velocity's left."""
+    th0, w, v = 0.7, 0.25, 8.0
+    b = _straight_batch(speed=v, heading=th0)
+    T = 11
+    obj = b["input_dict"]["obj_trajs"]
+    h = th0 + (torch.arange(T) - (T - 1)) * 0.1 * w
+    obj[:, 0, :, C.heading_sin] = torch.sin(h)
+    obj[:, 0, :, C.heading_cos] = torch.cos(h)
+    p = apekit.create_expert("constturn", future_len=60).predict(b)
+    r = v / w
+    centre = torch.tensor([1.0, 2.0]) + r * torch.tensor([-math.sin(th0), math.cos(th0)])
+    dist = (p.trajectories[0, 0] - centre).norm(dim=-1)
+    assert torch.allclose(dist, torch.full_like(dist, r), atol=1e-2)
+    first = p.trajectories[0, 0, 0] - torch.tensor([1.0, 2.0])  # 0.1 s along th0
+    assert torch.allclose(first, v * 0.1 * torch.tensor([math.cos(th0), math.sin(th0)]), atol=2e-2)
+
+
+def test_yaw_rate_reads_only_the_last_window_of_the_history():
+    """A turn early in the history, straight for the last YAW_RATE_WINDOW_STEPS steps: the turn
+    rate that constturn holds is 0, so it predicts what constvel predicts."""
+    from apekit_plugins.constvel import YAW_RATE_WINDOW_STEPS
+
+    b = _straight_batch(speed=10.0)
+    T = 11
+    obj = b["input_dict"]["obj_trajs"]
+    h = torch.zeros(T)
+    h[: T - 1 - YAW_RATE_WINDOW_STEPS] = -0.5  # turned before the window, straight within it
+    obj[:, 0, :, C.heading_sin] = torch.sin(h)
+    obj[:, 0, :, C.heading_cos] = torch.cos(h)
+    turn = apekit.create_expert("constturn", future_len=30).predict(b)
+    straight = apekit.create_expert("constvel", future_len=30).predict(b)
+    assert torch.allclose(turn.trajectories[:, 0], straight.trajectories[:, 0], atol=1e-4)
