@@ -84,7 +84,11 @@ def _sample(session: Path, n: int, seed: int) -> int:
     from cosmic_ray.work_item import WorkerOutcome, WorkResult
 
     with use_db(str(session), WorkDB.Mode.open) as db:
-        ids = sorted(item.job_id for item in db.work_items)
+        # ordered by what each mutant is (job ids are random UUIDs): the same code, seed and n
+        # give the same sample in every run
+        items = sorted(db.work_items, key=lambda item: [(str(m.module_path), m.operator_name, m.occurrence,
+                                                          tuple(m.start_pos)) for m in item.mutations])
+        ids = [item.job_id for item in items]
         if 0 < n < len(ids):
             keep = set(random.Random(seed).sample(ids, n))
             db.set_multiple_results([i for i in ids if i not in keep], WorkResult(worker_outcome=WorkerOutcome.SKIPPED))
