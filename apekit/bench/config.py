@@ -6,7 +6,7 @@ Defaults are the embedded run: the synthetic ``urban`` and ``highway`` domains b
 ``small`` expert variants; 240 scenarios per synthetic domain split 40/5/55 by scenario — 96 to
 train, 12 to validate and calibrate, 132 to test, so every in-distribution test split holds over
 500 samples (other sources: 70/10/20; zero-shot domains are scored on all their samples). With the 3 bootstrap members that is 6 trainings.
-``quick`` shrinks data and epochs (about 1.5 minutes a seed on 2 CPU cores). Sizes are compute
+``quick`` shrinks data and epochs (about 1 minute a seed on 2 CPU cores; the default, about 7). Sizes are compute
 budgets; nothing is tuned on the reported domains (``benchmarks/dev_protocol.py``).
 """
 
