@@ -89,7 +89,7 @@ class BenchConfig:
 
     @staticmethod
     def quick() -> "BenchConfig":
-        """The ``--quick`` sizes (about 2 minutes on 2 cores)."""
+        """The ``--quick`` sizes (about 1 minute a seed on 2 cores)."""
         return BenchConfig(synthetic_scenarios=60, synthetic_fractions=None, epochs=3, bootstrap_members=2,
                            expert_config={"mtr": {"variant": "small", "d_model": 32, "num_decoder_layers": 1},
                                           "wayformer": {"variant": "small"}})
