@@ -47,6 +47,8 @@ class Registry:
         self._entries: Dict[tuple, RegistryEntry] = {}
         self._current_plugin = "<direct>"
         self._current_dist = "<unknown>"
+        #: Messages of the plugins that failed while this registry was loaded.
+        self.load_errors: List[str] = []
 
     def _register(self, kind: str, name: str, factory: Callable[..., Any], description: str) -> None:
         if not isinstance(name, str) or not name:
@@ -84,7 +86,6 @@ class Registry:
 
 _lock = threading.Lock()
 _registry: Optional[Registry] = None
-_errors: List[str] = []
 
 
 def _entry_points() -> List[metadata.EntryPoint]:
@@ -140,7 +141,7 @@ def load_registry(*, entry_points: Optional[List[metadata.EntryPoint]] = None) -
                       "so its entry points are registered")
     for msg in errors:
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
-    _errors[:] = errors
+    registry.load_errors = errors
     return registry
 
 
@@ -161,9 +162,9 @@ def reset_registry() -> None:
 
 
 def plugin_errors() -> List[str]:
-    """Messages of the plugins that failed to load in the last load."""
-    get_registry()
-    return list(_errors)
+    """Messages of the plugins that failed to load into the process-wide registry (a registry
+    loaded with other entry points, e.g. by a test, keeps its own in ``load_errors``)."""
+    return list(get_registry().load_errors)
 
 
 def _list(kind: str, pattern: Optional[str]) -> List[str]:

@@ -85,9 +85,12 @@ def test_fake_distribution_discovery_and_routers():
 def test_broken_plugin_is_reported_by_name_and_does_not_break_others():
     eps = [FakeEntryPoint("broken", error=ImportError("no module named shiny"), dist="shiny-plugin"),
            FakeEntryPoint("good", _plugin(("g1",)))]
+    before = apekit.plugin_errors()
     with pytest.warns(RuntimeWarning, match="broken.*shiny-plugin.*no module named shiny"):
         r = reg.load_registry(entry_points=eps)
     assert [e.name for e in r.entries("expert")] == ["g1"]
+    assert len(r.load_errors) == 1 and "shiny-plugin" in r.load_errors[0]  # this registry's own
+    assert apekit.plugin_errors() == before  # the process-wide registry's errors are untouched
 
 
 def test_plugin_errors_reports_a_broken_entry_point(monkeypatch):

@@ -282,6 +282,8 @@ def test_create_bootstrap_members_seeds_differ_and_are_reproducible():
         create_bootstrap_members("mtr", n=2, seeds=(1, 1), **TINY_MTR)
     with pytest.raises(ValueError, match="at least 2"):
         BootstrapRouter(members[:1])
+    with pytest.raises(ValueError, match="at least 2 members, got n=1"):
+        create_bootstrap_members("mtr", n=1, **TINY_MTR)
 
 
 def test_plugins_register_their_routers():
