@@ -27,6 +27,7 @@ import numpy as np
 
 from apekit.bench.config import BenchConfig
 from apekit.bench.runner import run_bench
+from apekit.routing.novelty import needs_bootstrap
 
 DEV_TARGETS = ("urban_lht", "arterial", "stopgo", "junction", "noisy")
 VARIANTS: Dict[str, Dict[str, Any]] = {
@@ -80,7 +81,7 @@ def main() -> None:
             tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS]
             support = [s for s in args.support.split(",") if s]
             cfg = base.replace(train=f"synthetic:urban?n={base.synthetic_scenarios}&seed={seed}", test=tests,
-                               routers=["learned"] + (["bootstrap"] if any("bs" in e.split("+") for e in support) else []), support=support,
+                               routers=["learned"] + (["bootstrap"] if needs_bootstrap(support) else []), support=support,
                                seed=seed, **VARIANTS[name])
             if args.quantile is not None:
                 cfg = cfg.replace(support_quantile=args.quantile)

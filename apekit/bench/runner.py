@@ -29,7 +29,7 @@ from apekit.data.dataset import SampleDataset
 from apekit.data.geometry import BatchGeometry
 from apekit.routing.ensemble import APE
 from apekit.routing.mixing import mix_candidates
-from apekit.routing.novelty import support_aware
+from apekit.routing.novelty import needs_bootstrap, support_aware
 from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
@@ -174,7 +174,7 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
         train_ape(ape, source, cfg, seed=seed, desc=f"train {deep_name}+router on {source.name}", progress=progress,
                   out_dir=train_dir)
         bootstrap = (_bootstrap_router(deep, deep_name, rules, source, builder, cfg, seed, progress)
-                     if "bootstrap" in cfg.routers or _needs_bootstrap(cfg.support) else None)
+                     if "bootstrap" in cfg.routers or needs_bootstrap(cfg.support) else None)
         routers = build_routers(ape, source, cfg, bootstrap)
         result.apes[deep_name] = ape
         for test in tests:
@@ -185,11 +185,6 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
     if len(deep_names) > 1 and "learned" in cfg.routers:
         _run_all_deep(source, tests, deep_names, rule_names, builder, cfg, result, progress)
     return result
-
-
-def _needs_bootstrap(support: Sequence[str]) -> bool:
-    """Whether a support entry uses the bootstrap members' disagreement (``bs``)."""
-    return any("bs" in str(entry).split("+") for entry in support)
 
 
 def _scored_split(domain: Domain, source: Domain) -> SampleDataset:

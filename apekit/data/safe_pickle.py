@@ -533,11 +533,11 @@ def read_file_bytes(path: PathLike) -> bytes:
             raise LimitExceededError(f"the file is {size} bytes, more than the {MAX_FILE_BYTES} a scenario file "
                                      "may have (apekit.data.bounds.MAX_FILE_BYTES)", file=str(path))
         return Path(path).read_bytes()
+    except DataError:  # the size bound above (a DataError is a ValueError)
+        raise
     except MemoryError as err:
         raise LimitExceededError(f"the file ({size} bytes) cannot be held in memory", file=str(path)) from err
     except (OSError, ValueError) as err:  # ValueError: a NUL byte in the path
-        if isinstance(err, DataError):
-            raise
         reason = f"{type(err).__name__}: {getattr(err, 'strerror', None) or err}"
         raise CorruptFileError(f"cannot open ({reason})", file=str(path)) from err
 

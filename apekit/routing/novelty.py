@@ -330,6 +330,11 @@ def make_novelties(spec: str, bootstrap_router=None, expert=None) -> List[Novelt
     return [make_novelty(n, bootstrap_router, expert) for n in names]
 
 
+def needs_bootstrap(support: Iterable[str]) -> bool:
+    """Whether any support entry uses the bootstrap members' disagreement (``bs``)."""
+    return any("bs" in str(entry).split("+") for entry in support)
+
+
 def make_novelty(name: str, bootstrap_router=None, expert=None) -> NoveltyScore:
     """A fresh :class:`NoveltyScore` by name; ``"bs"`` needs the fitted bootstrap router,
     ``"cons"`` the deep expert."""

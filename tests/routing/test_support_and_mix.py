@@ -156,6 +156,9 @@ def test_joined_support_falls_back_when_any_score_is_outside():
     with pytest.raises(ValueError, match="unknown novelty"):
         make_novelties("kin+nope")
     assert [n.name for n in make_novelties("kin+net")] == ["kin", "net"]
+    from apekit.routing.novelty import needs_bootstrap
+
+    assert needs_bootstrap(["kin", "cons+bs"]) and not needs_bootstrap(["kin", "cons", "bsx"])
 
 
 def _loop_history(batch):
