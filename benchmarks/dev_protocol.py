@@ -4,7 +4,9 @@ Designs and defaults are chosen here, on development shifts only — never on th
 ``urban`` ↔ ``highway`` table or real data: train on ``synthetic:urban`` (scenario seeds 100+,
 disjoint from the reported runs' seeds 0-2), test in distribution on its held-out split and
 zero-shot on ``urban_lht``, ``arterial``, ``stopgo``, ``junction`` and ``noisy``
-(``docs/synthetic.md``). Each variant runs through ``apekit bench`` (the same training path a
+(``docs/synthetic.md``); with ``--train arterial`` the source is the fast ``arterial`` domain
+and the targets are the other (slower, urban-like) development domains — "trained fast, tested
+slow", the shape of the reported highway → urban direction. Each variant runs through ``apekit bench`` (the same training path a
 user gets) at the default bench sizes (``--sizes quick``: the ``--quick`` ones) over ``--seeds``.
 The sizes matter: at the ``--quick`` sizes the training split holds too few endpoints for MTR's
 k-means intention points (fewer than 5 per point), so MTR keeps its default fan there and is
@@ -14,6 +16,7 @@ the oracle, and a summary: mean regret of each APE row against the best single e
 its worst regret over every test set and seed.
 
     python benchmarks/dev_protocol.py --seeds 100,101 --out dev-protocol.json
+    python benchmarks/dev_protocol.py --train arterial --support cons,dcons --out dev-arterial.json
 """
 
 from __future__ import annotations
@@ -30,6 +33,10 @@ from apekit.bench.runner import run_bench
 from apekit.routing.novelty import needs_bootstrap
 
 DEV_TARGETS = ("urban_lht", "arterial", "stopgo", "junction", "noisy")
+#: Training domains of the protocol: ``urban`` (the reported source) and ``arterial`` (a fast
+#: source, so that "trained fast, tested slow" — the shape of the reported highway → urban
+#: direction — is developed on without touching it).
+DEV_SOURCES = ("urban", "arterial")
 VARIANTS: Dict[str, Dict[str, Any]] = {
     "paper (uniform pairs, 1 update/step)": {"router_config": {"pair_weighting": "uniform"},
                                              "training": {"router_updates_per_step": 1}},
@@ -62,6 +69,8 @@ def summarise(result) -> List[Dict[str, Any]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", default="100,101")
+    ap.add_argument("--train", choices=DEV_SOURCES, default="urban",
+                    help="training domain; the zero-shot targets are the development domains other than it")
     ap.add_argument("--scenarios", type=int, default=40, help="scenarios per zero-shot development domain")
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS))
     ap.add_argument("--support", default="knn,kin", help="novelty scores of the support-aware rows")
@@ -78,9 +87,9 @@ def main() -> None:
         t0 = time.perf_counter()
         for seed in seeds:
             base = BenchConfig.quick() if args.sizes == "quick" else BenchConfig()
-            tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS]
+            tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS if t != args.train]
             support = [s for s in args.support.split(",") if s]
-            cfg = base.replace(train=f"synthetic:urban?n={base.synthetic_scenarios}&seed={seed}", test=tests,
+            cfg = base.replace(train=f"synthetic:{args.train}?n={base.synthetic_scenarios}&seed={seed}", test=tests,
                                routers=["learned"] + (["bootstrap"] if needs_bootstrap(support) else []), support=support,
                                seed=seed, **VARIANTS[name])
             if args.quantile is not None:

@@ -13,8 +13,9 @@ wherever the score exceeds it. Families:
   deviations (single model, model-free);
 - :class:`EnsembleDisagreement`: the bootstrapped-variance statistic of N seeded deep experts;
 - :class:`ForecastConsistency`: how far the deep expert's own forecast departs from the motion it
-  was shown — the speed its modes imply over the first second against the centre agent's
-  noise-robust net history speed (single model, output space).
+  was shown — the speed (``cons``) or velocity vector (``dcons``) its modes imply over the first
+  second against the centre agent's noise-robust net history motion (single model, output
+  space).
 
 A support entry may join families with ``+`` (``"cons+bs"``): the sample is outside the support
 when *any* of them exceeds its own calibrated threshold.
@@ -110,11 +111,9 @@ def history_kinematics(batch: Batch) -> torch.Tensor:
     return torch.stack([current, speed.amax(dim=1), mean_acc, yaw, step.sum(1)], dim=1)
 
 
-def net_kinematics(batch: Batch) -> torch.Tensor:
-    """``[B, 2]`` of the centre agent's history, robust to position noise: net speed (m/s,
-    displacement between its first and last valid history positions over the time between
-    them) and net turn rate (rad/s, the angle between the first and the second half of that
-    displacement, over the same time; 0 below 1 m of travel)."""
+def _net_history(batch: Batch):
+    """The centre agent's first, middle and last valid history positions (``[B, 2]`` each,
+    centre frame, metres) and the time between the first and the last (``[B]``, seconds)."""
     from apekit.data.layout import AgentColumns, dt_s
 
     d = batch["input_dict"]
@@ -129,8 +128,24 @@ def net_kinematics(batch: Batch) -> torch.Tensor:
     first = torch.where(valid, steps, T).amin(dim=1).clamp(max=T - 1)
     last = torch.where(valid, steps, -1).amax(dim=1).clamp(min=0)
     mid = torch.where(valid & (steps[None] <= (first + last)[:, None] // 2), steps, -1).amax(dim=1).clamp(min=0)
-    p0, pm, p1 = xy[ar, first], xy[ar, mid], xy[ar, last]
     elapsed = ((last - first).clamp(min=1) * dt_s(batch).to(obj.device)).float()
+    return xy[ar, first], xy[ar, mid], xy[ar, last], elapsed
+
+
+def net_velocity(batch: Batch) -> torch.Tensor:
+    """``[B, 2]`` (m/s, centre frame): the centre agent's net history velocity, its displacement
+    between its first and last valid history positions over the time between them (robust to
+    position noise)."""
+    p0, _, p1, elapsed = _net_history(batch)
+    return (p1 - p0).float() / elapsed[:, None]
+
+
+def net_kinematics(batch: Batch) -> torch.Tensor:
+    """``[B, 2]`` of the centre agent's history, robust to position noise: net speed (m/s,
+    displacement between its first and last valid history positions over the time between
+    them) and net turn rate (rad/s, the angle between the first and the second half of that
+    displacement, over the same time; 0 below 1 m of travel)."""
+    p0, pm, p1, elapsed = _net_history(batch)
     net = (p1 - p0).norm(dim=-1)
     a, b = pm - p0, p1 - pm
     turn = torch.atan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], (a * b).sum(-1)).abs()
@@ -182,24 +197,28 @@ class EnsembleDisagreement(NoveltyScore):
 
 
 class ForecastConsistency(NoveltyScore):
-    """``max_h min_k |v_k(h) − v| / (v + 1 m/s)`` (dimensionless): ``v_k(h)`` is the mean speed
-    mode k of the deep expert's forecast implies over its first ``h`` seconds (distance from the
-    centre agent's current position, centre frame, over ``h``), for each ``h`` of
-    ``horizons_s`` (capped at the forecast's horizon); ``v`` is the agent's net history speed
-    (:func:`net_kinematics`, robust to position noise). A model asked about motion it never saw
-    (a highway for an urban model) forecasts speeds it knows, not the one it is shown, so no mode
-    continues the observed motion; in distribution some mode nearly always does. Needs no
-    reference set: only the calibrated threshold."""
+    """``max_h min_k |v_k(h) − v| / (|v| + 1 m/s)`` (dimensionless): ``v_k(h)`` is the mean
+    velocity mode k of the deep expert's forecast implies over its first ``h`` seconds
+    (displacement from the centre agent's current position, centre frame, over ``h``), for each
+    ``h`` of ``horizons_s`` (capped at the forecast's horizon); ``v`` is the agent's net history
+    velocity (:func:`net_velocity`, robust to position noise). With ``direction=False``
+    (``cons``) only speeds are compared, ``| |v_k| − |v| |``; with ``direction=True``
+    (``dcons``) the velocity vectors, so a mode at the observed speed but heading elsewhere
+    does not count as continuing the motion (the vector gap is never below the speed gap).
+    A model asked about motion it never saw (a highway for an urban model) forecasts motion it
+    knows, not the one it is shown, so no mode continues the observed motion; in distribution
+    some mode nearly always does. Needs no reference set: only the calibrated threshold."""
 
     name = "cons"
 
-    def __init__(self, expert, horizons_s=(1.0,), name: str = "cons") -> None:
+    def __init__(self, expert, horizons_s=(1.0,), name: Optional[str] = None, *, direction: bool = False) -> None:
         horizons = tuple(float(h) for h in (horizons_s if isinstance(horizons_s, (tuple, list)) else (horizons_s,)))
         if not horizons or not all(h > 0.0 for h in horizons):
             raise ValueError(f"horizons_s must be > 0 seconds, got {horizons_s!r}")
         self.expert = expert
         self.horizons_s = horizons
-        self.name = name
+        self.direction = bool(direction)
+        self.name = name or ("dcons" if self.direction else "cons")
 
     @torch.no_grad()
     def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
@@ -210,13 +229,17 @@ class ForecastConsistency(NoveltyScore):
         traj = self.expert.decode(features, batch).trajectories.detach().float()  # [B, K, F, 2]
         dt = dt_s(batch).to(traj.device).float()  # [B]
         ar = torch.arange(traj.shape[0], device=traj.device)
-        observed = net_kinematics(batch)[:, 0].to(traj.device).float()[:, None]  # [B, 1] m/s
+        velocity = net_velocity(batch).to(traj.device).float()  # [B, 2] m/s
+        speed = velocity.norm(dim=-1)[:, None]  # [B, 1] m/s
         worst = torch.zeros(traj.shape[0], device=traj.device)
         for h in self.horizons_s:
             steps = torch.clamp(torch.round(h / dt).long(), 1, traj.shape[2])  # [B]
-            implied = traj[ar, :, steps - 1].norm(dim=-1) / (steps * dt)[:, None]  # [B, K] m/s
-            gap = ((implied - observed).abs() / (observed + 1.0)).amin(dim=1)
-            worst = torch.maximum(worst, gap)
+            implied = traj[ar, :, steps - 1] / (steps * dt)[:, None, None]  # [B, K, 2] m/s
+            if self.direction:
+                gap = (implied - velocity[:, None]).norm(dim=-1)  # [B, K]
+            else:
+                gap = (implied.norm(dim=-1) - speed).abs()
+            worst = torch.maximum(worst, (gap / (speed + 1.0)).amin(dim=1))
         return worst.cpu()
 
 
@@ -318,7 +341,7 @@ def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootst
 
 
 #: The novelty families by name (``make_novelty``).
-NOVELTY_SCORES = ("knn", "kin", "net", "bs", "cons")
+NOVELTY_SCORES = ("knn", "kin", "net", "bs", "cons", "dcons")
 
 
 def make_novelties(spec: str, bootstrap_router=None, expert=None) -> List[NoveltyScore]:
@@ -337,11 +360,11 @@ def needs_bootstrap(support: Iterable[str]) -> bool:
 
 def make_novelty(name: str, bootstrap_router=None, expert=None) -> NoveltyScore:
     """A fresh :class:`NoveltyScore` by name; ``"bs"`` needs the fitted bootstrap router,
-    ``"cons"`` the deep expert."""
-    if name == "cons":
+    ``"cons"``/``"dcons"`` the deep expert."""
+    if name in ("cons", "dcons"):
         if expert is None:
-            raise ValueError("novelty 'cons' needs the deep expert (its own forecast is scored)")
-        return ForecastConsistency(expert)
+            raise ValueError(f"novelty {name!r} needs the deep expert (its own forecast is scored)")
+        return ForecastConsistency(expert, direction=name == "dcons")
     if name == "knn":
         return EmbeddingKNN()
     if name == "kin":

@@ -134,6 +134,38 @@ def test_forecast_consistency_flags_forecasts_that_ignore_the_observed_speed():
         ForecastConsistency(_ForecastAt(observed)).score(None, batch)
 
 
+class _ForecastAlong(_ForecastAt):
+    """A stand-in deep expert whose modes all move at constant ``velocity`` ([B, 2] m/s)."""
+
+    def __init__(self, velocity, **kw):
+        super().__init__(velocity.norm(dim=-1), **kw)
+        self.velocity = velocity
+
+    def decode(self, features, batch):
+        p = super().decode(features, batch)
+        t = torch.arange(1, self.F + 1, dtype=torch.float32) * self.dt
+        p.trajectories[...] = self.velocity[:, None, None, :] * t[None, None, :, None]
+        return p
+
+
+def test_direction_aware_consistency_flags_the_right_speed_in_the_wrong_direction():
+    from apekit.routing.novelty import ForecastConsistency, make_novelty, net_kinematics, net_velocity
+
+    batch = random_batch(16, past_len=11, future_len=20, seed=2)
+    v = net_velocity(batch)
+    assert torch.allclose(v.norm(dim=-1), net_kinematics(batch)[:, 0], atol=1e-5)
+    feats = SceneFeatures(center=torch.zeros(16, 4))
+    dcons = make_novelty("dcons", expert=_ForecastAlong(v))
+    assert dcons.name == "dcons" and dcons.direction
+    assert dcons.score(feats, batch).max() < 1e-3  # continues the observed velocity
+    turned = torch.stack([-v[:, 1], v[:, 0]], dim=1)  # same speed, 90 degrees off
+    speed_only = ForecastConsistency(_ForecastAlong(turned)).score(feats, batch)
+    vector = ForecastConsistency(_ForecastAlong(turned), direction=True).score(feats, batch)
+    speed = v.norm(dim=-1)
+    assert speed_only.max() < 1e-3  # `cons` sees nothing wrong
+    assert torch.allclose(vector, 2 ** 0.5 * speed / (speed + 1.0), atol=1e-4)
+
+
 class _Fixed:
     def __init__(self, name, values):
         self.name, self.values = name, values
