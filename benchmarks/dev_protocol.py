@@ -46,6 +46,9 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
                                       "training": {"router_updates_per_step": 8}},
     "regret pairs, 8 updates/step": {"router_config": {"pair_weighting": "regret"},
                                      "training": {"router_updates_per_step": 8}},
+    "paper, router selected on val regret": {"router_config": {"pair_weighting": "uniform"},
+                                             "training": {"router_updates_per_step": 1,
+                                                          "router_selection": "val_regret"}},
 }
 
 

@@ -85,14 +85,19 @@ def _progress(it, total, desc, enabled=True):
     return tqdm(it, total=total, desc=desc, leave=False, unit="batch")
 
 
-def domain_name(source: str) -> str:
+def domain_name(source) -> str:
+    """A short name of a source (``urban`` for ``synthetic:urban?n=8``, the last path part
+    otherwise); several sources (a list) are joined with ``+``."""
+    if not isinstance(source, str):
+        return "+".join(domain_name(s) for s in source)
     if source.startswith("synthetic:"):
         return source.split(":", 1)[1].split("?", 1)[0]
     return source.rstrip("/").split("/")[-1]
 
 
-def split_domain(source: str, builder: BuilderConfig, cfg: BenchConfig, *, progress: bool = True) -> Domain:
-    """Build (or open from cache) a source's samples and split them by scenario."""
+def split_domain(source, builder: BuilderConfig, cfg: BenchConfig, *, progress: bool = True) -> Domain:
+    """Build (or open from cache) a source's samples (one source string, or a list read as one
+    data set) and split them by scenario."""
     store = load_or_build(source, builder, workers=cfg.workers, progress=progress)
     if len(store) == 0:
         raise ValueError(f"source {source} yields no sample with builder preset {cfg.builder_preset}")
@@ -116,9 +121,38 @@ def _expert_kwargs(name: str, builder: BuilderConfig, cfg: BenchConfig) -> Dict[
     return {"geometry": BatchGeometry.from_builder(builder), **cfg.expert_config.get(name, {})}
 
 
-def _make_expert(name: str, builder: BuilderConfig, cfg: BenchConfig, seed: int):
+def make_expert(name: str, builder: BuilderConfig, cfg: BenchConfig, seed: int):
+    """A registered expert with the builder's geometry and ``cfg.expert_config[name]``,
+    initialised after ``torch.manual_seed(seed)``."""
     torch.manual_seed(seed)
     return create_expert(name, **_expert_kwargs(name, builder, cfg))
+
+
+_make_expert = make_expert  # the name benchmarks/ scripts import
+
+
+def split_experts(names: Sequence[str], builder: BuilderConfig, cfg: BenchConfig) -> Tuple[List[str], List[str]]:
+    """``(deep, rule)`` expert names, each in the given order."""
+    deep = [n for n in names if isinstance(make_expert(n, builder, cfg, 0), DeepExpert)]
+    return deep, [n for n in names if n not in deep]
+
+
+def make_ape(deep_names: Sequence[str], rule_names: Sequence[str], builder: BuilderConfig, cfg: BenchConfig,
+             seed: int, *, router: str = "learned") -> APE:
+    """The ensemble ``apekit bench`` and ``apekit train`` train: deep expert i initialised with
+    ``seed + i``, the rule experts with ``seed``, then the router (``learned``: on the first deep
+    expert's encoder over all candidates, ``cfg.router_config`` added; any other registered
+    router from ``cfg.router_config`` alone)."""
+    deeps = [make_expert(n, builder, cfg, seed + i) for i, n in enumerate(deep_names)]
+    rules = [make_expert(r, builder, cfg, seed) for r in rule_names]
+    if router == "learned":
+        if not deeps:
+            raise ValueError("the learned router needs a deep expert (its encoder's features)")
+        made = create_router("learned", embedding_dim=deeps[0].embedding_dim, future_len=builder.future_len,
+                             num_modes=max(cfg.k, 1), num_experts=len(deeps) + len(rules), **cfg.router_config)
+    else:
+        made = create_router(router, **cfg.router_config)
+    return APE(deeps + rules, made)
 
 
 def _batches(ds: SampleDataset, batch_size: int, *, shuffle: bool = False, seed: int = 0):
@@ -126,10 +160,13 @@ def _batches(ds: SampleDataset, batch_size: int, *, shuffle: bool = False, seed:
 
 
 def train_ape(ape: APE, domain: Domain, cfg: BenchConfig, *, seed: int, desc: str, progress: bool = True,
-              out_dir: Optional[Path] = None) -> List[Dict[str, float]]:
+              out_dir: Optional[Path] = None, validate: bool = False, **fit_options: Any) -> List[Dict[str, float]]:
     """Algorithm 1 for ``cfg.epochs`` epochs on the domain's training split, through
     :func:`apekit.training.fit_ape` (Lightning) with ``cfg.training`` seeded by ``seed``: the
     same training a user runs. Checkpoints go to ``out_dir`` (a temporary directory if None).
+    ``validate``: validate on the domain's validation split after every epoch (also done when
+    the router is selected on it). ``fit_options`` override the bench's ``fit_ape`` keywords
+    (``resume``, ``devices``, ``logger``, ...: ``apekit train`` sets them).
     Returns the per-epoch training history."""
     from apekit.training import fit_ape
 
@@ -139,9 +176,13 @@ def train_ape(ape: APE, domain: Domain, cfg: BenchConfig, *, seed: int, desc: st
         target = Path(out_dir) if out_dir is not None else Path(tmp)
         if progress:
             print(desc, flush=True)
-        module = fit_ape(ape, domain.train, None, config=config, max_epochs=cfg.epochs, batch_size=cfg.batch_size,
-                         out_dir=target, resume=False, enable_progress_bar=progress, logger=out_dir is not None,
-                         save_epoch_files=False, accelerator=cfg.accelerator, trainer_kwargs=limit)
+        # validation each epoch (it costs a pass) when asked or when the router is selected on it
+        val = domain.val if (validate or config.router_selection != "last") and len(domain.val) else None
+        options: Dict[str, Any] = dict(resume=False, enable_progress_bar=progress, logger=out_dir is not None,
+                                       save_epoch_files=False, accelerator=cfg.accelerator, trainer_kwargs=limit)
+        options.update(fit_options)
+        module = fit_ape(ape, domain.train, val, config=config, max_epochs=cfg.epochs, batch_size=cfg.batch_size,
+                         out_dir=target, **options)
     ape.eval()
     return module.history
 
@@ -157,19 +198,15 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
                   *, progress: bool = True, out_dir: Optional[Path] = None) -> DirectionResult:
     """Train on ``source``; evaluate on its test split (in distribution) and on *all* samples of
     every other domain (zero-shot)."""
-    deep_names = [n for n in cfg.experts if isinstance(_make_expert(n, builder, cfg, 0), DeepExpert)]
-    rule_names = [n for n in cfg.experts if n not in deep_names]
+    deep_names, rule_names = split_experts(cfg.experts, builder, cfg)
     if not deep_names or not rule_names:
         raise ValueError(f"bench needs at least one deep and one rule expert, got {list(cfg.experts)}")
     tests = [source] + [t for t in targets if t.name != source.name]
-    result = DirectionResult(source.name, [], [], test_sets={t.name: _scored_split(t, source) for t in tests})
+    result = DirectionResult(source.name, [], [], test_sets={t.name: scored_split(t, source.name) for t in tests})
     for d_i, deep_name in enumerate(deep_names):
         seed = cfg.seed + 101 * d_i
-        deep = _make_expert(deep_name, builder, cfg, seed)
-        rules = [_make_expert(r, builder, cfg, seed) for r in rule_names]
-        router = create_router("learned", embedding_dim=deep.embedding_dim, future_len=builder.future_len,
-                               num_modes=max(cfg.k, 1), num_experts=1 + len(rules), **cfg.router_config)
-        ape = APE([deep] + rules, router)
+        ape = make_ape([deep_name], rule_names, builder, cfg, seed)
+        deep, rules = ape.deep_experts[0], list(ape.rule_experts)
         train_dir = None if out_dir is None else Path(out_dir) / f"train-{deep_name}-{source.name}"
         train_ape(ape, source, cfg, seed=seed, desc=f"train {deep_name}+router on {source.name}", progress=progress,
                   out_dir=train_dir)
@@ -177,19 +214,29 @@ def run_direction(source: Domain, targets: Sequence[Domain], builder: BuilderCon
                      if "bootstrap" in cfg.routers or needs_bootstrap(cfg.support) else None)
         routers = build_routers(ape, source, cfg, bootstrap)
         result.apes[deep_name] = ape
-        for test in tests:
-            data = collect(ape, _batches(result.test_sets[test.name], 64), routers=routers)
-            result.collected[(deep_name, test.name)] = data
-            _add_rows(result, data, deep_name, rule_names, test.name, source.name, cfg, list(routers),
-                      with_rules=d_i == 0)
+        evaluate_tests(result, ape, deep_name, rule_names, routers, cfg, with_rules=d_i == 0)
     if len(deep_names) > 1 and "learned" in cfg.routers:
         _run_all_deep(source, tests, deep_names, rule_names, builder, cfg, result, progress)
     return result
 
 
-def _scored_split(domain: Domain, source: Domain) -> SampleDataset:
-    """The source's held-out test split; every sample of a zero-shot domain."""
-    return domain.test if domain.name == source.name else domain.all
+def scored_split(domain: Domain, source_name: str) -> SampleDataset:
+    """What is scored of a domain: the held-out test split of the training source (named
+    ``source_name``); every sample of a zero-shot domain."""
+    return domain.test if domain.name == source_name else domain.all
+
+
+def evaluate_tests(result: DirectionResult, ape: APE, deep_name: str, rule_names: Sequence[str],
+                   routers: Dict[str, Any], cfg: BenchConfig, *, with_rules: bool = True,
+                   batch_size: int = 64) -> None:
+    """Score ``ape`` and ``routers`` on every set of ``result.test_sets`` (one :func:`collect`
+    pass each) and add the table rows and routing diagnostics to ``result``: what ``apekit
+    bench`` and ``apekit eval`` print. ``rule_names``: the experts reported beside the deep one."""
+    for name, dataset in result.test_sets.items():
+        data = collect(ape, _batches(dataset, batch_size), routers=routers)
+        result.collected[(deep_name, name)] = data
+        _add_rows(result, data, deep_name, rule_names, name, result.source, cfg, list(routers),
+                  with_rules=with_rules)
 
 
 def build_routers(ape: APE, source: Domain, cfg: BenchConfig, bootstrap) -> Dict[str, Any]:
@@ -247,11 +294,8 @@ def _run_all_deep(source: Domain, tests, deep_names, rule_names, builder, cfg: B
     """APE over all deep experts + the rule experts: every deep expert trained jointly (their
     losses summed) with one learned router over all candidates on the first one's encoder."""
     seed = cfg.seed + 997
-    deeps = [_make_expert(n, builder, cfg, seed + i) for i, n in enumerate(deep_names)]
-    rules = [_make_expert(r, builder, cfg, seed) for r in rule_names]
-    router = create_router("learned", embedding_dim=deeps[0].embedding_dim, future_len=builder.future_len,
-                           num_modes=max(cfg.k, 1), num_experts=len(deeps) + len(rules), **cfg.router_config)
-    ape = APE(deeps + rules, router)
+    ape = make_ape(deep_names, rule_names, builder, cfg, seed)
+    router = ape.router
     train_ape(ape, source, cfg, seed=seed, desc=f"train {'+'.join(deep_names)}+router on {source.name}",
               progress=progress)
     result.apes["all"] = ape
@@ -278,7 +322,7 @@ def _bootstrap_router(deep, deep_name, rules, source: Domain, builder, cfg: Benc
     """N deep experts (the trained one plus N-1 more seeds) and a calibrated threshold."""
     members = [deep]
     for m in range(1, cfg.bootstrap_members):
-        member = _make_expert(deep_name, builder, cfg, seed + m)
+        member = make_expert(deep_name, builder, cfg, seed + m)
         ape_m = APE([member] + rules, create_router("oracle"))
         train_ape(ape_m, source, cfg, seed=seed + m, desc=f"train {deep_name} member {m + 1} on {source.name}",
                   progress=progress)

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from typing import Any, Dict, Optional
 
 BUFFER_POLICIES = ("reservoir", "fifo")
+#: ``TrainingConfig.router_selection`` values (:mod:`apekit.training.router_selection`).
+ROUTER_SELECTIONS = ("last", "val_regret")
 
 
 @dataclass
@@ -33,6 +35,10 @@ class TrainingConfig:
         buffer_capacity: footprint buffer size (samples).
         buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
         grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
+        router_selection: ``"last"`` keeps the router of the last step; ``"val_regret"``
+            restores, at the end of training, the router snapshot (one per validation epoch)
+            with the lowest source-validation regret beside the final deep experts
+            (:mod:`apekit.training.router_selection`; needs a validation set).
         seed: seeds the per-step RNG, the buffer's generator and the sampler.
     """
 
@@ -46,6 +52,7 @@ class TrainingConfig:
     buffer_capacity: int = 10000
     buffer_policy: str = "reservoir"
     grad_clip: Optional[float] = None
+    router_selection: str = "last"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -61,6 +68,9 @@ class TrainingConfig:
         if self.buffer_policy not in BUFFER_POLICIES:
             raise ValueError(f"TrainingConfig.buffer_policy must be one of {BUFFER_POLICIES}, "
                              f"not {self.buffer_policy!r}")
+        if self.router_selection not in ROUTER_SELECTIONS:
+            raise ValueError(f"TrainingConfig.router_selection must be one of {ROUTER_SELECTIONS}, "
+                             f"not {self.router_selection!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"TrainingConfig.grad_clip must be > 0 or None, got {self.grad_clip!r}")
 

@@ -28,6 +28,7 @@ from apekit.routing.persistence import TRAINING_FORMAT as CHECKPOINT_FORMAT
 from apekit.routing.persistence import ape_from_spec, ape_spec, plain
 from apekit.routing.ranking import candidate_min_ade, candidate_min_fde, ground_truth, oracle_choice
 from apekit.seeding import SEED_STEP, mix_seed
+from apekit.training.router_selection import RouterSnapshots
 from apekit.typing import Batch
 
 
@@ -126,6 +127,8 @@ class APELightningModule(pl.LightningModule):
         self._train_sums = torch.zeros(len(self._train_keys), dtype=torch.float64)
         self._val_sums: Optional[torch.Tensor] = None
         self._val_k = 0
+        self.router_snapshots = RouterSnapshots()
+        self._selection: Dict[str, float] = {}
 
     # ------------------------------------------------------------------ pickling (ddp_spawn)
     def __getstate__(self) -> Dict[str, Any]:
@@ -259,6 +262,8 @@ class APELightningModule(pl.LightningModule):
             entry[f"predicted_{name}"] = t[f"predicted_{name}"] / t["samples"] if t["samples"] else float("nan")
         for name, share in self.core.router_trainer.buffer_best_shares(self.ape.expert_names).items():
             entry[f"buffer_best_{name}"] = share
+        entry.update(self._selection)
+        self._selection = {}
         self.history.append(entry)
         logged = {f"epoch/{k}": float(v) for k, v in entry.items() if k != "epoch" and math.isfinite(float(v))}
         self.log_dict(logged, on_step=False, on_epoch=True, sync_dist=True)
@@ -318,8 +323,39 @@ class APELightningModule(pl.LightningModule):
         if self._trainer is not None and not self.trainer.sanity_checking:
             if self.trainer.state.fn == "fit":
                 self.val_history.append({"epoch": int(self.current_epoch), **metrics})
+                self._select_router()
             self.log_dict({k: float(v) for k, v in metrics.items() if math.isfinite(v)}, on_step=False,
                           on_epoch=True, sync_dist=True)
+
+    def _select_router(self) -> None:
+        """``router_selection="val_regret"``: snapshot the router after this validation; after
+        the last epoch's, restore the snapshot with the lowest validation regret beside the
+        final deep experts (before the epoch's checkpoint is written, so ``last.ckpt`` holds
+        it). The choice is logged in this epoch's ``history`` entry: ``router_selected_epoch``
+        and ``router_regret_epoch<e>`` (m)."""
+        if self.config.router_selection != "val_regret" or not self.ape.router.trainable:
+            return
+        self.router_snapshots.record(int(self.current_epoch), self.ape.router)
+        max_epochs = self.trainer.max_epochs
+        if max_epochs is None or int(self.current_epoch) + 1 < int(max_epochs):
+            return
+        loaders = self.trainer.val_dataloaders
+        loaders = loaders if isinstance(loaders, (list, tuple)) else [loaders]
+        batches = (b for loader in loaders for b in loader)
+        was_training = self.ape.training
+        self.ape.eval()
+        try:
+            regrets = self.router_snapshots.regrets(self.ape, batches, device=self.device, reduce_sum=self._reduce_sum)
+        finally:
+            self.ape.train(was_training)
+        best = self.router_snapshots.select(regrets)
+        if best is None:
+            return
+        chosen = self.router_snapshots.snapshots[best]
+        self.ape.router.load_state_dict(chosen.state_dict)
+        self._selection = {"router_selected_epoch": chosen.epoch,
+                           **{f"router_regret_epoch{s.epoch}": float(r)
+                              for s, r in zip(self.router_snapshots.snapshots, regrets.tolist())}}
 
     def predict_step(self, batch: Batch, batch_idx: int) -> APEOutput:
         return self.ape(batch)
@@ -347,6 +383,7 @@ class APELightningModule(pl.LightningModule):
             "history": plain(self.history, "history"),
             "val_history": plain(self.val_history, "val_history"),
             "ranks": self._gather_objects(self._rank_state()),
+            "router_snapshots": self.router_snapshots.state(),
         }
 
     def load_apekit_state(self, state: Dict[str, Any], *, source: str = "<checkpoint>") -> None:
@@ -363,6 +400,7 @@ class APELightningModule(pl.LightningModule):
         self.steps_done = int(state["steps_done"])
         self.history = [dict(h) for h in state.get("history", [])]
         self.val_history = [dict(h) for h in state.get("val_history", [])]
+        self.router_snapshots.load(state.get("router_snapshots"))
 
     def on_save_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
         checkpoint["apekit"] = self.apekit_state()
