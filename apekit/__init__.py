@@ -5,7 +5,7 @@ Look-ups over the plugin registry (loaded lazily, on first use)::
     import apekit
     apekit.list_experts()            # ['constacc', 'constturn', 'constvel', 'mtr', 'wayformer', ...]
     cv = apekit.create_expert("constvel", future_len=80)
-    ape = apekit.wrap(my_model, encoder="encoder")
+    ape = apekit.wrap(my_model, encoder="encoder", probe_batch=batch)
 
 The names below are imported on first access, so ``import apekit`` (and the data layer's worker
 processes) stays light: torch is imported only when a torch-backed name is used.

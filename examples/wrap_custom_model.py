@@ -47,7 +47,7 @@ def main(steps: int = 30) -> float:
     model = TinyForecaster()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     # --- the apekit part: 6 lines ---------------------------------------------------------
-    ape = apekit.wrap(model, encoder="encoder")            # router head on the model's encoder
+    ape = apekit.wrap(model, encoder="encoder", embedding_dim=64, future_len=30)  # router head on the encoder
     for step in range(steps):
         batch = random_batch(16, past_len=11, future_len=30, seed=step)
         out = ape(batch)                                    # model output + routed prediction

@@ -39,8 +39,8 @@ def test_example_runs_and_its_apekit_part_is_short():
 def test_router_update_never_moves_the_model():
     mod = _example()
     model = mod.TinyForecaster()
-    ape = apekit.wrap(model, encoder="encoder")
     b = random_batch(8, past_len=11, future_len=30)
+    ape = apekit.wrap(model, encoder="encoder", probe_batch=b)
     out = ape(b)
     before = [p.detach().clone() for p in model.parameters()]
     ape.update_router(b, out)
@@ -82,7 +82,7 @@ def test_inside_a_users_lightning_module(tmp_path):
         def __init__(self):
             super().__init__()
             self.model = mod.TinyForecaster()
-            self.ape = apekit.wrap(self.model, encoder="encoder")
+            self.ape = apekit.wrap(self.model, encoder="encoder", embedding_dim=64, future_len=30)
 
         def training_step(self, batch, idx):
             out = self.ape(batch)
