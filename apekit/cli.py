@@ -9,6 +9,12 @@
     apekit bench [--experts ..] [...]    the paper's cross-domain table (see apekit bench --help)
     apekit ablate ood-mix|horizon        Perf Gain vs OOD share / vs horizon: CSV + PNG
     apekit viz                           routed predictions over the map, PNG
+    apekit train --config ape.yaml [--set key=value ..] [--resume] [--devices N] [--out DIR]
+                                         train an APE from a YAML config (docs/cli.md)
+    apekit eval --checkpoint CKPT --data SOURCE.. [--out DIR] [--format ..]
+                                         apekit bench's table and files for a checkpoint
+    apekit predict --checkpoint CKPT --data SOURCE --out preds.parquet
+                                         routed predictions, one Parquet row per sample
 
 Errors in the input print one line naming the file and exit with status 2; ``--debug`` shows
 the traceback. The ``data`` commands print no numpy ``RuntimeWarning`` (overflow, invalid value):
@@ -239,8 +245,14 @@ def _bench(sub) -> None:
     add_viz_command(sub)
 
 
+def _train_eval_predict(sub) -> None:
+    from apekit.commands import add_commands
+
+    add_commands(sub)
+
+
 #: Functions ``register(subparsers)`` adding more commands.
-_extra_commands: List = [_bench]
+_extra_commands: List = [_bench, _train_eval_predict]
 
 
 def _one_line(text: str) -> str:

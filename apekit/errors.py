@@ -113,3 +113,8 @@ class UnknownPluginError(PluginError, LookupError):
 
 class CheckpointError(ApekitError):
     """A checkpoint cannot be read or does not match the model."""
+
+
+class ConfigError(ApekitError, ValueError):
+    """A run configuration (``apekit train --config``, ``--set``) is missing, unreadable, names an
+    unknown key or holds a value of the wrong type; the message names the file and the key."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 from typing import Any, Dict, List, Optional
@@ -66,21 +67,36 @@ def render(result: BenchResult) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(result: BenchResult, out_dir: Optional[str]) -> List[Path]:
+def payload(result: BenchResult) -> Dict[str, Any]:
+    """What ``results.json`` holds: rows, per-seed rows, diagnostics, config, meta."""
+    return {"rows": result.rows, "per_seed": result.per_seed, "diagnostics": result.diagnostics,
+            "config": result.config, "meta": result.meta}
+
+
+def csv_text(result: BenchResult) -> str:
+    """``results.csv``: one line per row, the table's columns first."""
+    buf = io.StringIO()
+    keys = sorted({k for r in result.rows for k in r}, key=lambda k: (COLUMNS + (k,)).index(k))
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(result.rows)
+    return buf.getvalue()
+
+
+def markdown_text(result: BenchResult, title: str = "apekit bench") -> str:
+    """``results.md``: the table as Markdown, then the config and meta as JSON."""
+    md = [f"# {title}", "", *table_lines(result.rows, markdown=True), "",
+          f"Config: `{json.dumps(result.config)}`", "", f"Meta: `{json.dumps(result.meta)}`"]
+    return "\n".join(md) + "\n"
+
+
+def write_outputs(result: BenchResult, out_dir: Optional[str], title: str = "apekit bench") -> List[Path]:
     """``results.json`` (rows, diagnostics, config, seed, versions), ``results.csv``, ``results.md``."""
     if not out_dir:
         return []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    payload = {"rows": result.rows, "per_seed": result.per_seed, "diagnostics": result.diagnostics,
-               "config": result.config, "meta": result.meta}
-    (out / "results.json").write_text(json.dumps(payload, indent=2))
-    with open(out / "results.csv", "w", newline="") as f:
-        keys = sorted({k for r in result.rows for k in r}, key=lambda k: (COLUMNS + (k,)).index(k))
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(result.rows)
-    md = ["# apekit bench", "", *table_lines(result.rows, markdown=True), "",
-          f"Config: `{json.dumps(result.config)}`", "", f"Meta: `{json.dumps(result.meta)}`"]
-    (out / "results.md").write_text("\n".join(md) + "\n")
+    (out / "results.json").write_text(json.dumps(payload(result), indent=2))
+    (out / "results.csv").write_text(csv_text(result))
+    (out / "results.md").write_text(markdown_text(result, title))
     return [out / "results.json", out / "results.csv", out / "results.md"]

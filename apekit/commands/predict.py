@@ -1,0 +1,215 @@
+"""``apekit predict --checkpoint CKPT --data SOURCE --out preds.parquet``: the routed
+predictions of a trained APE, one Parquet row per predicted sample.
+
+Schema (K modes, F future steps, E experts; metres in the sample's centre-agent frame: the agent
+at the origin facing +x at the current step; world = R(origin_heading) · mode + origin):
+
+- ``sample`` int64: position of the sample in the predicted data set;
+- ``scenario_id``, ``track_id`` (the predicted centre agent), ``dataset``: string;
+- ``expert`` string: the expert the router chose; ``expert_index`` int32: its index in the
+  ``apekit.experts`` metadata list;
+- ``score_<expert>`` float32, one column per expert: the router's score of each candidate;
+- ``modes``: fixed-size list (K) of fixed-size list (F) of fixed-size list (2) of float32, the
+  routed prediction ``[K, F, 2]``; ``probabilities``: fixed-size list (K) of float32;
+- ``origin_x``, ``origin_y``, ``origin_heading`` float64: the centre agent's world pose at the
+  current step (m, m, rad);
+- with ``--all-candidates``: ``candidate_modes`` ``[E, K, F, 2]`` and
+  ``candidate_probabilities`` ``[E, K]`` (nested fixed-size lists), every expert's prediction.
+
+Schema metadata: ``apekit.experts`` (JSON list, candidate order), ``apekit.router``,
+``apekit.checkpoint``, ``apekit.frame`` (``centre-agent``), ``apekit.dt_s``,
+``apekit.future_len``, ``apekit.num_modes``, ``apekit.source``, ``apekit.split``.
+:func:`read_predictions` reads a file back into numpy arrays. ``docs/cli.md`` has the same
+schema as a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+
+#: Columns every predictions file has (``score_<expert>`` per expert in addition).
+BASE_COLUMNS = ("sample", "scenario_id", "track_id", "dataset", "expert", "expert_index", "modes",
+                "probabilities", "origin_x", "origin_y", "origin_heading")
+
+
+def add_predict_command(sub) -> None:
+    from apekit.commands.eval import add_data_args
+
+    p = sub.add_parser("predict", help="routed predictions of a trained APE to a Parquet file",
+                       description="Run a checkpoint of apekit train over a source and write one row per "
+                                   "predicted sample (schema: docs/cli.md).")
+    add_data_args(p, several=False)
+    p.add_argument("--out", required=True, help="the Parquet file to write (e.g. preds.parquet)")
+    p.add_argument("--split", choices=("all", "test"), default="all",
+                   help="all samples (default) or the held-out test split apekit train's seed and fractions make")
+    p.add_argument("--router", help="router to route with: the checkpoint's (default) or a support-aware "
+                                    "learned+<novelty> (calibrated as apekit eval does)")
+    p.add_argument("--all-candidates", action="store_true", help="also write every expert's modes and probabilities")
+    p.set_defaults(func=run_predict_command)
+
+
+def _nested(values: np.ndarray):
+    """A numpy array ``[N, d1, ..., dk]`` as N rows of nested fixed-size lists."""
+    import pyarrow as pa
+
+    arr = pa.array(np.ascontiguousarray(values).reshape(-1))
+    for size in reversed(values.shape[1:]):
+        arr = pa.FixedSizeListArray.from_arrays(arr, int(size))
+    return arr
+
+
+def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool) -> Dict[str, Any]:
+    """Per-sample arrays of ``ape`` routed by ``router`` over ``dataset`` (CPU, in order)."""
+    import torch
+
+    from apekit.data.layout import WORLD
+    from apekit.devices import module_device, move_batch
+    from apekit.metrics.inputs import to_numpy
+
+    ape.eval()
+    router.eval()
+    device = module_device(ape)
+    parts: Dict[str, List[Any]] = {k: [] for k in ("scenario_id", "track_id", "dataset", "choice", "scores", "modes",
+                                                   "probabilities", "origin", "cand_modes", "cand_probs")}
+    names = None
+    with torch.no_grad():
+        for batch in dataset.loader(batch_size=batch_size):
+            batch = move_batch(batch, device)
+            d = batch["input_dict"]
+            features, _, cands = ape.propose(batch)
+            dec = router.select(features, batch, cands)
+            names = cands.names
+            parts["scenario_id"] += [str(x) for x in d["scenario_id"]]
+            parts["track_id"] += [str(x) for x in d["center_objects_id"]]
+            parts["dataset"] += [str(x) for x in d["dataset_name"]]
+            parts["choice"].append(to_numpy(dec.choice).astype(np.int32))
+            parts["scores"].append(to_numpy(dec.scores.float()).astype(np.float32))
+            parts["modes"].append(to_numpy(dec.prediction.trajectories[..., :2].float()).astype(np.float32))
+            parts["probabilities"].append(to_numpy(dec.prediction.probabilities.float()).astype(np.float32))
+            world = to_numpy(d["center_objects_world"]).astype(np.float64)
+            parts["origin"].append(world[:, [WORLD.x, WORLD.y, WORLD.heading]])
+            if all_candidates:
+                parts["cand_modes"].append(to_numpy(cands.trajectories[..., :2].float()).astype(np.float32))
+                parts["cand_probs"].append(to_numpy(cands.probabilities.float()).astype(np.float32))
+    if names is None:
+        raise ValueError("the data set holds no sample to predict")
+    out = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in parts.items()}
+    out["names"] = tuple(names)
+    return out
+
+
+def predictions_table(rows: Dict[str, Any], *, metadata: Dict[str, str]):
+    """The :mod:`pyarrow` table of :func:`predict_rows`' arrays (schema: module docstring)."""
+    import pyarrow as pa
+
+    names = rows["names"]
+    n = len(rows["scenario_id"])
+    cols: Dict[str, Any] = {
+        "sample": pa.array(np.arange(n, dtype=np.int64)),
+        "scenario_id": pa.array(rows["scenario_id"], pa.string()),
+        "track_id": pa.array(rows["track_id"], pa.string()),
+        "dataset": pa.array(rows["dataset"], pa.string()),
+        "expert": pa.array([names[i] for i in rows["choice"]], pa.string()),
+        "expert_index": pa.array(rows["choice"], pa.int32()),
+    }
+    for e, name in enumerate(names):
+        cols[f"score_{name}"] = pa.array(rows["scores"][:, e], pa.float32())
+    cols["modes"] = _nested(rows["modes"])
+    cols["probabilities"] = _nested(rows["probabilities"])
+    for i, key in enumerate(("origin_x", "origin_y", "origin_heading")):
+        cols[key] = pa.array(rows["origin"][:, i], pa.float64())
+    if isinstance(rows["cand_modes"], np.ndarray):
+        cols["candidate_modes"] = _nested(rows["cand_modes"])
+        cols["candidate_probabilities"] = _nested(rows["cand_probs"])
+    table = pa.table(cols)
+    meta = {"apekit.experts": json.dumps(list(names)), **metadata}
+    return table.replace_schema_metadata({k.encode(): str(v).encode() for k, v in meta.items()})
+
+
+def write_predictions(table, path: Any) -> Path:
+    """Write ``table`` to ``path`` atomically (a temporary file beside it, then renamed)."""
+    import os
+
+    import pyarrow.parquet as pq
+
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, target)
+    return target
+
+
+def read_predictions(path: Any) -> Dict[str, Any]:
+    """A predictions file as numpy: every scalar column, ``modes`` ``[N, K, F, 2]``,
+    ``probabilities`` ``[N, K]``, ``scores`` ``[N, E]`` (columns ``score_<expert>`` in
+    ``experts`` order), the candidates when present, and ``experts`` / ``metadata``."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    experts = json.loads(meta["apekit.experts"])
+    n = table.num_rows
+    K, F = int(meta["apekit.num_modes"]), int(meta["apekit.future_len"])
+    E = len(experts)
+
+    def flat(name: str, shape) -> np.ndarray:
+        col = table.column(name).combine_chunks()
+        while hasattr(col, "flatten") and str(col.type).startswith("fixed_size_list"):
+            col = col.flatten()
+        return np.asarray(col.to_numpy(zero_copy_only=False)).reshape(shape)
+
+    out: Dict[str, Any] = {k: table.column(k).to_numpy(zero_copy_only=False)
+                           for k in BASE_COLUMNS if k not in ("modes", "probabilities")}
+    out["modes"] = flat("modes", (n, K, F, 2))
+    out["probabilities"] = flat("probabilities", (n, K))
+    out["scores"] = np.stack([table.column(f"score_{e}").to_numpy() for e in experts], axis=1) if n else \
+        np.zeros((0, E), np.float32)
+    if "candidate_modes" in table.column_names:
+        out["candidate_modes"] = flat("candidate_modes", (n, E, K, F, 2))
+        out["candidate_probabilities"] = flat("candidate_probabilities", (n, E, K))
+    out["experts"] = experts
+    out["metadata"] = meta
+    return out
+
+
+def run_predict_command(args: argparse.Namespace) -> int:
+    from apekit.bench.runner import split_domain
+    from apekit.commands.checkpoint import open_checkpoint
+    from apekit.commands.eval import eval_routers
+    from apekit.errors import ConfigError
+
+    opened = open_checkpoint(args.checkpoint, config=args.config, sets=args.set)
+    run, ape = opened.config, opened.ape
+    progress = not args.no_progress
+    domain = split_domain(args.data, run.builder(), run.bench(), progress=progress)
+    dataset = domain.test if args.split == "test" else domain.all
+    router = ape.router
+    if args.router and args.router != ape.router.name:
+        wanted = args.router[len("learned+"):] if args.router.startswith("learned+") else args.router
+        routers = eval_routers(ape, run, progress=progress, support=[wanted])
+        if args.router not in routers:
+            raise ConfigError(f"--router {args.router!r}: not available for this checkpoint; available: "
+                              f"{[r for r in routers if r != 'oracle'] + ['oracle']}")
+        router = routers[args.router]
+    rows = predict_rows(ape, router, dataset, batch_size=run.eval_batch_size, all_candidates=args.all_candidates)
+    builder = run.builder()
+    table = predictions_table(rows, metadata={
+        "apekit.router": getattr(router, "name", type(router).__name__), "apekit.checkpoint": str(opened.path),
+        "apekit.frame": "centre-agent", "apekit.dt_s": builder.dt_s, "apekit.future_len": rows["modes"].shape[2],
+        "apekit.num_modes": rows["modes"].shape[1], "apekit.source": args.data, "apekit.split": args.split})
+    path = write_predictions(table, args.out)
+    shares = np.bincount(rows["choice"], minlength=len(rows["names"])) / max(len(rows["choice"]), 1)
+    print(f"wrote {path}: {table.num_rows} predictions of {args.data} ({args.split}); routed: "
+          + ", ".join(f"{n} {100 * s:.0f}%" for n, s in zip(rows["names"], shares)), file=sys.stdout)
+    return 0
+
+
+__all__ = ["BASE_COLUMNS", "add_predict_command", "predict_rows", "predictions_table",
+           "read_predictions", "run_predict_command", "write_predictions"]
