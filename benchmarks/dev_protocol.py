@@ -39,13 +39,13 @@ DEV_TARGETS = ("urban_lht", "arterial", "stopgo", "junction", "noisy")
 DEV_SOURCES = ("urban", "arterial")
 VARIANTS: Dict[str, Dict[str, Any]] = {
     "paper (uniform pairs, 1 update/step)": {"router_config": {"pair_weighting": "uniform"},
-                                             "training": {"router_updates_per_step": 1}},
+                                             "training": {"router_updates_per_step": 1, "router_selection": "last"}},
     "regret pairs, 1 update/step": {"router_config": {"pair_weighting": "regret"},
-                                    "training": {"router_updates_per_step": 1}},
+                                    "training": {"router_updates_per_step": 1, "router_selection": "last"}},
     "uniform pairs, 8 updates/step": {"router_config": {"pair_weighting": "uniform"},
-                                      "training": {"router_updates_per_step": 8}},
+                                      "training": {"router_updates_per_step": 8, "router_selection": "last"}},
     "regret pairs, 8 updates/step": {"router_config": {"pair_weighting": "regret"},
-                                     "training": {"router_updates_per_step": 8}},
+                                     "training": {"router_updates_per_step": 8, "router_selection": "last"}},
     "paper, router selected on val regret": {"router_config": {"pair_weighting": "uniform"},
                                              "training": {"router_updates_per_step": 1,
                                                           "router_selection": "val_regret"}},

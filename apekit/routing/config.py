@@ -3,7 +3,8 @@
 Every way of training an APE reads it — :func:`apekit.training.fit_ape` (Lightning), ``apekit
 bench`` (which trains through ``fit_ape``) and :meth:`apekit.wrapping.WrappedAPE.update_router`
 — so a setting means the same thing everywhere. Defaults are the paper's (AdamW, lr 1e-4 halved
-every 2 epochs); ``apekit bench`` states its own compute-budget overrides in
+every 2 epochs), except ``router_selection`` (beyond the paper, chosen by
+``benchmarks/dev_protocol.py``); ``apekit bench`` states its own compute-budget overrides in
 :class:`apekit.bench.config.BenchConfig`.
 """
 
@@ -35,10 +36,11 @@ class TrainingConfig:
         buffer_capacity: footprint buffer size (samples).
         buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
         grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
-        router_selection: ``"last"`` keeps the router of the last step; ``"val_regret"``
-            restores, at the end of training, the router snapshot (one per validation epoch)
-            with the lowest source-validation regret beside the final deep experts
-            (:mod:`apekit.training.router_selection`; needs a validation set).
+        router_selection: ``"val_regret"`` (default; beyond the paper, chosen by the
+            development protocol) restores, at the end of training, the router snapshot (one
+            per validation epoch) with the lowest source-validation regret beside the final
+            deep experts (:mod:`apekit.training.router_selection`; without validation data
+            nothing is selected); ``"last"`` (the paper) keeps the router of the last step.
         seed: seeds the per-step RNG, the buffer's generator and the sampler.
     """
 
@@ -52,7 +54,7 @@ class TrainingConfig:
     buffer_capacity: int = 10000
     buffer_policy: str = "reservoir"
     grad_clip: Optional[float] = None
-    router_selection: str = "last"
+    router_selection: str = "val_regret"
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -67,10 +67,17 @@ def test_val_regret_selection_restores_the_best_snapshot_and_saves_it(tmp_path):
 def test_last_selection_keeps_the_final_router_and_takes_no_snapshots(tmp_path):
     train = RandomBatchDataset(32, seed=0, stop_below_speed=6.0)
     val = RandomBatchDataset(16, seed=5, stop_below_speed=6.0)
-    module = fit_ape(tiny_ape(seed=0), train, val, config=TrainingConfig(**CFG), max_epochs=2, batch_size=8,
-                     out_dir=tmp_path, logger=False)
+    module = fit_ape(tiny_ape(seed=0), train, val, config=TrainingConfig(**CFG, router_selection="last"),
+                     max_epochs=2, batch_size=8, out_dir=tmp_path, logger=False)
     assert module.router_snapshots.snapshots == []
     assert "router_selected_epoch" not in module.history[-1]
+
+
+def test_selection_is_the_default_and_needs_validation_data(tmp_path):
+    assert TrainingConfig().router_selection == "val_regret"
+    module = fit_ape(tiny_ape(seed=0), RandomBatchDataset(16, seed=0), None, config=TrainingConfig(**CFG),
+                     max_epochs=1, batch_size=8, out_dir=tmp_path, logger=False)
+    assert module.router_snapshots.snapshots == []  # no validation data: nothing to select on
 
 
 def test_selection_prefers_the_lowest_finite_regret_and_the_latest_on_ties():
