@@ -179,15 +179,16 @@ def _cmd_data_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_data_build(args: argparse.Namespace) -> int:
-    from apekit.data.cache_build import load_or_build
+    from apekit.data.cache_build import cache_location, load_or_build
     from apekit.data.sources import SkipReport
 
     cfg = _builder_config(args)
     report = SkipReport()
+    on_error = "skip" if args.skip_errors else "raise"
     store = load_or_build(args.paths, cfg, cache_dir=args.cache_dir, rebuild=args.rebuild,
-                          workers=args.workers, on_error="skip" if args.skip_errors else "raise",
-                          report=report)
+                          workers=args.workers, on_error=on_error, report=report)
     print(f"{len(store)} samples from {store.num_scenes} scenes; {store.nbytes() / max(len(store), 1) / 1e3:.1f} kB per sample")
+    print(f"cache: {cache_location(args.paths, cfg, cache_dir=args.cache_dir, on_error=on_error)}")
     if len(report):
         print(report.summary())
     return 0

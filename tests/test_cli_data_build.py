@@ -51,6 +51,7 @@ def test_build_writes_the_cache_and_reports_it(capsys, tmp_path, source):
     m = re.search(r"(\d+) samples from (\d+) scenes", out)
     assert m, out
     assert int(m.group(1)) == manifest["num_samples"] and int(m.group(2)) == 2
+    assert f"cache: {entry}" in out.splitlines()  # where the samples went
 
 
 def test_build_uses_apekit_cache_and_rebuild(capsys, tmp_path, source, monkeypatch):

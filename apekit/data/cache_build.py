@@ -182,6 +182,15 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("APEKIT_CACHE", Path.home() / ".cache" / "apekit"))
 
 
+def cache_location(path: Union[str, Sequence[str]], cfg: Union[BuilderConfig, str] = "unitraj-mtr", *,
+                   cache_dir: Optional[Union[str, Path]] = None, on_error: str = "raise") -> Path:
+    """The directory :func:`load_or_build` reads and writes for (source, config): ``<cache
+    root>/samples/<key>`` (root: ``cache_dir`` or :func:`default_cache_dir`)."""
+    cfg = builder_config(cfg) if isinstance(cfg, str) else cfg
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    return root / "samples" / cache_key(path, cfg, on_error)
+
+
 def load_or_build(
     path: Union[str, Sequence[str]],
     cfg: Union[BuilderConfig, str] = "unitraj-mtr",
@@ -195,8 +204,7 @@ def load_or_build(
 ) -> SampleStore:
     """The cached store for (source, config), built first if absent or when ``rebuild``."""
     cfg = builder_config(cfg) if isinstance(cfg, str) else cfg
-    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    target = root / "samples" / cache_key(path, cfg, on_error)
+    target = cache_location(path, cfg, cache_dir=cache_dir, on_error=on_error)
     if not rebuild and (target / "manifest.json").is_file():
         return SampleStore.load(target)
     store = build_store(path, cfg, workers=workers, on_error=on_error, report=report, progress=progress)
