@@ -146,6 +146,23 @@ def test_only_plain_dtype_names_are_built(name):
     _corrupt(_pickle(_dtype(name)), "dtype")
 
 
+def _flexible_state(itemsize: int) -> bytes:
+    return _tuple(_int(3), _text("|"), NONE, NONE, NONE, _int(itemsize), _int(1), _int(8))
+
+
+@pytest.mark.parametrize("kind,width", [("S", 1), ("U", 4)])
+def test_flexible_dtypes_are_one_to_the_bound_per_element(kind, width):
+    """``S``/``U`` of 1 .. _MAX_FLEXIBLE elements are built (with numpy's own state), 0 and
+    one past the bound are refused naming the bound (the edges, where an off-by-one hides)."""
+    from apekit.data.safe_pickle import _MAX_FLEXIBLE
+
+    for n in (1, _MAX_FLEXIBLE):
+        got = loads_pickle_safely(_pickle(_dtype(f"{kind}{n}", _flexible_state(width * n))))
+        assert got == np.dtype(f"{kind}{n}") and got.itemsize == width * n
+    for n in (0, _MAX_FLEXIBLE + 1):
+        _corrupt(_pickle(_dtype(f"{kind}{n}", _flexible_state(width * n))), "per element")
+
+
 def test_dtype_called_with_other_arguments_is_refused():
     body = _global("numpy", "dtype") + _tuple(_text("f8"), TRUE, TRUE) + b"R"
     _corrupt(_pickle(body), "numpy.dtype")

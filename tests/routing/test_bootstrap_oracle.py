@@ -163,6 +163,21 @@ def test_variance_statistic_is_the_trace_of_the_member_covariance():
     assert np.allclose(prediction_variance(s).numpy(), ref)
 
 
+def test_variance_reads_the_batch_size_from_the_agents_when_the_key_is_absent():
+    router = BootstrapRouter([ShiftMember(0.0), ShiftMember(1.0)], cache=False)
+    d = torch.tensor([0.0, 1.0, 2.0])
+    b = _disagreement_batch(d)
+    with_key = router.variance(b)
+    del b["batch_size"]  # a hand-built batch: B = obj_trajs.shape[0]
+    assert torch.allclose(router.variance(b), with_key) and with_key.shape == (3,)
+    b["input_dict"] = {k: (v[:0] if torch.is_tensor(v) else v[:0]) for k, v in b["input_dict"].items()}
+    assert router.variance(b).shape == (0,)  # an empty batch: no member runs
+    b = _disagreement_batch(d)
+    b["batch_size"] = 5
+    with pytest.raises(InvalidValueError, match="batch of 5"):
+        router.variance(b)
+
+
 def test_member_summaries():
     traj = torch.tensor([[[[0.0, 0.0]], [[4.0, 8.0]]]])  # [1, K=2, F=1, 2]
     p = Prediction(traj, torch.tensor([[0.75, 0.25]]))
