@@ -103,7 +103,11 @@ class APELightningModule(pl.LightningModule):
             ``best_<expert>`` (share of training samples where that candidate had the lowest
             minADE_K), ``predicted_<expert>`` (share the router sent there, before each
             update), ``buffer_best_<expert>`` (the ``best`` share over the buffer's footprints).
-        val_history: one dict of validation metrics per validation epoch run during fit.
+        val_history: one dict of validation metrics per validation epoch run during fit, each
+            measured with that epoch's router (the last epoch's before ``router_selection``
+            restores a snapshot: ``history[-1]`` then records the choice).
+        router_snapshots: the :class:`~apekit.training.router_selection.RouterSnapshots`
+            (empty unless ``router_selection="val_regret"`` and validation runs).
         validation_metrics: the last validation run's metrics (python floats, reduced over ranks).
         last_step_logs: the last training step's logs (``deep/...``, ``router/loss``, ``rank/...``).
     """

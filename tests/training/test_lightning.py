@@ -236,7 +236,14 @@ def test_checkpoints_are_weights_only_and_rebuild_the_ensemble(trained):
     assert rebuilt.buffer.seen == module.buffer.seen and rebuilt.history == module.history
     assert torch.equal(rebuilt.core.router_trainer.generator.get_state(), module.core.router_trainer.generator.get_state())
     metrics = validate_ape(rebuilt, trained["val"], batch_size=6)  # fit validated with batches of 8
-    assert metrics == pytest.approx({k: module.val_history[-1][k] for k in metrics}, rel=1e-5)
+    # val_history is measured with each epoch's last router; the module ends with the router
+    # selected on validation regret, which the rebuilt one must equal
+    assert metrics == pytest.approx(validate_ape(module, trained["val"], batch_size=8), rel=1e-5)
+    last = module.history[-1]
+    assert metrics["val/regret"] == pytest.approx(last[f"router_regret_epoch{last['router_selected_epoch']}"], rel=1e-5)
+    # the expert-only metrics do not depend on the router: equal to the epoch's own validation
+    for k in ("val/constvel_minADE6", "val/mtr_minADE6", "val/oracle_minADE6", "val/num_samples"):
+        assert metrics[k] == pytest.approx(module.val_history[-1][k], rel=1e-5)
     # the batched sums and counts equal a one-batch computation over the whole set
     full = trained["val"].__getitems__(range(20))
     with torch.no_grad():
