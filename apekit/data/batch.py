@@ -27,6 +27,10 @@ from apekit.errors import InvalidValueError
 
 __all__ = ["BATCH_SPEC", "validate_batch", "check_batch_finite", "batch_checks_enabled", "CHECK_BATCHES_ENV"]
 
+#: Keys that may be a numpy array of the spec's dtype instead of a tensor (UniTraj's
+#: ``collate_fn`` makes ``center_objects_type`` numpy; the ``unitraj-*`` presets do too).
+NUMPY_OK = ("center_objects_type",)
+
 #: Environment variable that turns on the loader guard.
 CHECK_BATCHES_ENV = "APEKIT_CHECK_BATCHES"
 
@@ -65,7 +69,8 @@ def check_batch_finite(input_dict: Mapping[str, Any]) -> None:
 def validate_batch(batch: dict, cfg: Union[BuilderConfig, BatchGeometry]) -> None:
     """Check every key, dtype and shape against :data:`BATCH_SPEC` (shapes from the geometry of
     ``cfg``, a :class:`BuilderConfig` or a :class:`BatchGeometry`), and that no float is
-    NaN/inf. Raises :class:`~apekit.errors.InvalidValueError` naming the key."""
+    NaN/inf. ``center_objects_type`` may also be a numpy int64 array (:data:`NUMPY_OK`). Raises
+    :class:`~apekit.errors.InvalidValueError` naming the key."""
     d = batch["input_dict"]
     B = int(batch["batch_size"])
     geometry = BatchGeometry.coerce(cfg)
@@ -77,6 +82,10 @@ def validate_batch(batch: dict, cfg: Union[BuilderConfig, BatchGeometry]) -> Non
         if dtype == "list":
             if not isinstance(v, list) or len(v) != B:
                 raise InvalidValueError(f"{key} must be a list of {B} strings", field=key)
+            continue
+        if key in NUMPY_OK and isinstance(v, np.ndarray):  # UniTraj's batches hold it as numpy
+            if v.dtype != torch.empty(0, dtype=dtype).numpy().dtype or tuple(v.shape) != want:
+                raise InvalidValueError(f"{key} is ({v.dtype}, {tuple(v.shape)}), expected ({dtype}, {want})", field=key)
             continue
         if not isinstance(v, torch.Tensor) or v.dtype != dtype or tuple(v.shape) != want:
             got = (getattr(v, "dtype", type(v)), tuple(getattr(v, "shape", ())))

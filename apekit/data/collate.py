@@ -12,8 +12,18 @@ The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (l
 - The timestamp column (:attr:`~apekit.data.layout.AgentColumns.timestamp`) is seconds since the
   first history step of the window.
 
-Every column is written through the named layout of :mod:`apekit.data.layout`.
 - ``dt_s`` ``[B]`` float32 is an apekit addition: the step length of the sample.
+- ``center_objects_type`` is a numpy int64 array, as in UniTraj's batches, when
+  ``BuilderConfig.center_objects_type_numpy`` (the ``unitraj-*`` presets), else a torch tensor.
+
+Map polylines: each segment is a run of the scene's map-point table (:func:`segment_point_index`
+thins a run longer than P as UniTraj does). ``map_selection="pieces"`` takes the previous point
+of a piece's first point from the table and the direction as the unit step from the previous
+point; the unitraj rules use the first point as its own previous point and the direction stored
+per point, along the feature's own polyline (UniTraj's ``get_polyline_dir``). ``map_z`` zeroes
+z after the previous points are taken (``"zero"``: columns 2 and 8, ``"unitraj"``: column 2).
+
+Every column is written through the named layout of :mod:`apekit.data.layout`.
 
 A store none of whose scenes has a map segment gives all-invalid map polylines. With
 ``APEKIT_CHECK_BATCHES=1`` every assembled float array is checked finite
@@ -31,6 +41,7 @@ from apekit.data.batch import batch_checks_enabled, check_batch_finite
 from apekit.data.config import BuilderConfig
 from apekit.data.layout import FUTURE, MAP, WORLD, agent_columns
 from apekit.data.memory import reuse_freed_memory
+from apekit.data.preprocess import segment_point_index
 from apekit.data.schema import ObjectType
 from apekit.data.store import SampleStore
 
@@ -118,40 +129,57 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     src = win[:, 0].copy()
     src[~valid[:, 0]] = 0.0
 
-    # ---- map [B, R, P, 29]: one batched rotation, then three 3-wide writes and a one-hot scatter
+    # ---- map [B, R, P, 29]: runs of the point table → [B, R, P] point indices, one batched
+    # rotation, then three 3-wide writes and a one-hot scatter
     road = np.asarray(a["sample_road_rows"][ids], dtype=np.int64)
     road_ok = road >= 0
-    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0).reshape(-1)
+    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0)
     R = road.shape[1]
-    P = a["segment_points"].shape[1]
-    segs = _segment_arrays(a)
-    pmask = np.asarray(segs["segment_valid"][seg]).reshape(B, R, P) & road_ok[..., None]
+    P = cfg.num_points_per_polyline
+    m = _map_arrays(a)
+    point0 = a["scene_point_offset"][scn][:, None]  # [B, 1]
+    count = np.where(road_ok, m["segment_count"][seg], 0)
+    pidx, pmask = segment_point_index(point0 + m["segment_start"][seg], count, P)  # [B, R, P]
     rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
     ch0, sh0 = np.cos(center_world[:, WORLD.heading]), np.sin(center_world[:, WORLD.heading])
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
     origin = center_world[:, None, WORLD.position]
-    pts = np.asarray(segs["segment_points"][seg]).reshape(B, R * P, 3)
+    pts = np.asarray(m["map_point_xyz"][pidx.reshape(-1)]).reshape(B, R * P, 3)
     local = np.matmul(pts - origin, rot).reshape(B, R, P, 3)
-    prev0 = np.matmul(np.asarray(segs["segment_prev"][seg]).reshape(B, R, 3) - origin, rot)
     mm = pmask.astype(np.float32)[..., None]
     local *= mm
     prev = np.empty_like(local)
-    prev[:, :, 0] = prev0
     prev[:, :, 1:] = local[:, :, :-1]
-    prev *= mm
-    direction = local - prev
-    dx, dy, dz = direction[..., 0], direction[..., 1], direction[..., 2]
-    norm = np.sqrt(dx * dx + dy * dy + dz * dz)[..., None]
-    direction /= np.where(norm > 1e-6, norm, np.inf)
+    if cfg.map_selection == "pieces":
+        # apekit's pieces: the previous point is the real one before a piece, the direction
+        # the unit step from it.
+        prev_idx = np.where(road_ok, point0 + m["segment_prev"][seg], 0)
+        prev[:, :, 0] = np.matmul(np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3) - origin, rot)
+        prev *= mm
+        direction = local - prev
+        dx, dy, dz = direction[..., 0], direction[..., 1], direction[..., 2]
+        norm = np.sqrt(dx * dx + dy * dy + dz * dz)[..., None]
+        direction /= np.where(norm > 1e-6, norm, np.inf)
+    else:
+        # UniTraj: a piece's first point is its own previous point; the direction is the one
+        # along the feature's own polyline, before any cut or thinning.
+        prev[:, :, 0] = local[:, :, 0]
+        prev *= mm
+        dirs = np.asarray(m["map_point_dir"][pidx.reshape(-1)]).reshape(B, R * P, 3)
+        direction = np.matmul(dirs, rot).reshape(B, R, P, 3) * mm
+    if cfg.map_z != "keep":  # UniTraj's masked_attributes z_axis (after the previous points)
+        local[..., 2] = 0.0
+        if cfg.map_z == "zero":
+            prev[..., 2] = 0.0
     mp = np.zeros((B, R, P, MAP.dim), np.float32)
     mp[..., MAP.position] = local
     mp[..., MAP.direction] = direction
     mp[..., MAP.prev_position] = prev
-    stype = segs["segment_type"][seg].reshape(B, R).astype(np.int64)
+    ptype = np.asarray(m["map_point_type"][pidx.reshape(-1)]).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
-    mp.reshape(-1, mp.shape[-1])[flat_valid, MAP.type_offset + np.repeat(stype.reshape(-1), P)[flat_valid]] = 1.0
-    # Mean of the valid points = the stored world-frame segment centre, rotated.
-    mcenter = np.matmul(np.asarray(segs["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    mp.reshape(-1, mp.shape[-1])[flat_valid, MAP.type_offset + ptype[flat_valid]] = 1.0
+    # Mean of the (kept) points = the stored world-frame segment centre, rotated.
+    mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
 
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]
@@ -163,7 +191,7 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
         "track_index_to_predict": np.zeros(B, np.int64),
         "center_objects_world": center_world.astype(np.float32),
         "center_objects_id": [track_ids[s][r] for s, r in zip(scn.tolist(), center_rows.tolist())],
-        "center_objects_type": otype[:, 0].astype(np.int64),
+        "center_objects_type": otype[:, 0].astype(np.int64),  # stays numpy in assemble_batch if configured
         "map_center": np.asarray(a["scene_map_center"][scn], np.float32),
         "obj_trajs_future_state": fut.astype(np.float32),
         "obj_trajs_future_mask": fut_mask,
@@ -182,20 +210,30 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     }
 
 
-_SEGMENT_ARRAYS = ("segment_points", "segment_valid", "segment_prev", "segment_type", "segment_center")
+_SEGMENT_ARRAYS = ("segment_start", "segment_count", "segment_prev", "segment_center")
+_POINT_ARRAYS = ("map_point_xyz", "map_point_dir", "map_point_type")
 
 
-def _segment_arrays(a: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
-    """The store's segment arrays; one all-zero (invalid) segment when the store has none, so
-    that the gather of padded rows (index 0, masked out) never indexes an empty array."""
-    if a["segment_points"].shape[0] > 0:
-        return {k: a[k] for k in _SEGMENT_ARRAYS}
-    return {k: np.zeros((1,) + a[k].shape[1:], a[k].dtype) for k in _SEGMENT_ARRAYS}
+def _map_arrays(a: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """The store's segment and map-point arrays; one empty segment and one zero point when the
+    store has none, so that the gather of padded rows (index 0, masked out) never indexes an
+    empty array."""
+    out = {}
+    for names in (_SEGMENT_ARRAYS, _POINT_ARRAYS):
+        empty = a[names[0]].shape[0] == 0
+        for k in names:
+            out[k] = np.zeros((1,) + a[k].shape[1:], a[k].dtype) if empty else a[k]
+    return out
 
 
-def to_torch(input_dict: Dict[str, Any]) -> Dict[str, Any]:
-    """Numpy arrays → torch tensors (zero-copy); lists stay lists."""
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+#: Keys a collated batch may keep as numpy arrays (UniTraj's ``collate_fn`` turns
+#: ``center_objects_type`` back into numpy; ``BuilderConfig.center_objects_type_numpy``).
+NUMPY_KEYS = ("center_objects_type",)
+
+
+def to_torch(input_dict: Dict[str, Any], keep_numpy: Sequence[str] = ()) -> Dict[str, Any]:
+    """Numpy arrays → torch tensors (zero-copy), but the keys in ``keep_numpy``; lists stay lists."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) and k not in keep_numpy else v
             for k, v in input_dict.items()}
 
 
@@ -204,14 +242,16 @@ def assemble_batch(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     d = assemble_numpy(store, ids, cfg)
     if batch_checks_enabled():
         check_batch_finite(d)
-    return {"batch_size": len(d["scenario_id"]), "input_dict": to_torch(d)}
+    keep = NUMPY_KEYS if cfg.center_objects_type_numpy else ()
+    return {"batch_size": len(d["scenario_id"]), "input_dict": to_torch(d, keep)}
 
 
 def collate(items) -> Dict[str, Any]:
     """DataLoader ``collate_fn``.
 
     Accepts either a batch already assembled by :meth:`SampleDataset.__getitems__` (returned
-    unchanged) or a list of single samples from ``SampleDataset[i]`` (stacked).
+    unchanged) or a list of single samples from ``SampleDataset[i]`` (stacked; a numpy
+    ``center_objects_type`` stays numpy).
     """
     if isinstance(items, dict) and "input_dict" in items:
         return items
@@ -224,8 +264,9 @@ def collate(items) -> Dict[str, Any]:
         vals = [it[k] for it in items]
         if isinstance(vals[0], torch.Tensor):
             out[k] = torch.stack(vals, dim=0)
-        elif isinstance(vals[0], np.ndarray):
-            out[k] = torch.from_numpy(np.stack(vals, axis=0))
+        elif isinstance(vals[0], (np.ndarray, np.generic)):
+            stacked = np.stack(vals, axis=0)
+            out[k] = stacked if k in NUMPY_KEYS else torch.from_numpy(stacked)
         else:
             out[k] = list(vals)
     return {"batch_size": len(items), "input_dict": out}

@@ -16,7 +16,8 @@ Columns (an ``int`` names one column, a ``slice`` a range; index the last dimens
   ``acceleration`` 16+T:18+T (``ax``, ``ay``). ``static`` = (0:11, 11+T:18+T), the 18 columns
   besides the time one-hot. :func:`agent_feature_dim` ``(T) = 18 + T``.
 - :data:`MAP` (:class:`MapColumns`), the 29 columns of ``map_polylines`` ``[B, R, P, 29]``:
-  ``position`` 0:3 · ``direction`` 3:6 (unit) · ``prev_position`` 6:9 · ``type_onehot`` 9:29
+  ``position`` 0:3 · ``direction`` 3:6 (unit; zero at a feature's first point under the unitraj
+  map rules) · ``prev_position`` 6:9 · ``type_onehot`` 9:29
   (column ``type_offset + code``, 20 :class:`~apekit.data.schema.MapFeatureType` codes).
 - :data:`WORLD` (:class:`WorldStateColumns`), the 10 columns of ``center_objects_world``
   ``[B, 10]``, ``center_gt_trajs_src`` ``[B, T+F, 10]`` and the stored track states:

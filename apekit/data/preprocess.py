@@ -5,11 +5,15 @@ Two vectorised steps, both once per scenario:
 - :func:`pack_tracks`: tracks resampled onto the builder's time grid (``dt_s``) and packed as
   ``[A, T, 10]`` float32 rows ``x, y, z, l, w, h, heading, vx, vy, valid`` (UniTraj's column
   order of ``center_objects_world``), world frame, metres / radians / m/s.
-- :func:`split_polylines`: every map feature resampled at ``point_spacing_m`` by arc length and
-  cut into fixed-size segments of P points: ``[S, P, 3]`` points, ``[S, P]`` validity, the
-  point before each segment's first point (for UniTraj's "previous point" columns) and the
-  segment type. Features stay separate (no joining across features), so no segment spans a gap
-  between two features.
+- :func:`split_polylines`: the scene's map as a table of points (world frame, with each
+  point's direction along its own polyline and its type) and segments as runs of that table
+  (:class:`MapSegments`), by one of the builder's ``map_selection`` rules: apekit's
+  ``"pieces"`` (every feature resampled at ``point_spacing_m`` with its end point and cut into
+  P-point segments; features stay separate, so no segment spans a gap between two features),
+  or UniTraj's two rules, the map read as UniTraj's ``preprocess`` does
+  (:func:`unitraj_map_points`): ``"unitraj_split"`` (``manually_split_lane: True``) and
+  ``"unitraj_box"`` (``manually_split_lane: False``, whole features here, the per-sample
+  pieces cut by :func:`apekit.data.selection.select_box_pieces`).
 
 Both build on apekit's one arc-length resampler (:func:`resample_by_spacing`,
 :func:`resample_polylines`), which the AV2 reader also uses for its lane centre lines.
@@ -26,6 +30,7 @@ grid longer than :data:`~apekit.data.bounds.MAX_DURATION_S` allows, a map longer
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Tuple
 
 import numpy as np
 
@@ -40,35 +45,117 @@ from apekit.data.schema import MapFeatures, Scenario
 from apekit.errors import InvalidValueError, LimitExceededError
 from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
 
+#: Map feature codes the unitraj rules leave out: UniTraj's ``polyline_type`` has no code for
+#: them (undefined lanes, driveways, unknown road lines and edges) and skips such features.
+UNITRAJ_DROPPED_TYPES: Tuple[int, ...] = (0, 4, 5, 14)
+#: Codes UniTraj resamples (``interpolate_polyline``): lanes, road lines, road edges. The others
+#: (stop sign 17, crosswalk 18, speed bump 19) keep their points as they are.
+UNITRAJ_RESAMPLED_TYPES: Tuple[int, ...] = (1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 15, 16)
+
+
+def unitraj_group(codes: np.ndarray) -> np.ndarray:
+    """UniTraj's ``map_infos`` list of each type code, in the order ``get_map_data`` concatenates
+    them: 0 lanes (1–3), 1 road lines and road edges (6–16, one list), 2 stop signs (17),
+    3 crosswalks and speed bumps (18, 19, one list)."""
+    codes = np.asarray(codes)
+    return np.select([codes <= 3, codes <= 16, codes == 17], [0, 1, 2], 3).astype(np.int8)
+
+
+def segment_point_index(start: NDArrayInt, count: NDArrayInt, num_points: int) -> tuple[NDArrayInt, NDArrayBool]:
+    """Point indices ``[..., P]`` and validity ``[..., P]`` of segments given as runs.
+
+    A segment is the run ``start .. start + count - 1`` of a point table. A run of at most P
+    points fills its first ``count`` slots; a longer one is thinned to P points exactly as
+    UniTraj's ``segment[np.linspace(0, count - 1, P, dtype=int)]`` (float64 ``k * step``,
+    the last one ``count - 1``, floored). Invalid slots index 0 (a caller's guard).
+    """
+    start = np.asarray(start, np.int64)[..., None]
+    n = np.asarray(count, np.int64)[..., None]
+    k = np.arange(num_points, dtype=np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        step = (n - 1).astype(np.float64) / max(num_points - 1, 1)
+        thinned = np.floor(k.astype(np.float64) * step).astype(np.int64)
+    thinned[..., -1] = n[..., 0] - 1
+    thin = n > num_points
+    off = np.where(thin, thinned, k)
+    valid = k < np.minimum(n, num_points)
+    return np.where(valid, start + off, 0), valid
+
+
 @dataclass(frozen=True)
 class MapSegments:
-    """Fixed-size map segments of one scene (world frame).
+    """Map segments of one scene, as runs of one table of map points (world frame).
 
     Attributes:
-        points_m: ``[S, P, 3]`` float32 points (zeros where invalid).
-        valid: ``[S, P]`` bool.
-        prev_m: ``[S, 3]`` float32 the point before each segment's first point (the first
-            point itself at a feature's start).
-        feature_type: ``[S]`` int8 :class:`~apekit.data.schema.MapFeatureType` codes.
-        center_m: ``[S, 3]`` float32 mean of the valid points.
+        point_xyz: ``[Q, 3]`` float32 map points, feature after feature.
+        point_dir: ``[Q, 3]`` float32 unit direction of each point along its own polyline
+            (``point − previous point``, zero at a feature's first point: UniTraj's
+            ``get_polyline_dir``).
+        point_type: ``[Q]`` int8 :class:`~apekit.data.schema.MapFeatureType` code of each point.
+        start: ``[S]`` int32 first point of each segment.
+        count: ``[S]`` int32 points of the segment's run (more than P: thinned to P,
+            :func:`segment_point_index`).
+        prev: ``[S]`` int32 the point before the segment's first point (the first point
+            itself at a feature's start); used by ``map_selection="pieces"``.
+        center_m: ``[S, 3]`` float32 mean of the segment's (kept) points.
+        num_points: P.
     """
 
-    points_m: NDArrayFloat32
-    valid: NDArrayBool
-    prev_m: NDArrayFloat32
-    feature_type: NDArrayInt
+    point_xyz: NDArrayFloat32
+    point_dir: NDArrayFloat32
+    point_type: NDArrayInt
+    start: NDArrayInt
+    count: NDArrayInt
+    prev: NDArrayInt
     center_m: NDArrayFloat32
+    num_points: int
 
     @property
     def num_segments(self) -> int:
-        return int(self.valid.shape[0])
+        return int(self.start.shape[0])
+
+    def index(self) -> tuple[NDArrayInt, NDArrayBool]:
+        """``([S, P] point indices, [S, P] validity)``."""
+        return segment_point_index(self.start, self.count, self.num_points)
+
+    @property
+    def valid(self) -> NDArrayBool:
+        """``[S, P]`` bool."""
+        return self.index()[1]
+
+    @property
+    def points_m(self) -> NDArrayFloat32:
+        """``[S, P, 3]`` float32 points (zeros where invalid)."""
+        idx, valid = self.index()
+        if self.point_xyz.shape[0] == 0:
+            return np.zeros(idx.shape + (3,), np.float32)
+        return np.where(valid[..., None], self.point_xyz[idx], 0.0).astype(np.float32)
+
+    @property
+    def prev_m(self) -> NDArrayFloat32:
+        """``[S, 3]`` float32 the point before each segment's first point."""
+        if self.point_xyz.shape[0] == 0:
+            return np.zeros((self.num_segments, 3), np.float32)
+        return self.point_xyz[self.prev]
+
+    @property
+    def feature_type(self) -> NDArrayInt:
+        """``[S]`` int8 type of each segment's first point."""
+        if self.point_xyz.shape[0] == 0:
+            return np.zeros(self.num_segments, np.int8)
+        return self.point_type[self.start]
+
+    def with_segments(self, start, count, prev, center_m) -> "MapSegments":
+        """Other segments over the same point table."""
+        return MapSegments(self.point_xyz, self.point_dir, self.point_type, np.asarray(start, np.int32),
+                           np.asarray(count, np.int32), np.asarray(prev, np.int32),
+                           np.asarray(center_m, np.float32).reshape(-1, 3), self.num_points)
 
     @staticmethod
     def empty(num_points: int) -> "MapSegments":
-        return MapSegments(
-            np.zeros((0, num_points, 3), np.float32), np.zeros((0, num_points), bool),
-            np.zeros((0, 3), np.float32), np.zeros(0, np.int8), np.zeros((0, 3), np.float32),
-        )
+        z = np.zeros(0, np.int32)
+        return MapSegments(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.int8),
+                           z, z, z, np.zeros((0, 3), np.float32), int(num_points))
 
 
 def time_grid(scenario: Scenario, dt_s: float) -> tuple[np.ndarray, int]:
@@ -172,8 +259,12 @@ def _totals(arc: NDArrayFloat, offsets: NDArrayInt) -> NDArrayFloat:
     return total
 
 
-def resample_by_spacing(points: NDArrayFloat, offsets: NDArrayInt, spacing_m: float, dims: int = 2):
+def resample_by_spacing(points: NDArrayFloat, offsets: NDArrayInt, spacing_m: float, dims: int = 2,
+                        *, include_end: bool = True):
     """Resample every polyline at ``spacing_m`` by arc length, plus its exact end point.
+
+    With ``include_end=False`` the targets are UniTraj's ``np.arange(0, length, spacing_m)``:
+    no end point, and a polyline of zero length (or a single point) gets no point.
 
     Returns:
         ``([Q, D] points, [Q] polyline of each point, [N + 1] new offsets)``; an empty polyline
@@ -192,10 +283,13 @@ def resample_by_spacing(points: NDArrayFloat, offsets: NDArrayInt, spacing_m: fl
         per_feature = np.where(nonempty, np.floor(total / spacing_m) + 2, 0)
     checked_count(per_feature.sum(), limit=MAX_MAP_POINTS, what=f"map points at {spacing_m:g} m spacing",
                   field="map_features")
-    n_new = np.where(nonempty, np.floor(total / spacing_m).astype(np.int64) + 1, 0)
-    # One extra point for the exact end when the last sample falls short of it.
-    end_gap = total - (n_new - 1) * spacing_m
-    n_new = n_new + ((end_gap > 1e-6 * spacing_m) & nonempty)
+    if include_end:
+        n_new = np.where(nonempty, np.floor(total / spacing_m).astype(np.int64) + 1, 0)
+        # One extra point for the exact end when the last sample falls short of it.
+        end_gap = total - (n_new - 1) * spacing_m
+        n_new = n_new + ((end_gap > 1e-6 * spacing_m) & nonempty)
+    else:
+        n_new = np.where(nonempty, np.ceil(total / spacing_m), 0).astype(np.int64)
     new_off = np.concatenate([[0], np.cumsum(n_new)])
     seg_new = np.repeat(np.arange(n_new.size), n_new)
     k = np.arange(int(new_off[-1])) - np.repeat(new_off[:-1], n_new)
@@ -233,32 +327,133 @@ def resample_polylines(
     return _interpolate_at(points, offsets, arc, seg, seg_new, frac * total[seg_new])
 
 
-def split_polylines(mf: MapFeatures, num_points: int, spacing_m: float) -> MapSegments:
-    """Resample features at ``spacing_m`` and cut them into segments of ``num_points`` points."""
+def polyline_directions(points: NDArrayFloat, offsets: NDArrayInt) -> NDArrayFloat32:
+    """``[Q, 3]`` unit direction of every point from the previous point of its own polyline, zero
+    at each polyline's first point (UniTraj's ``get_polyline_dir``: ``diff / max(|diff|, 1e-6)``)."""
+    d = np.zeros_like(points, dtype=np.float64)
+    if len(points) > 1:
+        d[1:] = np.diff(points, axis=0)
+    lengths = np.diff(offsets)
+    d[offsets[:-1][lengths > 0]] = 0.0
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    return (d / np.maximum(norm, 1e-6)).astype(np.float32)
+
+
+def unitraj_map_points(mf: MapFeatures, spacing_m: float = 0.5) -> tuple[NDArrayFloat, NDArrayInt, NDArrayInt]:
+    """The map as UniTraj's ``preprocess`` reads it: ``(points [Q, 3], offsets [M' + 1], codes [M'])``.
+
+    Features of :data:`UNITRAJ_DROPPED_TYPES` are left out. Lanes, road lines and road edges
+    are resampled like UniTraj's ``interpolate_polyline``: in the ground plane at
+    ``np.arange(0, length, spacing_m)`` (no end point), z set to 0; a single-point one keeps its
+    point; one of zero length gets none (UniTraj then fails the whole scene, apekit drops the
+    feature). Stop signs, crosswalks and speed bumps keep their points. Features stay in the
+    map's order.
+    """
+    lengths = np.diff(mf.offsets)
+    codes = mf.feature_type.astype(np.int64)
+    keep = ~np.isin(codes, UNITRAJ_DROPPED_TYPES) & (lengths > 0)
+    resampled = np.isin(codes, UNITRAJ_RESAMPLED_TYPES) & (lengths > 1)
+    seg = np.repeat(np.arange(codes.size), lengths)
+    # Resampled features: 2-D arc length, z = 0.
+    sel = resampled[seg]
+    sub_len = lengths[resampled]
+    sub_off = np.concatenate([[0], np.cumsum(sub_len)]).astype(np.int64)
+    xy, _, new_off = resample_by_spacing(mf.points_m[sel, :2], sub_off, spacing_m, include_end=False)
+    n_out = np.where(keep, lengths, 0)
+    n_out[resampled] = np.diff(new_off)
+    out_off = np.concatenate([[0], np.cumsum(n_out)]).astype(np.int64)
+    points = np.zeros((int(out_off[-1]), 3))
+    # Raw features (kept as they are) and resampled ones, each written in one scatter.
+    raw = keep & ~resampled
+    raw_pts = raw[seg]
+    dst = np.repeat(out_off[:-1][raw], lengths[raw]) + (np.arange(len(seg))[raw_pts] - np.repeat(mf.offsets[:-1][raw], lengths[raw]))
+    points[dst] = mf.points_m[raw_pts]
+    res_idx = np.flatnonzero(resampled)
+    dst = np.repeat(out_off[:-1][res_idx], np.diff(new_off)) + (
+        np.arange(int(new_off[-1])) - np.repeat(new_off[:-1], np.diff(new_off)))
+    points[dst, :2] = xy
+    nonempty = keep & (n_out > 0)
+    kept_len = n_out[nonempty]
+    return points, np.concatenate([[0], np.cumsum(kept_len)]).astype(np.int64), codes[nonempty]
+
+
+def _table(points: NDArrayFloat, offsets: NDArrayInt, codes: NDArrayInt, num_points: int) -> MapSegments:
+    """A :class:`MapSegments` point table (no segment yet)."""
+    check_nbytes((len(points), 3), np.float32, what="map points", field="map_features")
+    return MapSegments(
+        points.astype(np.float32), polyline_directions(points, offsets),
+        np.repeat(np.asarray(codes, np.int8), np.diff(offsets)),
+        *(np.zeros(0, np.int32),) * 3, np.zeros((0, 3), np.float32), int(num_points),
+    )
+
+
+def _segment_centres(table: MapSegments, start: NDArrayInt, count: NDArrayInt) -> NDArrayFloat32:
+    """``[S, 3]`` float32 mean of each segment's kept points (float32 sums)."""
+    idx, valid = segment_point_index(start, count, table.num_points)
+    if table.point_xyz.shape[0] == 0:
+        return np.zeros((len(start), 3), np.float32)
+    check_nbytes(idx.shape + (3,), np.float32, what="map segments", field="map_features")
+    pts = np.where(valid[..., None], table.point_xyz[idx], np.float32(0.0))
+    n = valid.sum(axis=1, keepdims=True)
+    return (pts.sum(axis=1) / np.maximum(n, 1)).astype(np.float32)
+
+
+def _chunks(run_start: NDArrayInt, run_len: NDArrayInt, num_points: int) -> tuple[NDArrayInt, NDArrayInt, NDArrayInt]:
+    """Cut runs into pieces of at most P points: ``(start, count, piece index within its run)``."""
+    per_run = -(-run_len // num_points)  # ceil
+    total = int(per_run.sum())
+    j = np.arange(total) - np.repeat(np.concatenate([[0], np.cumsum(per_run)[:-1]]), per_run)
+    start = np.repeat(run_start, per_run) + j * num_points
+    count = np.minimum(num_points, np.repeat(run_len, per_run) - j * num_points)
+    return start, count, j
+
+
+def split_polylines(mf: MapFeatures, num_points: int, spacing_m: float, *, mode: str = "pieces",
+                    break_distance_m: float = 1.0) -> MapSegments:
+    """The map segments of one scene.
+
+    ``mode``:
+
+    - ``"pieces"`` (apekit's): every feature resampled at ``spacing_m`` with its exact end
+      point and cut into segments of ``num_points`` points; features stay separate.
+    - ``"unitraj_split"`` (UniTraj's ``get_manually_split_map_data``): the map read as UniTraj
+      does (:func:`unitraj_map_points`), all points in one sequence broken where two
+      consecutive points are more than ``break_distance_m`` apart (consecutive features whose
+      end and start are closer stay joined, as in UniTraj), each stretch cut into pieces of
+      ``num_points`` points.
+    - ``"unitraj_box"``: the map read as UniTraj does, one segment per whole feature, in the
+      order of UniTraj's ``map_infos`` lists (:func:`unitraj_group`); the pieces of each sample
+      are cut from them by :func:`apekit.data.selection.select_box_pieces`.
+    """
     if mf.num_features == 0 or len(mf.points_m) == 0:
         return MapSegments.empty(num_points)
-    pts, _, off = resample_by_spacing(mf.points_m, mf.offsets, spacing_m)
+    if mode == "pieces":
+        pts, _, off = resample_by_spacing(mf.points_m, mf.offsets, spacing_m)
+        codes = mf.feature_type
+    elif mode in ("unitraj_split", "unitraj_box"):
+        pts, off, codes = unitraj_map_points(mf, spacing_m)
+    else:
+        raise ValueError(f"unknown map segmentation mode {mode!r}")
+    if len(pts) == 0:  # every feature left out (types UniTraj skips, zero length)
+        return MapSegments.empty(num_points)
+    table = _table(pts, off, codes, num_points)
     n_per_feat = np.diff(off)
-    # Previous point of every resampled point (itself at a feature's first point).
-    prev = np.empty_like(pts)
-    prev[1:] = pts[:-1]
-    first = off[:-1][n_per_feat > 0]
-    prev[first] = pts[first]
-    segs_per_feat = -(-n_per_feat // num_points)  # ceil
-    seg_off = np.concatenate([[0], np.cumsum(segs_per_feat)])
-    s_count = int(seg_off[-1])
-    check_nbytes((s_count, num_points, 3), np.float32, what="map segments", field="map_features")
-    # Position of every point inside its feature → (segment, slot).
-    k = np.arange(len(pts)) - np.repeat(off[:-1], n_per_feat)
-    seg_idx = np.repeat(seg_off[:-1], n_per_feat) + k // num_points
-    slot = k % num_points
-    points = np.zeros((s_count, num_points, 3), np.float32)
-    valid = np.zeros((s_count, num_points), bool)
-    points[seg_idx, slot] = pts
-    valid[seg_idx, slot] = True
-    seg_prev = np.zeros((s_count, 3), np.float32)
-    seg_prev[seg_idx[slot == 0]] = prev[slot == 0]
-    seg_type = np.repeat(mf.feature_type, segs_per_feat).astype(np.int8)
-    counts = valid.sum(axis=1, keepdims=True)
-    center = (points.sum(axis=1) / np.maximum(counts, 1)).astype(np.float32)
-    return MapSegments(points, valid, seg_prev, seg_type, center)
+    if mode == "unitraj_box":
+        order = np.argsort(unitraj_group(codes), kind="stable")
+        start, count = off[:-1][order], n_per_feat[order]
+        return table.with_segments(start, count, start, np.zeros((len(start), 3), np.float32))
+    if mode == "pieces":
+        start, count, j = _chunks(off[:-1], n_per_feat, num_points)
+        prev = np.where(j > 0, start - 1, start)  # continuity across the pieces of a feature
+    else:
+        xy = table.point_xyz[:, :2].astype(np.float64)
+        gap = np.zeros(len(xy), bool)
+        if len(xy) > 1:
+            gap[1:] = np.linalg.norm(np.diff(xy, axis=0), axis=1) > break_distance_m
+        gap[0] = True
+        run_start = np.flatnonzero(gap)
+        run_len = np.diff(np.concatenate([run_start, [len(xy)]]))
+        start, count, _ = _chunks(run_start, run_len, num_points)
+        prev = start
+    check_nbytes((len(start), num_points, 3), np.float32, what="map segments", field="map_features")
+    return table.with_segments(start, count, prev, _segment_centres(table, start, count))

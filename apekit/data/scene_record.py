@@ -22,11 +22,12 @@ import numpy as np
 
 from apekit.data.bounds import MAX_SAMPLES_PER_SCENE, UNTYPED_DATA_ERRORS, untyped_to_data_error
 from apekit.data.config import BuilderConfig
-from apekit.data.difficulty import kalman_difficulty
+from apekit.data.difficulty import kalman_difficulty, kalman_difficulty_unitraj
 from apekit.data.preprocess import MapSegments, pack_tracks, split_polylines
 from apekit.data.schema import Scenario
-from apekit.data.selection import SampleIndex, candidate_samples, select_agents, select_roads
-from apekit.data.trajectory_type import classify_trajectory
+from apekit.data.selection import (SampleIndex, candidate_samples, select_agents, select_box_pieces, select_roads,
+                                   select_roads_ahead)
+from apekit.data.trajectory_type import classify_trajectory, classify_trajectory_unitraj
 from apekit.errors import DataError, InvalidValueError, LimitExceededError, NoEligibleAgentError
 
 #: Names of the 10 packed track columns (:data:`apekit.data.layout.WORLD`), for messages.
@@ -155,19 +156,31 @@ def _build_scene(scenario: Scenario, cfg: BuilderConfig, require_samples: bool, 
             field="tracks",
         )
     stage[0] = "map_features"
-    segments = split_polylines(scenario.map_features, cfg.num_points_per_polyline, cfg.point_spacing_m)
+    segments = split_polylines(scenario.map_features, cfg.num_points_per_polyline, cfg.point_spacing_m,
+                               mode=cfg.map_selection, break_distance_m=cfg.map_break_distance_m)
+    if cfg.map_selection == "unitraj_box":  # the pieces themselves depend on the sample
+        segments, road_rows = select_box_pieces(segments, tracks, steps, rows, cfg)
     stage[0] = "tracks"
+    if cfg.map_selection == "unitraj_split":
+        road_rows = select_roads_ahead(segments, tracks, steps, rows, cfg)
+    elif cfg.map_selection == "pieces":
+        road_rows = select_roads(segments, tracks, steps, rows, cfg)
     agent_rows = select_agents(tracks, steps, rows, cfg)
-    road_rows = select_roads(segments, tracks, steps, rows, cfg)
     past, fut = _center_frame_states(tracks, rows, steps, cfg)
     _refuse_non_finite(past, "centre-frame history", ids, rows, steps)
     _refuse_non_finite(fut, "centre-frame future", ids, rows, steps)
-    kd = kalman_difficulty(past[..., :2], past[..., 9] > 0.5, fut[..., :2], fut[..., 9] > 0.5, cfg.dt_s)
+    kalman = kalman_difficulty_unitraj if cfg.kalman_difficulty == "unitraj" else kalman_difficulty
+    kd = kalman(past[..., :2], past[..., 9] > 0.5, fut[..., :2], fut[..., 9] > 0.5, cfg.dt_s)
     _refuse_non_finite(kd, "kalman difficulty", ids, rows, steps)
-    traj_type = classify_trajectory(
-        fut[..., :2], fut[..., 9] > 0.5, fut[..., 6], past[:, -1, 7:9],
-        current_valid=past[:, -1, 9] > 0.5, gt_velocity=fut[..., 7:9], dt_s=cfg.dt_s,
-    ).astype(np.int8)
+    if cfg.trajectory_type_rules == "unitraj":
+        traj_type = classify_trajectory_unitraj(fut[..., :2], fut[..., 9] > 0.5, fut[..., 7:9], past[:, -1, 7:9])
+    else:
+        traj_type = classify_trajectory(
+            fut[..., :2], fut[..., 9] > 0.5, fut[..., 6], past[:, -1, 7:9],
+            current_valid=past[:, -1, 9] > 0.5, gt_velocity=fut[..., 7:9], dt_s=cfg.dt_s,
+            rules=cfg.trajectory_type_rules,
+        )
+    traj_type = traj_type.astype(np.int8)
     return SceneRecord(
         scenario_id=scenario.scenario_id,
         dataset_name=scenario.dataset_name,

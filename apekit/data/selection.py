@@ -7,6 +7,11 @@ vectorised over the scene's samples: distance matrices ``[S, A]`` and ``[S, M]``
 A sample is ``(current_step, centre_row)``: the centre agent's row in the packed tracks and the
 step that becomes index ``T-1`` of the history.
 
+Map segments per sample, by ``BuilderConfig.map_selection``: :func:`select_roads` (apekit's
+pieces: the R nearest within ``map_range_m``), :func:`select_roads_ahead` (UniTraj's
+``manually_split_lane: True``), :func:`select_box_pieces` (UniTraj's ``manually_split_lane:
+False``: the pieces themselves depend on the sample).
+
 The pairwise matrices are computed in chunks of samples of at most
 :data:`~apekit.data.bounds.CHUNK_ELEMENTS` entries, so memory stays bounded however many
 samples, agents or segments a scene has.
@@ -20,7 +25,7 @@ import numpy as np
 
 from apekit.data.bounds import CHUNK_ELEMENTS
 from apekit.data.config import BuilderConfig
-from apekit.data.preprocess import MapSegments
+from apekit.data.preprocess import MapSegments, segment_point_index
 from apekit.data.schema import ObjectType
 from apekit.typing import NDArrayFloat32, NDArrayInt
 
@@ -191,3 +196,144 @@ def select_roads(segments: MapSegments, tracks: NDArrayFloat32, current_step: np
     if rows.shape[1] < r:
         rows = np.concatenate([rows, np.full((s, r - rows.shape[1]), -1, np.int32)], axis=1)
     return rows
+
+
+def _ahead(tracks: NDArrayFloat32, current_step: np.ndarray, center_row: np.ndarray, offset_m: float):
+    """``(xy [S, 2], cos [S], sin [S])``: the point ``offset_m`` ahead of each centre agent
+    along its heading (float64), and the heading's cosine and sine."""
+    state = tracks[center_row, current_step].astype(np.float64)
+    c, s = np.cos(state[:, 6]), np.sin(state[:, 6])
+    return state[:, :2] + offset_m * np.stack([c, s], axis=1), c, s
+
+
+def _pad_rows(rows: np.ndarray, r: int) -> NDArrayInt:
+    rows = rows.astype(np.int32)
+    if rows.shape[1] < r:
+        rows = np.concatenate([rows, np.full((rows.shape[0], r - rows.shape[1]), -1, np.int32)], axis=1)
+    return rows
+
+
+def select_roads_ahead(segments: MapSegments, tracks: NDArrayFloat32, current_step: np.ndarray,
+                       center_row: np.ndarray, cfg: BuilderConfig) -> NDArrayInt:
+    """``[S, R]`` segment rows per sample by UniTraj's ``get_manually_split_map_data`` rule: when
+    the scene has more than R segments, the R whose centre (mean of its points) is nearest the
+    point ``map_center_offset_m`` ahead of the agent, nearest first; otherwise every segment, in
+    map order (no range limit in either case)."""
+    r = cfg.max_num_roads
+    s = current_step.shape[0]
+    m = segments.num_segments
+    if s == 0 or m == 0:
+        return np.full((s, r), -1, np.int32)
+    if m <= r:
+        return _pad_rows(np.tile(np.arange(m), (s, 1)), r)
+    step = max(1, CHUNK_ELEMENTS // m)
+    if s > step:
+        return np.concatenate([
+            select_roads_ahead(segments, tracks, current_step[c0 : c0 + step], center_row[c0 : c0 + step], cfg)
+            for c0 in range(0, s, step)
+        ])
+    ahead, _, _ = _ahead(tracks, current_step, center_row, cfg.map_center_offset_m)
+    centre = segments.center_m[:, :2].astype(np.float64)
+    dist = np.hypot(centre[None, :, 0] - ahead[:, None, 0], centre[None, :, 1] - ahead[:, None, 1])  # [S, M]
+    part = np.argpartition(dist, r - 1, axis=1)[:, :r]
+    order = np.take_along_axis(part, np.argsort(np.take_along_axis(dist, part, axis=1), axis=1, kind="stable"), axis=1)
+    return order.astype(np.int32)
+
+
+def select_box_pieces(features: MapSegments, tracks: NDArrayFloat32, current_step: np.ndarray,
+                      center_row: np.ndarray, cfg: BuilderConfig) -> tuple[MapSegments, NDArrayInt]:
+    """Per-sample pieces by UniTraj's ``get_map_data`` rule (``manually_split_lane: False``).
+
+    In each centre agent's frame, the points of every feature with
+    ``|x − map_center_offset_m| < map_range_m`` and ``|y| < map_range_m`` form runs (maximal
+    stretches of consecutive points of one feature); a run of more than P points is thinned to P
+    (:func:`~apekit.data.preprocess.segment_point_index`). Runs are ranked by UniTraj's distance,
+    the sum over the P slots of the distance of each point to the point ahead, an empty slot
+    counting as a point at the agent (``|offset|``), over the number of kept points; the R
+    smallest are kept, smallest first (ties keep UniTraj's order: lanes, road lines and edges,
+    stop signs, crosswalks and speed bumps, each in map order, a feature's runs in order).
+
+    Args:
+        features: one segment per whole feature (:func:`~apekit.data.preprocess.split_polylines`
+            with ``mode="unitraj_box"``), in UniTraj's order.
+
+    Returns:
+        ``(pieces, rows)``: the distinct pieces of all samples over the same point table, and
+        ``[S, R]`` int32 rows into them (-1 pads).
+    """
+    r, p = cfg.max_num_roads, cfg.num_points_per_polyline
+    s_all = current_step.shape[0]
+    q = features.point_xyz.shape[0]
+    empty = (features.with_segments(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 3))),
+             np.full((s_all, r), -1, np.int32))
+    if s_all == 0 or q == 0 or features.num_segments == 0:
+        return empty
+    # Feature of every point, and its rank in UniTraj's order.
+    rank_of_point = np.full(q, -1, np.int64)
+    owner = np.repeat(np.arange(features.num_segments), features.count)
+    pos = np.repeat(features.start.astype(np.int64), features.count) + (
+        np.arange(owner.size) - np.repeat(np.concatenate([[0], np.cumsum(features.count)[:-1]]), features.count))
+    rank_of_point[pos] = owner
+    first = np.zeros(q, bool)
+    first[features.start] = True
+    xy = features.point_xyz[:, :2].astype(np.float64)
+    off = float(cfg.map_center_offset_m)
+    half = float(cfg.map_range_m)
+    starts, counts, rows_out = [], [], []
+    step = max(1, CHUNK_ELEMENTS // (2 * q))  # a few [n, Q] float64 arrays at a time
+    n_pieces = 0
+    for c0 in range(0, s_all, step):
+        cs, cr = current_step[c0 : c0 + step], center_row[c0 : c0 + step]
+        n_s = cs.shape[0]
+        state = tracks[cr, cs].astype(np.float64)
+        c, s = np.cos(state[:, 6])[:, None], np.sin(state[:, 6])[:, None]
+        dx, dy = xy[None, :, 0] - state[:, None, 0], xy[None, :, 1] - state[:, None, 1]
+        lx, ly = c * dx + s * dy, -s * dx + c * dy  # [n, Q] centre frame
+        del dx, dy
+        inside = (np.abs(lx - off) < half) & (np.abs(ly) < half)
+        # Runs over the inside points only (a few thousand per sample, of Q): a run starts at a
+        # feature's first point or after a gap in the flat indices.
+        flat = np.flatnonzero(inside)
+        sample, pt = np.divmod(flat, q)
+        gap = np.ones(flat.size, bool)
+        gap[1:] = np.diff(flat) != 1
+        run_c = np.flatnonzero(gap | first[pt])  # run starts, as positions in `flat`
+        n = np.diff(np.append(run_c, flat.size))
+        sample, q0 = sample[run_c], pt[run_c]
+        # UniTraj's ranking distance of every run.
+        d = np.hypot(lx.reshape(-1)[flat] - off, ly.reshape(-1)[flat])
+        del lx, ly, inside
+        total = np.add.reduceat(d, run_c) if run_c.size else np.zeros(0)
+        long = np.flatnonzero(n > p)
+        if long.size:
+            idx, _ = segment_point_index(q0[long], n[long], p)
+            total[long] = d[run_c[long][:, None] + (idx - q0[long][:, None])].sum(axis=1)
+        kept = np.minimum(n, p)
+        dist = (total + (p - kept) * abs(off)) / kept
+        # Per sample: UniTraj's order, then by distance (stable), the first R.
+        order = np.lexsort((q0, rank_of_point[q0], dist, sample))
+        sample, q0, n = sample[order], q0[order], n[order]
+        counts_per = np.bincount(sample, minlength=n_s)
+        first_of = np.concatenate([[0], np.cumsum(counts_per)[:-1]])
+        j = np.arange(sample.size) - first_of[sample]
+        take = j < r
+        rows = np.full((n_s, r), -1, np.int64)
+        rows[sample[take], j[take]] = n_pieces + np.arange(int(take.sum()))
+        n_pieces += int(take.sum())
+        starts.append(q0[take])
+        counts.append(n[take])
+        rows_out.append(rows)
+    start = np.concatenate(starts)
+    count = np.concatenate(counts)
+    rows = np.concatenate(rows_out)
+    if start.size == 0:
+        return empty
+    # Samples of a scene share pieces: keep each distinct run once.
+    key = start.astype(np.int64) * (q + 1) + count
+    uniq, inverse = np.unique(key, return_inverse=True)
+    u_start, u_count = np.divmod(uniq, q + 1)
+    rows = np.where(rows >= 0, inverse.reshape(-1)[np.maximum(rows, 0)], -1).astype(np.int32)
+    idx, valid = segment_point_index(u_start, u_count, p)
+    pts = np.where(valid[..., None], features.point_xyz[idx], np.float32(0.0))
+    centre = (pts.sum(axis=1) / np.maximum(valid.sum(axis=1, keepdims=True), 1)).astype(np.float32)
+    return features.with_segments(u_start, u_count, u_start, centre), rows

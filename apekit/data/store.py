@@ -7,6 +7,9 @@ fingerprint, counts and the string tables). Nothing is unpickled when loading.
 
 Format version history:
     1: first version.
+    2: map segments as runs of a per-scene table of map points (``map_point_*``,
+       ``segment_start`` / ``segment_count`` / ``segment_prev`` / ``segment_center``), so that
+       the unitraj map rules (per-sample pieces, per-point directions and types) fit.
 """
 
 from __future__ import annotations
@@ -24,14 +27,15 @@ import numpy as np
 from apekit.data.scene_record import SceneRecord
 from apekit.errors import CacheError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 #: Every array of a store: name → (dtype, trailing shape kind). Checked on load.
 ARRAY_NAMES = (
     "scene_track_offset", "scene_state_offset", "scene_num_tracks", "scene_num_steps",
-    "scene_segment_offset", "scene_sdc_row", "scene_map_center",
+    "scene_segment_offset", "scene_point_offset", "scene_sdc_row", "scene_map_center",
     "track_states", "track_object_type",
-    "segment_points", "segment_valid", "segment_prev", "segment_type", "segment_center",
+    "map_point_xyz", "map_point_dir", "map_point_type",
+    "segment_start", "segment_count", "segment_prev", "segment_center",
     "sample_scene", "sample_current_step", "sample_center_row", "sample_agent_rows",
     "sample_road_rows", "sample_kalman_difficulty", "sample_trajectory_type",
 )
@@ -43,8 +47,12 @@ class SampleStore:
 
     Shapes (``Σ`` over scenes): ``track_states [ΣA·T, 10]`` float32 rows of scene ``k`` start
     at ``scene_state_offset[k]``, track ``a`` step ``t`` at ``+ a * scene_num_steps[k] + t``;
-    ``track_object_type [ΣA]``; ``segment_points [ΣS, P, 3]``; ``sample_agent_rows [n, N]`` and
-    ``sample_road_rows [n, R]`` index rows *within* the sample's scene (-1 pads).
+    ``track_object_type [ΣA]``; ``map_point_xyz [ΣQ, 3]`` (and ``map_point_dir``,
+    ``map_point_type``) of scene ``k`` start at ``scene_point_offset[k]``; segment ``j`` of scene
+    ``k`` is row ``scene_segment_offset[k] + j`` of ``segment_start [ΣS]`` (a point of its
+    scene), ``segment_count``, ``segment_prev`` and ``segment_center [ΣS, 3]``;
+    ``sample_agent_rows [n, N]`` and ``sample_road_rows [n, R]`` index rows *within* the
+    sample's scene (-1 pads).
     """
 
     arrays: Dict[str, np.ndarray]
@@ -83,6 +91,7 @@ class SampleStore:
         n_tracks = np.array([r.tracks.shape[0] for r in recs], np.int64)
         n_steps = np.array([r.tracks.shape[1] for r in recs], np.int64)
         n_segs = np.array([r.segments.num_segments for r in recs], np.int64)
+        n_pts = np.array([r.segments.point_xyz.shape[0] for r in recs], np.int64)
         n_samp = np.array([r.num_samples for r in recs], np.int64)
 
         def cat(parts, shape, dtype):
@@ -94,14 +103,17 @@ class SampleStore:
             "scene_num_tracks": n_tracks,
             "scene_num_steps": n_steps,
             "scene_segment_offset": np.concatenate([[0], np.cumsum(n_segs)[:-1]]).astype(np.int64) if recs else np.zeros(0, np.int64),
+            "scene_point_offset": np.concatenate([[0], np.cumsum(n_pts)[:-1]]).astype(np.int64) if recs else np.zeros(0, np.int64),
             "scene_sdc_row": np.array([r.sdc_row for r in recs], np.int32),
             "scene_map_center": cat([r.map_center_m[None] for r in recs], (0, 3), np.float32),
             "track_states": cat([r.tracks.reshape(-1, 10) for r in recs], (0, 10), np.float32),
             "track_object_type": cat([r.object_type for r in recs], (0,), np.int8),
-            "segment_points": cat([r.segments.points_m for r in recs], (0, num_points, 3), np.float32),
-            "segment_valid": cat([r.segments.valid for r in recs], (0, num_points), bool),
-            "segment_prev": cat([r.segments.prev_m for r in recs], (0, 3), np.float32),
-            "segment_type": cat([r.segments.feature_type for r in recs], (0,), np.int8),
+            "map_point_xyz": cat([r.segments.point_xyz for r in recs], (0, 3), np.float32),
+            "map_point_dir": cat([r.segments.point_dir for r in recs], (0, 3), np.float32),
+            "map_point_type": cat([r.segments.point_type for r in recs], (0,), np.int8),
+            "segment_start": cat([r.segments.start for r in recs], (0,), np.int32),
+            "segment_count": cat([r.segments.count for r in recs], (0,), np.int32),
+            "segment_prev": cat([r.segments.prev for r in recs], (0,), np.int32),
             "segment_center": cat([r.segments.center_m for r in recs], (0, 3), np.float32),
             "sample_scene": np.repeat(np.arange(len(recs), dtype=np.int32), n_samp),
             "sample_current_step": cat([r.samples.current_step for r in recs], (0,), np.int32),

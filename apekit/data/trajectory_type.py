@@ -280,3 +280,41 @@ def map_bucket(trajectory_type: Any) -> NDArrayInt:
     """mAP bucket of each code: Waymo bins RIGHT_U_TURN (4) with RIGHT_TURN (5); −1 stays −1."""
     t = np.asarray(trajectory_type).astype(np.int64)
     return np.where(t == TrajectoryType.RIGHT_U_TURN, int(TrajectoryType.RIGHT_TURN), t)
+
+
+def classify_trajectory_unitraj(gt: Any, gt_valid: Any, gt_velocity: Any, current_velocity: Any) -> NDArrayInt:
+    """UniTraj's ``get_trajectory_type``, vectorised over samples (centre-agent frame).
+
+    End state: the last valid future step (position, velocity); end heading: the direction of
+    the last step of the future positions, ``atan2`` of ``gt[last] − gt[last − 1]`` taken from
+    the zero-filled ground truth as UniTraj does (an invalid step before it counts as the
+    origin); start: the origin, heading 0, ``current_velocity``. Then the ``"legacy"`` rules
+    (Waymo's MTR-era thresholds, heading not wrapped). Where ``last`` is 0 UniTraj's
+    ``get_heading`` gets a single point and the whole scene fails; apekit takes the step from the
+    current position (the origin). No valid future step: −1.
+
+    Args:
+        gt: ``[N, F, 2]`` future positions, zeros at invalid steps. gt_valid: ``[N, F]``.
+        gt_velocity: ``[N, F, 2]`` future velocities. current_velocity: ``[N, 2]``.
+    """
+    g = _field(gt, "ground_truth", (None, None, 2), xy=True).astype(np.float64)
+    N, F = g.shape[:2]
+    v = _field(gt_valid, "gt_valid", (N, F), mask=True)
+    gv = _field(gt_velocity, "gt_velocity", (N, F, 2), xy=True).astype(np.float64)
+    cur_v = _field(current_velocity, "current_velocity", (N, 2), xy=True).astype(np.float64)
+    g = np.where(v[..., None], g, 0.0)
+    _require_finite(g, v, "ground_truth")
+    n_idx = np.arange(N)
+    ok = v.any(axis=1)
+    last = F - 1 - np.argmax(v[:, ::-1], axis=1)
+    end = g[n_idx, last]
+    before = np.where((last >= 1)[:, None], g[n_idx, np.maximum(last - 1, 0)], 0.0)
+    step = end - before
+    heading = np.arctan2(step[:, 1], step[:, 0])
+    end_v = gv[n_idx, last]
+    code = classify_from_deltas(
+        np.where(ok, end[:, 0], 0.0), np.where(ok, end[:, 1], 0.0), np.where(ok, heading, 0.0),
+        np.where(ok, np.hypot(cur_v[:, 0], cur_v[:, 1]), 0.0), np.where(ok, np.hypot(end_v[:, 0], end_v[:, 1]), 0.0),
+        rules="legacy",
+    )
+    return np.where(ok, code, int(TrajectoryType.UNCLASSIFIED)).astype(np.int64)

@@ -21,7 +21,7 @@ from apekit.data.readers.scenarionet import load_scenarionet_scenario
 from apekit.data.readers.womd import WOMDSource
 from apekit.data.schema import MapFeatures, Scenario
 from apekit.data.sources import SkipReport
-from apekit.data.store import SampleStore
+from apekit.data.store import FORMAT_VERSION, SampleStore
 from apekit.errors import CacheError, CorruptFileError, NoEligibleAgentError
 
 SMALL = builder_config("unitraj-mtr", max_num_agents=16, max_num_roads=64)
@@ -214,7 +214,7 @@ def test_cache_round_trip_no_pickle_and_rebuild(shared_data, tmp_path, monkeypat
     assert len(cached) == 1
     files = {p.suffix for p in cached[0].iterdir()}
     assert files == {".npy", ".json"}
-    assert json.loads((cached[0] / "manifest.json").read_text())["format_version"] == 1
+    assert json.loads((cached[0] / "manifest.json").read_text())["format_version"] == FORMAT_VERSION
     import apekit.data.cache_build as build_mod
 
     def boom(*a, **k):
@@ -268,6 +268,8 @@ def test_dataset_single_items_and_collate_agree(boston):
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
             assert torch.equal(v, stacked[k]), k
+        elif isinstance(v, np.ndarray):  # center_objects_type under the unitraj rules
+            assert isinstance(stacked[k], np.ndarray) and np.array_equal(v, stacked[k]), k
         else:
             assert v == stacked[k]
 

@@ -185,7 +185,7 @@ def test_store_without_any_map_segment_assembles():
     """collate raised IndexError when no scene in the store had a map segment."""
     sc = dataclasses.replace(_scenario(), map_features=MapFeatures.empty())
     store = _store([sc])
-    assert store.arrays["segment_points"].shape[0] == 0 and len(store) > 0
+    assert store.arrays["segment_start"].shape[0] == 0 and len(store) > 0
     batch = assemble_batch(store, np.arange(len(store)), CFG)
     validate_batch(batch, CFG)
     assert not batch["input_dict"]["map_polylines_mask"].any()
