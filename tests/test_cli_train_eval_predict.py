@@ -1,6 +1,6 @@
 """``apekit train`` → ``apekit eval`` → ``apekit predict`` through the CLI (``apekit.cli.main``)
 on a tiny synthetic domain: a run trained one epoch and resumed for a second one (continued,
-not restarted), the bench's table and files from the checkpoint, the predictions file's
+not restarted), a run killed mid-training and resumed to the uninterrupted run's weights, the bench's table and files from the checkpoint, the predictions file's
 documented columns and one row per sample; and the one-line errors (missing file, bad config
 key, incompatible checkpoint)."""
 
@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +97,37 @@ def test_resume_continues_the_interrupted_run(run):
     assert "max_epochs: 2" in (out / "config.yaml").read_text()
     # validation ran after each epoch, on the held-out validation split
     assert [v["epoch"] for v in state["val_history"]] == [0, 1]
+
+
+def _train_process(cfg: Path, out: Path, cache: Path, *extra: str) -> subprocess.Popen:
+    env = {**os.environ, "APEKIT_CACHE": str(cache), "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "apekit.cli", "train", "--config", str(cfg), "--out", str(out),
+                             "--no-progress", "--set", "max_epochs=3", *extra],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_killed_train_resumes_to_the_uninterrupted_result(run, tmp_path):
+    """``apekit train`` killed (SIGKILL) after its first epoch's checkpoint, then ``--resume``:
+    the final checkpoint equals an uninterrupted run's, weight for weight."""
+    cache = run["root"] / "cache"
+    ref = _train_process(run["config"], tmp_path / "ref", cache)
+    assert ref.wait(timeout=600) == 0, ref.stderr.read()
+    out = tmp_path / "killed"
+    proc = _train_process(run["config"], out, cache)
+    deadline = time.monotonic() + 600
+    while not (out / "epoch=000.ckpt").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait(timeout=60)
+    assert (out / "last.ckpt").exists() and not (out / "epoch=002.ckpt").exists()  # really cut short
+    resumed = _train_process(run["config"], out, cache, "--resume")
+    assert resumed.wait(timeout=600) == 0, resumed.stderr.read()
+    a = torch.load(tmp_path / "ref" / "last.ckpt", weights_only=True)
+    b = torch.load(out / "last.ckpt", weights_only=True)
+    assert [h["epoch"] for h in b["apekit"]["history"]] == list(range(3))
+    assert b["apekit"]["steps_done"] == a["apekit"]["steps_done"]
+    differ = [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])]
+    assert not differ, differ[:5]
 
 
 def test_eval_writes_the_bench_table_and_files(run, capsys, tmp_path):
