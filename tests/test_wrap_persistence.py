@@ -78,6 +78,7 @@ def test_lazy_creation_still_works_with_one_warning():
 CHILD = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, sys.argv[1])
+    torch.set_num_threads(int(sys.argv[4]))  # the parent's: the same reduction order, bit for bit
     import apekit
     from _wrap_models import ToyUniTraj, toy_batch
 
@@ -105,7 +106,8 @@ def test_state_dict_round_trips_through_a_fresh_process(tmp_path):
         ape.update_router(b, ape(b))
     ref = ape.predict(toy_batch(seed=99))
     torch.save(ape.state_dict(), tmp_path / "ape.pt")
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(TESTS), str(tmp_path / "ape.pt"), str(tmp_path / "out.pt")],
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(TESTS), str(tmp_path / "ape.pt"), str(tmp_path / "out.pt"),
+                           str(torch.get_num_threads())],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = torch.load(tmp_path / "out.pt", weights_only=True)

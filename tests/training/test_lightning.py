@@ -294,9 +294,10 @@ class _SelfInterrupt(pl.Callback):
 
 
 def test_ctrl_c_saves_at_step_boundary_and_resume_is_exact(tmp_path, trained):
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN under nohup / `&`
     with pytest.raises(SystemExit):  # Lightning exits after a KeyboardInterrupt
         _fit(tmp_path, 3, callbacks=[_SelfInterrupt(8)], val=trained["val"])
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored for the test process
+    assert signal.getsignal(signal.SIGINT) is before  # restored for the test process
     ck = torch.load(tmp_path / "last.ckpt", weights_only=True)
     assert ck["apekit"]["steps_done"] == 9  # step 8 finished, then stopped (mid epoch 1)
     assert ck["loops"]["fit_loop"]["state_dict"]["combined_loader"][0]["batches"] == 3
