@@ -16,8 +16,9 @@ the reported time is the median over repetitions (the ratio is the ratio of the 
 median of per-pair ratios is printed too). On a shared, loaded machine end-to-end ratios of two
 nearly equal times are noisy, so the benchmark also times the APE's *extra work alone* many
 times (inference: constant velocity + candidate stacking + router scoring/argmax on the
-encoder's features; training: those plus ranking, buffer push and the router update) and
-reports ``extra / deep`` — the verdict against the target uses this component estimate.
+encoder's features, 5 timings inside every deep/APE repetition so that both are measured under
+the same load; training: those plus ranking, buffer push and the router update) and reports
+``extra / deep`` — the verdict against the target uses this component estimate.
 
 Configurations (both past 11 / future 80 steps, the paper's 8 s horizon):
 
@@ -91,6 +92,25 @@ def timed(fn: Callable[[], None], reps: int, warmup: int = 3) -> List[float]:
     return out
 
 
+def interleaved(a: Callable[[], None], b: Callable[[], None], extra: Callable[[], None], reps: int, warmup: int,
+                extra_per_rep: int = 5) -> Tuple[List[float], List[float], List[float]]:
+    """Like :func:`paired`, with ``extra_per_rep`` timings of ``extra`` inside every repetition,
+    so that ``extra / a`` compares timings taken in the same stretch of a fluctuating load."""
+    for _ in range(warmup):
+        a()
+        b()
+        extra()
+    ta, tb, te = [], [], []
+    for i in range(reps):
+        order = [(a, ta, 1), (b, tb, 1), (extra, te, extra_per_rep)]
+        for fn, out, n in (order if i % 2 == 0 else order[::-1]):
+            for _ in range(n):
+                t0 = time.perf_counter()
+                fn()
+                out.append(time.perf_counter() - t0)
+    return ta, tb, te
+
+
 def report(label: str, ta: List[float], tb: List[float], extra: List[float], target: float) -> Dict[str, float]:
     ma, mb, me = statistics.median(ta), statistics.median(tb), statistics.median(extra)
     pair = statistics.median([y / x for x, y in zip(ta, tb)])
@@ -109,17 +129,17 @@ def bench_inference(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, f
     mtr.eval()
     ape.eval()
     batch = batch_of(cfg, size)
-    ta, tb = paired(lambda: mtr.predict(batch), lambda: ape.predict(batch), reps, warmup)
     with torch.no_grad():
         feats = mtr.encode(batch)
         deep = mtr.decode(feats, batch).detach()
         rule = ape.rule_experts[0]
 
-        def extra() -> None:
+    def extra() -> None:
+        with torch.no_grad():
             cands = stack_candidates([deep, rule.predict(batch)])
             ape.router.select(feats, batch, cands)
 
-        te = timed(extra, max(20, 3 * reps))
+    ta, tb, te = interleaved(lambda: mtr.predict(batch), lambda: ape.predict(batch), extra, reps, warmup)
     return report(f"inference B={size} (n={reps})", ta, tb, te, 5.0)
 
 
@@ -154,8 +174,8 @@ def bench_training(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, fl
 
     def extra() -> None:  # Algorithm 1's additions to the deep step
         cands = stack_candidates([deep, rule.predict(batch)])
-        core.record(batch, feats, cands)
-        core.router_update(size)
+        fresh = core.router_trainer.record(batch, feats.center, cands)
+        core.router_trainer.update(size, fresh)
 
     te = timed(extra, max(10, 3 * reps))
     return report(f"train step B={size} (n={reps})", ta, tb, te, 15.0)

@@ -21,6 +21,13 @@ torch 2.13, 2 threads, same batch sizes): 28.5 s per training step, 7.1 s per no
     python benchmarks/bench_wayformer.py --variants unitraj --steps 3
     python benchmarks/bench_wayformer.py --variants unitraj+factorized
     python benchmarks/bench_wayformer.py --max-load 1.0   # on a shared machine: wait for quiet
+    python benchmarks/bench_wayformer.py --omp-wait-policy PASSIVE   # shared machine: no spinning
+
+``--omp-wait-policy`` sets ``OMP_WAIT_POLICY`` in each child (libgomp reads it once, at start):
+with the default (spinning) policy on a machine with more runnable threads than cores, the
+OpenMP workers spin between parallel regions on the cores the main thread needs, and a step is
+several times slower (a B = 8 ``unitraj`` train step: 24 s default, 6 s PASSIVE, load ~4). FLOPs
+and the fraction of the matmul peak: ``bench_flops.py``.
 """
 
 from __future__ import annotations
@@ -118,6 +125,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-load", type=float, default=None,
                     help="before each configuration wait until the 1-min load average is below this")
     ap.add_argument("--max-wait", type=float, default=1800.0, help="longest wait for --max-load, s")
+    ap.add_argument("--omp-wait-policy", choices=["inherit", "PASSIVE", "ACTIVE"], default="inherit",
+                    help="OMP_WAIT_POLICY of the children (default: this process's environment)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -128,7 +137,9 @@ def main(argv=None) -> int:
         f"Wayformer CPU benchmark: torch threads={args.threads}, B={args.batch_size}, "
         f"{SHAPES['num_agents']} agents x {SHAPES['past_len']} steps, {SHAPES['num_roads']} roads x "
         f"{SHAPES['num_points']} points, F={SHAPES['future_len']}; median of {args.steps} after 1 "
-        "warm-up; one subprocess per configuration (peak RSS = its ru_maxrss)"
+        "warm-up; one subprocess per configuration (peak RSS = its ru_maxrss); OMP_WAIT_POLICY "
+        + (args.omp_wait_policy if args.omp_wait_policy != "inherit"
+           else os.environ.get("OMP_WAIT_POLICY", "(unset: libgomp default)"))
     )
     results = []
     for name in args.variants:
@@ -136,7 +147,10 @@ def main(argv=None) -> int:
             _wait_for_load(args.max_load, args.max_wait)
         cmd = [sys.executable, __file__, "--child", name, "--batch-size", str(args.batch_size),
                "--steps", str(args.steps), "--threads", str(args.threads)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        env = dict(os.environ)
+        if args.omp_wait_policy != "inherit":
+            env["OMP_WAIT_POLICY"] = args.omp_wait_policy
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             print(f"{name}: FAILED\n{proc.stderr}", file=sys.stderr)
             return proc.returncode

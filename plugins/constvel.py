@@ -11,12 +11,15 @@ and ``dt_s``. Modes: ``hypotheses="replicate"`` (default; probability 1 on the f
 
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, Mapping, NamedTuple, Optional, Union
 
 import torch
 
-from apekit.data.layout import DEFAULT_DT_S, agent_columns_of, centre_state, dt_s
+from apekit.data.layout import DEFAULT_DT_S, agent_columns_of, dt_s
+from apekit.data.layout import input_dict_of as _input_dict
+from apekit.data.layout import input_field as _input
 from apekit.data.geometry import BatchGeometry, apply_geometry
+from apekit.errors import InvalidValueError
 from apekit.hookspecs import hookimpl
 from apekit.interfaces import Prediction, RuleExpert
 from apekit.typing import Batch
@@ -36,6 +39,81 @@ SPEED_YAW_HYPOTHESES = (
 YAW_RATE_WINDOW_STEPS = 5
 
 
+class _CentreRows(NamedTuple):
+    """What :func:`_centre_rows` gathers (the fields of :func:`apekit.data.layout.centre_state`
+    the rule experts read, in the same conventions)."""
+
+    obj: torch.Tensor  # [B, N, T, C] the batch's obj_trajs
+    agent: torch.Tensor  # [B] int64 row of the centre agent in obj_trajs viewed as [B*N, T, C]
+    step_valid: torch.Tensor  # [B, T] bool
+    step: torch.Tensor  # [B] int64 last valid step (0 where none)
+    valid: torch.Tensor  # [B] bool
+    row: torch.Tensor  # [B, C] obj_trajs at (agent, step), not zeroed
+    valid_now: bool  # every centre agent is valid at the current step (step = T-1, gap 0)
+
+
+def _gather_rows(obj: torch.Tensor, agent: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """``obj[b, idx_b, step_b]`` ``[len(step), C]`` as one row gather (``index_select`` on the
+    ``[B*N*T, C]`` view; advanced indexing when ``obj`` has no such view)."""
+    B, N, T, C = obj.shape
+    if obj.is_contiguous():
+        return obj.view(B * N * T, C).index_select(0, agent * T + step)
+    return obj.reshape(B * N, T, C)[agent, step]
+
+
+def _centre_rows(batch: Batch) -> _CentreRows:
+    """The centre agent's last valid history row, gathered in one pass.
+
+    Same result as :func:`apekit.data.layout.centre_state` (``at="last_valid"``; tested against
+    it), without its ``[B, T]`` and ``[B, C]`` advanced-indexing copies: the mask row and the
+    feature row are each one ``index_select`` on a flat view, and when every centre agent is
+    valid at the current step (the usual case) the last-valid-step search is skipped.
+    """
+    d = _input_dict(batch)
+    obj = _input(d, "obj_trajs")
+    agent_columns_of(obj)  # raises on a malformed last dimension
+    if obj.dim() != 4:
+        raise InvalidValueError(f"expected obj_trajs [B, N, T, 18+T], got {list(obj.shape)}", field="obj_trajs")
+    B, N, T, _ = obj.shape
+    device = obj.device
+    idx = _input(d, "track_index_to_predict").long().to(device)
+    if idx.shape != (B,):
+        raise InvalidValueError(f"expected [B={B}] centre indices, got {list(idx.shape)}",
+                                field="track_index_to_predict")
+    mask = _input(d, "obj_trajs_mask").to(device)
+    if B == 1:  # batch 1 (latency): python indices and views of the batch, no gather kernels
+        i = int(idx[0])
+        if not -N <= i < N:
+            raise IndexError(f"track_index_to_predict out of range for {N} agents: {idx.tolist()}")
+        if i < 0:
+            i, idx = i + N, idx + N
+        step_valid = mask.reshape(N, T)[i:i + 1].bool()
+        if bool(step_valid[0, T - 1]):
+            row = obj.reshape(N * T, obj.shape[3])[(i + 1) * T - 1:(i + 1) * T]
+            return _CentreRows(obj, idx, step_valid, torch.full((1,), T - 1, dtype=torch.long, device=device),
+                               torch.ones(1, dtype=torch.bool, device=device), row, True)
+        agent, valid_now = idx, False
+    else:
+        if B:
+            lo, hi = (int(v) for v in torch.aminmax(idx))
+            if lo < -N or hi >= N:  # as advanced indexing would (a flat index would read another sample)
+                raise IndexError(f"track_index_to_predict out of range for {N} agents: {idx.tolist()}")
+            if lo < 0:
+                idx = torch.where(idx < 0, idx + N, idx)
+        agent = torch.arange(B, device=device) * N + idx
+        step_valid = mask.reshape(B * N, T).index_select(0, agent).bool()  # [B, T]
+        valid_now = bool(step_valid[:, T - 1].all())
+    if valid_now:
+        step = torch.full((B,), T - 1, dtype=torch.long, device=device)
+        valid = torch.ones(B, dtype=torch.bool, device=device)
+    else:
+        steps = torch.arange(T, device=device)
+        last = torch.where(step_valid, steps, -1).max(dim=1).values
+        valid = last >= 0
+        step = last.clamp(min=0)
+    return _CentreRows(obj, agent, step_valid, step, valid, _gather_rows(obj, agent, step), valid_now)
+
+
 def last_valid_state(batch: Batch, default_dt_s: float = DEFAULT_DT_S) -> Dict[str, torch.Tensor]:
     """The centre agent's last valid observed state (:func:`apekit.data.layout.centre_state`).
 
@@ -45,30 +123,61 @@ def last_valid_state(batch: Batch, default_dt_s: float = DEFAULT_DT_S) -> Dict[s
     :data:`YAW_RATE_WINDOW_STEPS` to the last valid one) and ``dt`` ``[B]`` s (the batch's
     ``dt_s``, ``default_dt_s`` without it). An agent with no valid step gets zeros (``dt`` excepted).
     """
-    st = centre_state(batch)
-    obj = batch["input_dict"]["obj_trajs"]
+    c = _centre_rows(batch)
+    obj, row, zero = c.obj, c.row, ~c.valid
     cols = agent_columns_of(obj)
-    B, T = st.step_valid.shape
+    B, T = c.step_valid.shape
     dt = dt_s(batch, default=default_dt_s, dtype=obj.dtype, device=obj.device)
     steps = torch.arange(T, device=obj.device)
-    last = st.step
-    recent = (st.step_valid & (steps[None, :] >= (last - YAW_RATE_WINDOW_STEPS)[:, None])
+    last = c.step
+    recent = (c.step_valid & (steps[None, :] >= (last - YAW_RATE_WINDOW_STEPS)[:, None])
               & (steps[None, :] <= last[:, None]))
     first_recent = torch.where(recent, steps, T).min(dim=1).values.clamp(max=T - 1)
-    row0 = obj[torch.arange(B, device=obj.device), st.index, first_recent]  # [B, C]: one row per sample
+    row0 = _gather_rows(obj, c.agent, first_recent)  # [B, C]: one row per sample
+    heading = torch.atan2(row[:, cols.heading_sin], row[:, cols.heading_cos]).masked_fill(zero, 0.0)
     heading0 = torch.atan2(row0[:, cols.heading_sin], row0[:, cols.heading_cos])
     dsteps = (last - first_recent).clamp(min=0).to(obj.dtype)
-    dh = torch.remainder(st.heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
+    dh = torch.remainder(heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
     yaw_rate = torch.where(dsteps > 0, dh / (dsteps * dt).clamp(min=1e-6), torch.zeros_like(dh))
     return {
-        "pos": st.position,
-        "vel": st.velocity,
-        "acc": st.acceleration,
-        "heading": st.heading,
-        "gap": st.gap.to(obj.dtype),
-        "yaw_rate": yaw_rate.masked_fill(~st.valid, 0.0),
+        "pos": row[:, cols.xy].masked_fill(zero[:, None], 0.0),
+        "vel": row[:, cols.velocity].masked_fill(zero[:, None], 0.0),
+        "acc": row[:, cols.acceleration].masked_fill(zero[:, None], 0.0),
+        "heading": heading,
+        "gap": (T - 1 - c.step).masked_fill(zero, 0).to(obj.dtype),
+        "yaw_rate": yaw_rate.masked_fill(zero, 0.0),
         "dt": dt,
     }
+
+
+def _constant_velocity_into(out: torch.Tensor, pos: torch.Tensor, vel: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Write ``pos + t · vel`` into ``out`` ``[B, K, F, 2]`` (every mode) and return it.
+
+    ``pos``, ``vel`` ``[B, 2]``; ``t`` ``[B, F]`` or ``[1, F]`` (shared by the batch). One
+    broadcast multiply into ``out`` and one in-place add: the same two roundings as
+    ``torch.baddbmm(pos, t, vel)`` (bit-identical to the previous rollout), no ``[B, F, 2]``
+    temporary, each output element written by the multiply and updated once. On large outputs
+    it runs per coordinate (``out[..., c]``, an inner loop over F rather than over 2: ~2x faster
+    at B = 200 000); on small ones as two whole-tensor ops (fewer dispatches at batch 1).
+    """
+    B, K, F, _ = out.shape
+    t = t.view(t.shape[0], 1, F)
+    if out.numel() <= _SMALL_OUTPUT:
+        tt, vv = t[..., None], vel[:, None, None, :]  # broadcast to [B, 1, F, 2]
+        if K > 1:
+            tt, vv = tt.expand(B, K, F, 2), vv.expand(B, K, F, 2)
+        torch.mul(tt, vv, out=out)
+        return out.add_(pos[:, None, None, :])
+    t = t.expand(B, K, F)
+    for c in range(2):
+        o = out[..., c]
+        torch.mul(t, vel[:, c, None, None].expand(B, K, F), out=o)
+        o.add_(pos[:, c, None, None])
+    return out
+
+
+#: Output size (elements) up to which :func:`_constant_velocity_into` uses two whole-tensor ops.
+_SMALL_OUTPUT = 1 << 15
 
 
 class _KinematicExpert(RuleExpert):
@@ -99,33 +208,62 @@ class _KinematicExpert(RuleExpert):
         return {**super().get_config(), "hypotheses": self.hypotheses,
                 "geometry": None if self.geometry is None else self.geometry.to_dict()}
 
+    def _cached(self, kind: str, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        """Per-call constants, built once per dtype and device: ``"steps"`` ``[1, F]`` = 1..F and
+        ``"probs"`` ``[1, K]`` = the replicate probabilities (1 on the first mode). Callers
+        never write to them (``probs`` is cloned into each prediction)."""
+        cache = self.__dict__.setdefault("_constants", {})
+        key = (kind, dtype, device, self.future_len, self.num_modes)
+        value = cache.get(key)
+        if value is None:
+            if kind == "steps":
+                value = torch.arange(1, self.future_len + 1, dtype=dtype, device=device)[None, :]
+            else:
+                value = torch.zeros(1, self.num_modes, dtype=dtype, device=device)
+                value[:, 0] = 1.0
+            cache[key] = value
+        return value
+
     def _times(self, st: Dict[str, torch.Tensor]) -> torch.Tensor:
         """``[B, F]`` seconds from the last valid state to each future step."""
-        k = torch.arange(1, self.future_len + 1, dtype=st["dt"].dtype, device=st["dt"].device)
-        return torch.addcmul((st["gap"] * st["dt"])[:, None], k[None, :], st["dt"][:, None])
+        k = self._cached("steps", st["dt"].dtype, st["dt"].device)
+        return torch.addcmul((st["gap"] * st["dt"])[:, None], k, st["dt"][:, None])
 
     def _rollout(self, st: Dict[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
+    def _rollout_into(self, out: torch.Tensor, st: Dict[str, torch.Tensor], t: torch.Tensor) -> None:
+        """Write the ``[B, F, 2]`` rollout into every mode of ``out`` ``[B, K, F, 2]``."""
+        out.copy_(self._rollout(st, t)[:, None])
+
+    def _replicate(self, batch: Batch) -> torch.Tensor:
+        """``[B, K, F, 2]`` of the ``replicate`` hypotheses (one rollout in every mode)."""
+        st = last_valid_state(batch, default_dt_s=self.dt_s)
+        t = self._times(st)
+        out = torch.empty(t.shape[0], self.num_modes, self.future_len, 2, dtype=t.dtype, device=t.device)
+        self._rollout_into(out, st, t)
+        return out
+
     def predict(self, batch: Batch) -> Prediction:
         with torch.no_grad():
-            st = last_valid_state(batch, default_dt_s=self.dt_s)
-            t = self._times(st)
-            B = t.shape[0]
             if self.hypotheses == "replicate":
-                traj = self._rollout(st, t)[:, None].expand(B, self.num_modes, self.future_len, 2)
-                probs = torch.zeros(B, self.num_modes, dtype=t.dtype, device=t.device)
-                probs[:, 0] = 1.0
+                traj = self._replicate(batch)
+                probs = self._cached("probs", traj.dtype, traj.device).expand(traj.shape[0], -1).clone()
             else:
+                st = last_valid_state(batch, default_dt_s=self.dt_s)
+                t = self._times(st)
+                B = t.shape[0]
                 hyp = torch.tensor(SPEED_YAW_HYPOTHESES[: self.num_modes], dtype=t.dtype, device=t.device)
-                modes = []
-                for speed_factor, yaw, _ in hyp.tolist():
+                traj = torch.empty(B, self.num_modes, self.future_len, 2, dtype=t.dtype, device=t.device)
+                for m, (speed_factor, yaw, _) in enumerate(hyp.tolist()):
                     st_m = dict(st, vel=st["vel"] * speed_factor, acc=st["acc"] * speed_factor,
                                 yaw_rate=st["yaw_rate"] + yaw)
-                    modes.append(_ctrv(st_m, t) if yaw != 0.0 else self._rollout(st_m, t))
-                traj = torch.stack(modes, dim=1)
+                    if yaw != 0.0:
+                        traj[:, m] = _ctrv(st_m, t)
+                    else:
+                        self._rollout_into(traj[:, m:m + 1], st_m, t)
                 probs = (hyp[:, 2] / hyp[:, 2].sum()).expand(B, self.num_modes).clone()
-            return Prediction(trajectories=traj.contiguous().float(), probabilities=probs.float(), expert=self.name)
+            return Prediction(trajectories=traj.float(), probabilities=probs.float(), expert=self.name)
 
 
 def _ctrv(st: Dict[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
@@ -150,8 +288,37 @@ class ConstantVelocity(_KinematicExpert):
     name = "constvel"
 
     def _rollout(self, st, t):
-        # One fused pass: pos + t · v as a batched outer product ([B, F, 1] @ [B, 1, 2]).
-        return torch.baddbmm(st["pos"][:, None, :], t[..., None], st["vel"][:, None, :])
+        out = torch.empty(t.shape[0], 1, t.shape[1], 2, dtype=t.dtype, device=t.device)
+        return _constant_velocity_into(out, st["pos"], st["vel"], t)[:, 0]
+
+    def _rollout_into(self, out, st, t):
+        _constant_velocity_into(out, st["pos"], st["vel"], t)
+
+    def _replicate(self, batch):
+        # Only position, velocity and the gap are read: one row gather, no heading, yaw-rate or
+        # acceleration work. When every sample has the same step length and gap (the usual batch:
+        # all centre agents valid now) the times are one shared [1, F] row, not a [B, F] tensor.
+        c = _centre_rows(batch)
+        obj = c.obj
+        cols = agent_columns_of(obj)
+        T = obj.shape[2]
+        B = obj.shape[0]
+        pos, vel = c.row[:, cols.xy], c.row[:, cols.velocity]
+        dt = dt_s(batch, default=self.dt_s, dtype=obj.dtype, device=obj.device)
+        shared_dt = B <= 1 or dt.stride(0) == 0 or bool((dt == dt[0]).all())
+        if c.valid_now:
+            gap = torch.zeros(1 if shared_dt else B, dtype=obj.dtype, device=obj.device)
+            shared_gap = True
+        else:
+            zero = ~c.valid
+            pos, vel = pos.masked_fill(zero[:, None], 0.0), vel.masked_fill(zero[:, None], 0.0)
+            gap = (T - 1 - c.step).masked_fill(zero, 0).to(obj.dtype)
+            shared_gap = bool((gap == gap[0]).all())
+        if shared_dt and shared_gap:
+            gap, dt = gap[:1], dt[:1]  # every row of t is the same: one [1, F] row
+        t = self._times({"gap": gap, "dt": dt})  # [B, F] or [1, F]
+        out = torch.empty(B, self.num_modes, self.future_len, 2, dtype=obj.dtype, device=obj.device)
+        return _constant_velocity_into(out, pos, vel, t)
 
 
 class ConstantAcceleration(_KinematicExpert):

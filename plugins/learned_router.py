@@ -27,6 +27,40 @@ def _mlp(i: int, h: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, o))
 
 
+def _param(layer: nn.Module, name: str) -> Optional[torch.Tensor]:
+    """``layer.<name>`` without ``nn.Module.__getattr__`` for a plain registered parameter."""
+    p = layer._parameters.get(name, _MISSING)
+    return getattr(layer, name) if p is _MISSING else p
+
+
+_MISSING = object()
+
+
+def _run(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``seq(x)`` with its Linear / LayerNorm / ReLU layers called as the functional ops they
+    wrap (the same kernels, so bit-identical results) instead of through ``nn.Module.__call__``;
+    ReLU runs in place on the previous layer's fresh output (neither a Linear's nor a
+    LayerNorm's backward reads its output). At batch 1 the router is a chain of ~20 tiny ops, so
+    per-call module dispatch is a visible share of its latency. Any other layer, or a layer with
+    hooks, is called as is.
+    """
+    fresh = False  # x is an intermediate this function allocated (safe to overwrite)
+    for layer in seq._modules.values():
+        kind = type(layer)
+        if layer._forward_hooks or layer._forward_pre_hooks:
+            x, fresh = layer(x), False
+        elif kind is nn.Linear:
+            x, fresh = F.linear(x, _param(layer, "weight"), _param(layer, "bias")), True
+        elif kind is nn.LayerNorm:
+            x = F.layer_norm(x, layer.normalized_shape, _param(layer, "weight"), _param(layer, "bias"), layer.eps)
+            fresh = True
+        elif kind is nn.ReLU:
+            x = torch.relu_(x) if fresh else torch.relu(x)
+        else:
+            x, fresh = layer(x), False
+    return x
+
+
 OBJECTIVES = ("bradley_terry", "regression")
 PAIR_WEIGHTINGS = ("uniform", "regret")
 
@@ -109,19 +143,23 @@ class LearnedRouter(Router):
         B, E, K = probabilities.shape
         if self.expert_embed is not None and E > self.expert_embed.num_embeddings:
             raise ValueError(f"router built for {self.expert_embed.num_embeddings} experts got {E}")
-        pts = trajectories[..., self.point_index, :] / 10.0  # decametres keep inputs O(1)
+        # decametres keep inputs O(1)
+        pts = torch.index_select(trajectories, trajectories.dim() - 2, self.point_index) / 10.0
         mode_in = torch.cat([pts.flatten(-2), probabilities[..., None]], dim=-1)  # [B, E, K, 2n+1]
-        modes = self.mode_enc(mode_in)  # [B, E, K, W]
+        # the MLPs run on 2-D views (rows are independent): one addmm per Linear, no reshapes
+        modes = _run(self.mode_enc, mode_in.view(B * E * K, mode_in.shape[-1]))
+        modes = modes.view(B, E, K, modes.shape[-1])  # [B, E, K, W]
         pooled_max = modes.max(dim=2).values
         pooled_avg = (modes * probabilities[..., None]).sum(dim=2)
-        scene = self.scene_proj(center.detach())[:, None].expand(B, E, -1)
+        scene = _run(self.scene_proj, center.detach())[:, None].expand(B, E, -1)
         parts = [scene, pooled_max, pooled_avg]
         if self.config["compare_candidates"]:
             others = (pooled_avg.sum(dim=1, keepdim=True) - pooled_avg) / max(E - 1, 1)
             parts.append(pooled_avg - others)
         if self.expert_embed is not None:
             parts.append(self.expert_embed.weight[:E][None].expand(B, E, -1))
-        return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
+        joint = torch.cat(parts, dim=-1)
+        return _run(self.head, joint.view(B * E, joint.shape[-1])).view(B, E)
 
     def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
         if features is None:

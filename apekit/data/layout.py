@@ -252,17 +252,25 @@ FUTURE_STATE_DIM = FUTURE.dim
 
 
 # --------------------------------------------------------------------------- accessors
-def _input_dict(batch: Mapping[str, Any]) -> Mapping[str, Any]:
+def input_dict_of(batch: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``batch["input_dict"]`` (or ``batch`` itself when it is one already); a
+    :class:`MissingFieldError` for anything that is not a mapping."""
+    if type(batch) is dict:  # the usual case, without typing.Mapping's slower isinstance
+        return batch["input_dict"] if "input_dict" in batch else batch
     if not isinstance(batch, Mapping):
         raise MissingFieldError("not a UniTraj batch (expected a dict)", field="input_dict")
     return batch["input_dict"] if "input_dict" in batch else batch
 
 
-def _get(d: Mapping[str, Any], key: str) -> Any:
+def input_field(d: Mapping[str, Any], key: str) -> Any:
+    """``d[key]`` of an input dict; a :class:`MissingFieldError` naming ``input_dict.<key>``."""
     try:
         return d[key]
     except KeyError:
         raise MissingFieldError("batch lacks this key", field=f"input_dict.{key}") from None
+
+
+_input_dict, _get = input_dict_of, input_field
 
 
 def ground_truth(batch: Mapping[str, Any]) -> Tuple[torch.Tensor, torch.Tensor]:

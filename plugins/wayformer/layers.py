@@ -209,3 +209,67 @@ def compact_valid(mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     index = order[:, :length]
     valid = torch.take_along_dim(mask, index, dim=1)
     return index, valid
+
+
+class _ConcatLinear(torch.autograd.Function):
+    """``cat([head, F.linear(x, weight, bias)], dim=1)`` computed into one buffer (CPU path of
+    :func:`concat_linear`; see there)."""
+
+    @staticmethod
+    def forward(ctx, head, x, weight, bias):  # type: ignore[override]
+        b, a, d = head.shape
+        out = head.new_empty(b, a + x.shape[1], d)
+        out[:, :a].copy_(head)
+        w_t = weight.t()
+        for i in range(b):  # each out[i, a:] is a contiguous [L, D] block: the GEMM writes it directly
+            if bias is None:
+                torch.mm(x[i], w_t, out=out[i, a:])
+            else:
+                torch.addmm(bias, x[i], w_t, out=out[i, a:])
+        ctx.save_for_backward(x, weight)
+        ctx.head_len = a
+        ctx.has_bias = bias is not None
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        x, weight = ctx.saved_tensors
+        a = ctx.head_len
+        grad = grad.contiguous()
+        g_head = grad[:, :a] if ctx.needs_input_grad[0] else None
+        g_x = g_w = g_b = None
+        if ctx.needs_input_grad[1]:
+            g_x = x.new_empty(x.shape)
+            for i in range(x.shape[0]):
+                torch.mm(grad[i, a:], weight, out=g_x[i])
+        if ctx.needs_input_grad[2]:  # sum over the batch of [D, L] @ [L, C]: no [B*L, D] copy of grad
+            g_w = weight.new_zeros(weight.shape)
+            for i in range(x.shape[0]):
+                g_w.addmm_(grad[i, a:].t(), x[i])
+        if ctx.has_bias and ctx.needs_input_grad[3]:
+            g_b = grad[:, a:].sum(dim=(0, 1))
+        return g_head, g_x, g_w, g_b
+
+
+def concat_linear(
+    head: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None
+) -> torch.Tensor:
+    """``torch.cat([head, F.linear(x, weight, bias)], dim=1)`` without the concatenation copy.
+
+    Args:
+        head: ``[B, A, D]`` tokens that come first (e.g. the agent tokens).
+        x: ``[B, L, C]`` inputs of the linear layer whose outputs follow (e.g. map points).
+        weight, bias: ``[D, C]`` and ``[D]`` (or None).
+
+    Returns:
+        ``[B, A + L, D]``. On the CPU the linear layer's GEMMs write straight into the token
+        buffer, one ``[L, D]`` block per sample, and the backward reads the incoming gradient in
+        place; ``torch.cat`` instead copies the ``[B, L, D]`` output once forward and, because a
+        slice ``[:, A:]`` of a ``[B, A + L, D]`` gradient cannot be viewed as ``[B*L, D]``,
+        copies that gradient again before the weight-gradient GEMM (~10^4 map tokens per sample
+        at UniTraj's size: two ~350 MB copies a step). Same result up to float summation order
+        (the weight gradient is accumulated per sample). Other devices: plain ``torch.cat``.
+    """
+    if head.device.type != "cpu" or x.dim() != 3 or not x.is_contiguous():
+        return torch.cat([head, F.linear(x, weight, bias)], dim=1)
+    return _ConcatLinear.apply(head, x, weight, bias)

@@ -32,7 +32,7 @@ from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
 from apekit.typing import Batch
 
-from .layers import MLP, CrossAttentionBlock, SelfAttentionBlock, TimeAgentBlock, compact_valid
+from .layers import MLP, CrossAttentionBlock, SelfAttentionBlock, TimeAgentBlock, compact_valid, concat_linear
 
 LOG_STD_MIN: Final = -1.609  # log(0.2 m)
 LOG_STD_MAX: Final = 5.0
@@ -316,17 +316,22 @@ class WayformerExpert(DeepExpert):
         x = x + self.time_embedding[-t:][None, None] + self.agent_embedding[:n][None, :, None]
         return x, mask, center
 
-    def _map_tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Real map points first: tokens ``[B, L, D]`` and mask ``[B, L]``, L ≤ R*P."""
+    def _map_inputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Real map points first: the map MLP's inputs ``[B, L, C + P]`` (features, then a
+        one-hot of the point's index along its polyline) and their mask ``[B, L]``, L ≤ R*P."""
         ref = self.time_embedding
         roads = _field(batch, "map_polylines").to(device=ref.device, dtype=ref.dtype)
         mask = _field(batch, "map_polylines_mask").to(device=ref.device, dtype=torch.bool)
         b, r, p, c = roads.shape
-        flat_mask = mask.reshape(b, r * p)
-        index, valid = compact_valid(flat_mask)
-        pts = torch.take_along_dim(roads.reshape(b, r * p, c), index[..., None], dim=1)
-        point_onehot = F.one_hot(index % p, self.config["max_points_per_lane"]).to(pts.dtype)
-        return self.map_proj(torch.cat([pts, point_onehot], dim=-1)), valid
+        index, valid = compact_valid(mask.reshape(b, r * p))
+        length = index.shape[1]
+        # one row gather from the flat [B*R*P, C] view, and the one-hot scattered straight into
+        # a float buffer (no index broadcast to [B, L, C], no int64 one-hot and its conversion)
+        rows = (index + torch.arange(b, device=index.device)[:, None] * (r * p)).reshape(-1)
+        pts = roads.reshape(b * r * p, c).index_select(0, rows)
+        point_onehot = pts.new_zeros(b * length, self.config["max_points_per_lane"])
+        point_onehot.scatter_(1, (index % p).reshape(-1, 1), 1.0)
+        return torch.cat([pts, point_onehot], dim=1).view(b, length, -1), valid
 
     # ------------------------------------------------------------------ expert API
     def encode(self, batch: Batch) -> SceneFeatures:
@@ -337,8 +342,12 @@ class WayformerExpert(DeepExpert):
             agents = block(agents, agent_mask)
         b, n, t, d = agents.shape
         center_token = agents[torch.arange(b, device=agents.device), center, t - 1]
-        map_tokens, map_mask = self._map_tokens(batch)
-        tokens = torch.cat([agents.reshape(b, n * t, d), map_tokens], dim=1)
+        # the map MLP's last layer writes the map tokens straight after the agent tokens
+        map_x, map_mask = self._map_inputs(batch)
+        *hidden, last = self.map_proj.net
+        for layer in hidden:
+            map_x = layer(map_x)
+        tokens = concat_linear(agents.reshape(b, n * t, d), map_x, last.weight, last.bias)
         mask = torch.cat([agent_mask.reshape(b, n * t), map_mask], dim=1)
         latents = self.latent_cross(self.latents[None], tokens, mask)
         for block in self.latent_self:

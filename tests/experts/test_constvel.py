@@ -178,3 +178,155 @@ def test_yaw_rate_reads_only_the_last_window_of_the_history():
     turn = apekit.create_expert("constturn", future_len=30).predict(b)
     straight = apekit.create_expert("constvel", future_len=30).predict(b)
     assert torch.allclose(turn.trajectories[:, 0], straight.trajectories[:, 0], atol=1e-4)
+
+
+# --------------------------------------------------------------------------- fused fast path
+# A plain restatement of the rule experts' previous implementation (apekit.data.layout.centre_state,
+# advanced indexing, a [B, F] time tensor and torch.baddbmm): the fused gather and write must
+# reproduce it bit for bit.
+
+
+def _reference_state(batch, dt_default=0.1):
+    from apekit.data.layout import agent_columns_of, centre_state, dt_s
+    from apekit_plugins.constvel import YAW_RATE_WINDOW_STEPS
+
+    st = centre_state(batch)
+    obj = batch["input_dict"]["obj_trajs"]
+    cols = agent_columns_of(obj)
+    B, T = st.step_valid.shape
+    dt = dt_s(batch, default=dt_default, dtype=obj.dtype, device=obj.device)
+    steps = torch.arange(T)
+    last = st.step
+    recent = (st.step_valid & (steps[None, :] >= (last - YAW_RATE_WINDOW_STEPS)[:, None])
+              & (steps[None, :] <= last[:, None]))
+    first_recent = torch.where(recent, steps, T).min(dim=1).values.clamp(max=T - 1)
+    row0 = obj[torch.arange(B), st.index, first_recent]
+    heading0 = torch.atan2(row0[:, cols.heading_sin], row0[:, cols.heading_cos])
+    dsteps = (last - first_recent).clamp(min=0).to(obj.dtype)
+    dh = torch.remainder(st.heading - heading0 + torch.pi, 2 * torch.pi) - torch.pi
+    yaw_rate = torch.where(dsteps > 0, dh / (dsteps * dt).clamp(min=1e-6), torch.zeros_like(dh))
+    return {"pos": st.position, "vel": st.velocity, "acc": st.acceleration, "heading": st.heading,
+            "gap": st.gap.to(obj.dtype), "yaw_rate": yaw_rate.masked_fill(~st.valid, 0.0), "dt": dt}
+
+
+def _reference_constvel(batch, F, K=1):
+    st = _reference_state(batch)
+    k = torch.arange(1, F + 1, dtype=st["dt"].dtype)
+    t = torch.addcmul((st["gap"] * st["dt"])[:, None], k[None, :], st["dt"][:, None])
+    traj = torch.baddbmm(st["pos"][:, None, :], t[..., None], st["vel"][:, None, :])
+    return traj[:, None].expand(-1, K, F, 2).contiguous().float()
+
+
+def _awkward_batch(B=37, N=5, T=11, seed=3, gaps=True, dtype=torch.float32):
+    """Centre agents at varied rows (one negative index), some missing the current step, one
+    with no valid step at all, per-sample step lengths."""
+    b = random_batch(B, num_agents=N, past_len=T, future_len=20, seed=seed)
+    d = b["input_dict"]
+    g = torch.Generator().manual_seed(seed)
+    d["obj_trajs"] = (d["obj_trajs"] + torch.randn(d["obj_trajs"].shape, generator=g) * 5).to(dtype)
+    idx = torch.randint(0, N, (B,), generator=g)
+    idx[1] = -1
+    d["track_index_to_predict"] = idx
+    if gaps:
+        m = d["obj_trajs_mask"]
+        m[torch.arange(B), idx, T - 1] = torch.rand(B, generator=g) > 0.4
+        m[2, idx[2] % N] = False
+        m[3, idx[3], -4:] = False
+    d["dt_s"] = 0.05 + 0.1 * torch.rand(B, generator=g)
+    return b
+
+
+@pytest.mark.parametrize("F", [7, 60, 80])
+@pytest.mark.parametrize("K", [1, 6])
+@pytest.mark.parametrize("case", ["gaps", "uniform", "uniform_gap", "float64", "batch1", "empty"])
+def test_constvel_matches_the_plain_reference_bit_for_bit(F, K, case):
+    if case in ("batch1", "empty"):
+        b = random_batch(1, num_agents=4, past_len=11, future_len=F, seed=2)
+        if case == "empty":
+            b = {"batch_size": 0, "input_dict": {k: v[:0] for k, v in b["input_dict"].items()
+                                                 if isinstance(v, torch.Tensor)}}
+    elif case == "gaps":
+        b = _awkward_batch()
+    elif case == "float64":
+        b = _awkward_batch(dtype=torch.float64)
+    else:  # the fast path: one shared time row
+        b = random_batch(50, num_agents=3, past_len=11, future_len=F, seed=1)
+        if case == "uniform_gap":  # every centre agent misses its last 3 steps
+            b["input_dict"]["obj_trajs_mask"][:, 0, -3:] = False
+    p = apekit.create_expert("constvel", future_len=F, num_modes=K).predict(b)
+    ref = _reference_constvel(b, F, K)
+    assert p.trajectories.dtype == torch.float32 and p.trajectories.is_contiguous()
+    assert torch.equal(p.trajectories, ref)
+    assert torch.equal(p.probabilities, torch.eye(1, K).expand(len(ref), K))
+
+
+def test_last_valid_state_matches_centre_state():
+    from apekit_plugins.constvel import last_valid_state
+
+    for b in (_awkward_batch(), _awkward_batch(gaps=False), _awkward_batch(dtype=torch.float64),
+              random_batch(4, seed=0)):
+        new, ref = last_valid_state(b), _reference_state(b)
+        assert new.keys() == ref.keys()
+        for key in ref:
+            assert new[key].dtype == ref[key].dtype and torch.equal(new[key], ref[key]), key
+
+
+@pytest.mark.parametrize("name", ["constacc", "constturn"])
+@pytest.mark.parametrize("hypotheses", ["replicate", "speed_yaw"])
+def test_other_rule_experts_match_the_reference_rollout(name, hypotheses):
+    """constacc / constturn (and constvel's speed_yaw modes) on the new state gather give what
+    the same closed forms give on the reference state."""
+    from apekit_plugins import constvel as cv
+
+    b = _awkward_batch()
+    e = apekit.create_expert(name, future_len=30, num_modes=6, hypotheses=hypotheses)
+    st = _reference_state(b)
+    t = e._times(st)
+    if hypotheses == "replicate":
+        ref = e._rollout(st, t)[:, None].expand(-1, 6, 30, 2)
+    else:
+        modes = []
+        for speed_factor, yaw, _ in torch.tensor(cv.SPEED_YAW_HYPOTHESES[:6]).tolist():
+            st_m = dict(st, vel=st["vel"] * speed_factor, acc=st["acc"] * speed_factor,
+                        yaw_rate=st["yaw_rate"] + yaw)
+            modes.append(cv._ctrv(st_m, t) if yaw != 0.0 else e._rollout(st_m, t))
+        ref = torch.stack(modes, dim=1)
+    assert torch.equal(e.predict(b).trajectories, ref.float())
+    if hypotheses == "speed_yaw":
+        v = apekit.create_expert("constvel", future_len=30, num_modes=6, hypotheses=hypotheses)
+        modes = []
+        for speed_factor, yaw, _ in torch.tensor(cv.SPEED_YAW_HYPOTHESES[:6]).tolist():
+            st_m = dict(st, vel=st["vel"] * speed_factor, yaw_rate=st["yaw_rate"] + yaw)
+            modes.append(cv._ctrv(st_m, t) if yaw != 0.0 else torch.baddbmm(
+                st_m["pos"][:, None, :], t[..., None], st_m["vel"][:, None, :]))
+        assert torch.equal(v.predict(b).trajectories, torch.stack(modes, dim=1).float())
+
+
+def test_centre_index_out_of_range_raises():
+    b = _awkward_batch(N=5)
+    b["input_dict"]["track_index_to_predict"][0] = 5  # would silently read sample 1's agent 0
+    with pytest.raises(IndexError):
+        apekit.create_expert("constvel", future_len=5).predict(b)
+    one = {"batch_size": 1, "input_dict": {k: v[:1] for k, v in b["input_dict"].items() if torch.is_tensor(v)}}
+    for bad in (5, -6):
+        one["input_dict"]["track_index_to_predict"][0] = bad
+        with pytest.raises(IndexError):
+            apekit.create_expert("constvel", future_len=5).predict(one)
+
+
+@pytest.mark.parametrize("sample", [0, 1, 2, 3, 4])
+def test_batch_one_fast_path_matches_the_reference(sample):
+    """Batch 1 takes a view-based path: each awkward sample alone (valid now or not, a negative
+    centre index, no valid step at all, a gap) gives the reference bit for bit."""
+    from apekit_plugins.constvel import last_valid_state
+
+    full = _awkward_batch(B=6, seed=4)
+    d = full["input_dict"]
+    d["track_index_to_predict"][4] = -2
+    d["obj_trajs_mask"][4, 3, -1] = True  # sample 4: valid now, negative index
+    b = {"batch_size": 1, "input_dict": {k: v[sample:sample + 1] for k, v in d.items() if torch.is_tensor(v)}}
+    for K in (1, 6):
+        p = apekit.create_expert("constvel", future_len=30, num_modes=K).predict(b)
+        assert torch.equal(p.trajectories, _reference_constvel(b, 30, K))
+    new, ref = last_valid_state(b), _reference_state(b)
+    assert all(torch.equal(new[k], ref[k]) for k in ref)

@@ -428,3 +428,83 @@ def test_geometry_sets_sizes_and_round_trips():
     assert tiny().config["geometry"] is None
     pred = model.eval().predict(random_batch(2, seed=1, geometry=g))
     assert pred.trajectories.shape == (2, 6, 12, 2) and all_finite(pred)
+
+
+# --------------------------------------------------------------------------- fused paths vs plain math
+def _math_attention(q, k, v, key_mask):
+    """Attention written out: softmax(q kᵀ/√d + mask) v, all-padding rows zero."""
+    scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    if key_mask is None:
+        return scores.softmax(-1) @ v
+    scores = scores.masked_fill(~key_mask[:, None, None], float("-inf"))
+    return torch.nan_to_num(scores.softmax(-1)) @ v
+
+
+def _plain_map_inputs(self, batch_):
+    """The map MLP's inputs as first written: take_along_dim, an int64 one-hot and a cat."""
+    roads = batch_["input_dict"]["map_polylines"].float()
+    mask = batch_["input_dict"]["map_polylines_mask"].bool()
+    b, r, p, c = roads.shape
+    index, valid = compact_valid(mask.reshape(b, r * p))
+    pts = torch.take_along_dim(roads.reshape(b, r * p, c), index[..., None], dim=1)
+    onehot = F.one_hot(index % p, self.config["max_points_per_lane"]).to(pts.dtype)
+    return torch.cat([pts, onehot], dim=-1), valid
+
+
+def _plain_concat_linear(head, x, weight, bias=None):
+    return torch.cat([head, F.linear(x, weight, bias)], dim=1)
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # small: factorised time/agent attention, 1-layer input MLPs
+    {"input_mlp_layers": 2, "factorized_time_agent": False, "num_queries_dec": 8},  # a biased last map layer
+])
+def test_fused_paths_match_the_plain_math(overrides, monkeypatch):
+    """Same parameters, same batch: SDPA with key-padding masks, the fused map-input gather and
+    the cat-free token projection give the forward of the written-out math within 1e-5 and its
+    parameter gradients within 1e-4 (train mode without dropout)."""
+    import apekit_plugins.wayformer.layers as layers
+    import apekit_plugins.wayformer.model as model_mod
+
+    m = tiny(dropout=0.0, **overrides)
+    b = batch(3, seed=5)
+    b["input_dict"]["map_polylines_mask"][1, 2:] = False  # uneven lengths: padding after compaction
+    b["input_dict"]["obj_trajs_mask"][2, 3:] = False
+
+    def run():
+        m.zero_grad(set_to_none=True)
+        pred = m(b)
+        m.loss(b, pred)["loss"].backward()
+        return pred, {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+    fused, fused_grads = run()
+    with monkeypatch.context() as mp:
+        mp.setattr(layers, "masked_attention", _math_attention)
+        mp.setattr(model_mod, "concat_linear", _plain_concat_linear)
+        mp.setattr(model_mod.WayformerExpert, "_map_inputs", _plain_map_inputs)
+        plain, plain_grads = run()
+    for key in ("gmm", "logits", "probabilities"):
+        assert torch.allclose(getattr(fused, key), getattr(plain, key), atol=1e-5, rtol=1e-5), key
+    assert fused_grads.keys() == plain_grads.keys()
+    for name in plain_grads:
+        assert torch.allclose(fused_grads[name], plain_grads[name], atol=1e-4, rtol=1e-4), name
+
+
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_concat_linear_matches_cat_of_linear(with_bias):
+    from apekit_plugins.wayformer.layers import concat_linear
+
+    torch.manual_seed(0)
+    head = torch.randn(3, 4, 16, requires_grad=True)
+    x = torch.randn(3, 7, 5, requires_grad=True)
+    w = torch.randn(16, 5, requires_grad=True)
+    bias = torch.randn(16, requires_grad=True) if with_bias else None
+    leaves = [head, x, w] + ([bias] if with_bias else [])
+    g = torch.randn(3, 11, 16)
+    out = concat_linear(head, x, w, bias)
+    grads = torch.autograd.grad((out * g).sum(), leaves)
+    ref = torch.cat([head, F.linear(x, w, bias)], dim=1)
+    ref_grads = torch.autograd.grad((ref * g).sum(), leaves)
+    assert torch.allclose(out, ref, atol=1e-6)
+    for a, r in zip(grads, ref_grads):
+        assert torch.allclose(a, r, atol=1e-5)

@@ -293,3 +293,38 @@ def test_compare_candidates_scores_each_against_the_mean_of_the_others():
             a = router.score_from_embedding(center, traj, probs)
             b = router.score_from_embedding(center, moved, probs)
         assert (not torch.allclose(a[:, :2], b[:, :2], atol=1e-6)) == others_move
+
+
+def _module_score(router, center, traj, probs):
+    """The learned router's score as first written: every layer through nn.Module.__call__."""
+    B, E, K = probs.shape
+    pts = traj[..., router.point_index, :] / 10.0
+    modes = router.mode_enc(torch.cat([pts.flatten(-2), probs[..., None]], dim=-1))
+    pooled_max, pooled_avg = modes.max(dim=2).values, (modes * probs[..., None]).sum(dim=2)
+    parts = [router.scene_proj(center.detach())[:, None].expand(B, E, -1), pooled_max, pooled_avg]
+    if router.config["compare_candidates"]:
+        parts.append(pooled_avg - (pooled_avg.sum(dim=1, keepdim=True) - pooled_avg) / max(E - 1, 1))
+    if router.expert_embed is not None:
+        parts.append(router.expert_embed.weight[:E][None].expand(B, E, -1))
+    return router.head(torch.cat(parts, dim=-1)).squeeze(-1)
+
+
+@pytest.mark.parametrize("B", [1, 5])
+@pytest.mark.parametrize("kwargs", [{}, {"compare_candidates": True, "num_experts": 3},
+                                    {"use_expert_embedding": False, "width": 32}])
+def test_functional_score_is_bit_identical_to_the_module_calls(B, kwargs):
+    """The fused score path (functional layers, in-place ReLU) gives the module-by-module
+    scores and gradients exactly, in eval (no grad) and in training."""
+    torch.manual_seed(0)
+    E = kwargs.get("num_experts", 2)
+    router = apekit.create_router("learned", embedding_dim=16, future_len=30, num_modes=6, **kwargs)
+    center, traj = torch.randn(B, 16), torch.randn(B, E, 6, 30, 2) * 20
+    probs = torch.softmax(torch.randn(B, E, 6), dim=-1)
+    with torch.no_grad():
+        assert torch.equal(router.score_from_embedding(center, traj, probs), _module_score(router, center, traj, probs))
+    grads = []
+    for fn in (router.score_from_embedding, lambda *a: _module_score(router, *a)):
+        router.zero_grad(set_to_none=True)
+        (fn(center, traj, probs) * torch.arange(1.0, E + 1)).sum().backward()
+        grads.append([p.grad.clone() for p in router.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
