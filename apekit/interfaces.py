@@ -20,6 +20,7 @@ from typing import Any, Dict, Mapping, Optional
 import torch
 from torch import nn
 
+from apekit.modes import evaluation_mode
 from apekit.typing import Batch
 
 
@@ -161,13 +162,8 @@ class DeepExpert(nn.Module, Expert):
         return self.decode(self.encode(batch), batch)
 
     def predict(self, batch: Batch) -> Prediction:
-        was_training = self.training
-        self.eval()
-        try:
-            with torch.no_grad():
-                return self.forward(batch)
-        finally:
-            self.train(was_training)
+        with evaluation_mode(self), torch.no_grad():
+            return self.forward(batch)
 
     def get_config(self) -> Mapping[str, Any]:
         return dict(self.config)

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from apekit.devices import module_device
+from apekit.modes import evaluation_mode
 from apekit.interfaces import Expert, Prediction, SceneFeatures
 from apekit.output_formats import (DEFAULT_EXTRA_FILL, ExtraFill, prediction_to_unitraj, unitraj_dict,
                                    unitraj_to_prediction)
@@ -203,12 +204,8 @@ class WrappedAPE(nn.Module):
     def probe(self, batch: Batch) -> nn.Module:
         """Run the model once on ``batch`` (no gradient, eval mode, so e.g. BatchNorm statistics
         stay) and build the router from the D, F and K it produced."""
-        was = self.training
-        self.eval()
-        try:
+        with evaluation_mode(self):
             _, _, center, candidates = self._propose(batch)
-        finally:
-            self.train(was)
         return self.build_router(center.shape[-1], candidates.trajectories.shape[3],
                                  candidates.trajectories.shape[2], device=center.device)
 
@@ -320,12 +317,8 @@ class WrappedAPE(nn.Module):
     def predict(self, batch: Batch) -> WrapOutput:
         """:meth:`forward` without gradient, in eval mode (the previous mode is restored), as
         :meth:`apekit.routing.ensemble.APE.predict`; ``routed_output`` is what to evaluate."""
-        was = self.training
-        self.eval()
-        try:
+        with evaluation_mode(self):
             return self.forward(batch)
-        finally:
-            self.train(was)
 
     # -- the router's training -----------------------------------------------------------------
 

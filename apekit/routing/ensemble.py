@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from apekit.interfaces import DeepExpert, Expert, Prediction, SceneFeatures
+from apekit.modes import evaluation_mode
 from apekit.routing.base import Candidates, Router, stack_candidates
 from apekit.typing import Batch
 
@@ -98,9 +99,5 @@ class APE(nn.Module):
 
     @torch.no_grad()
     def predict(self, batch: Batch) -> APEOutput:
-        was = self.training
-        self.eval()
-        try:
+        with evaluation_mode(self):
             return self.forward(batch)
-        finally:
-            self.train(was)

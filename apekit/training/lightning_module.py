@@ -27,6 +27,7 @@ from apekit.routing.ensemble import APE, APEOutput
 from apekit.routing.persistence import TRAINING_FORMAT as CHECKPOINT_FORMAT
 from apekit.routing.persistence import ape_from_spec, ape_spec, plain
 from apekit.routing.ranking import candidate_min_ade, candidate_min_fde, ground_truth, oracle_choice
+from apekit.modes import evaluation_mode
 from apekit.seeding import SEED_STEP, mix_seed
 from apekit.training.router_selection import RouterSnapshots
 from apekit.typing import Batch
@@ -346,12 +347,8 @@ class APELightningModule(pl.LightningModule):
         loaders = self.trainer.val_dataloaders
         loaders = loaders if isinstance(loaders, (list, tuple)) else [loaders]
         batches = (b for loader in loaders for b in loader)
-        was_training = self.ape.training
-        self.ape.eval()
-        try:
+        with evaluation_mode(self.ape):
             regrets = self.router_snapshots.regrets(self.ape, batches, device=self.device, reduce_sum=self._reduce_sum)
-        finally:
-            self.ape.train(was_training)
         best = self.router_snapshots.select(regrets)
         if best is None:
             return
