@@ -52,7 +52,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_wayformer import CONFIGS, SHAPES  # noqa: E402  (the same model configs and batch)
+from bench_wayformer import CONFIGS, SHAPES, build_steps, timed  # noqa: E402  (the same model configs, batch and steps)
 
 #: UniTraj's Wayformer on this kind of machine (B = 32, 2 threads): train step, quiet machine.
 UNITRAJ_TRAIN_S = 28.5
@@ -112,36 +112,15 @@ def matmul_peak(n: int, reps: int = 3) -> float:
     return 2.0 * n**3 / best / 1e9
 
 
-def _timed(fn: Callable[[], None]) -> Tuple[float, float]:
-    t0, c0 = time.perf_counter(), time.process_time()
-    fn()
-    return time.perf_counter() - t0, time.process_time() - c0
-
-
 def run(name: str, batch_size: int, steps: int, peak_size: int) -> dict:
-    from apekit.testing import random_batch
-    from apekit_plugins.wayformer import count_parameters, create_wayformer
+    from apekit_plugins.wayformer import count_parameters
 
     load = [os.getloadavg()[0]]
     peak_before = matmul_peak(peak_size)
-    variant, overrides = CONFIGS[name]
-    torch.manual_seed(0)
-    model = create_wayformer(variant, **overrides)
-    batch = random_batch(batch_size, seed=0, **SHAPES)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    model, batch, train_step, infer = build_steps(name, batch_size)
 
     def forward_backward() -> None:
         model.loss(batch, model(batch))["loss"].backward()
-
-    def train_step() -> None:
-        losses = model.loss(batch, model(batch))
-        opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        opt.step()
-
-    def infer() -> None:
-        with torch.no_grad():
-            model(batch)
 
     model.train()
     train_flops, train_by_op = count_flops(forward_backward)
@@ -153,10 +132,10 @@ def run(name: str, batch_size: int, steps: int, peak_size: int) -> dict:
 
     model.train()
     train_step()  # warm-up
-    train = [_timed(train_step) for _ in range(steps)]
+    train = [timed(train_step) for _ in range(steps)]
     model.eval()
     infer()
-    inference = [_timed(infer) for _ in range(steps)]
+    inference = [timed(infer) for _ in range(steps)]
     load.append(os.getloadavg()[0])
     peak_after = matmul_peak(peak_size)
     load.append(os.getloadavg()[0])
@@ -232,7 +211,7 @@ def run_ab(name: str, baseline_dir: str, batch_size: int, steps: int) -> dict:
     for i in range(steps):
         for label in (("A", "B") if i % 2 == 0 else ("B", "A")):
             torch.manual_seed(100 + i)  # the same dropout masks for A and B
-            times[label].append(_timed(runs[label])[0])
+            times[label].append(timed(runs[label])[0])
         load.append(os.getloadavg()[0])
     ma, mb = statistics.median(times["A"]), statistics.median(times["B"])
     return {"name": name, "baseline": baseline_dir, "max_eval_forward_diff": max_diff, "train_a_s": times["A"],

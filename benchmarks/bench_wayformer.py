@@ -57,24 +57,27 @@ def _peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux: KiB
 
 
-def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
-    """Measure one configuration in this process; returns a JSON-able dict."""
+def timed(fn):
+    """``(wall seconds, process CPU seconds)`` of one call of ``fn``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def build_steps(name: str, batch_size: int):
+    """``(model, batch, train_step, infer)`` of configuration ``name`` (seeded): ``train_step``
+    is forward + loss + backward + AdamW step, ``infer`` a no-grad forward (shared with
+    ``bench_flops.py``)."""
     import torch
 
-    torch.set_num_threads(threads)
     from apekit.testing import random_batch
-    from apekit_plugins.wayformer import count_parameters, create_wayformer
+    from apekit_plugins.wayformer import create_wayformer
 
     variant, overrides = CONFIGS[name]
     torch.manual_seed(0)
     model = create_wayformer(variant, **overrides)
     batch = random_batch(batch_size, seed=0, **SHAPES)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-
-    def timed(fn):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        return time.perf_counter() - t0, time.process_time() - c0
 
     def train_step() -> None:
         losses = model.loss(batch, model(batch))
@@ -85,6 +88,18 @@ def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
     def infer() -> None:
         with torch.no_grad():
             model(batch)
+
+    return model, batch, train_step, infer
+
+
+def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
+    """Measure one configuration in this process; returns a JSON-able dict."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from apekit_plugins.wayformer import count_parameters
+
+    model, batch, train_step, infer = build_steps(name, batch_size)
 
     load_before = os.getloadavg()[0]
     model.train()
