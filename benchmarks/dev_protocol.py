@@ -6,7 +6,9 @@ disjoint from the reported runs' seeds 0-2), test in distribution on its held-ou
 zero-shot on ``urban_lht``, ``arterial``, ``stopgo``, ``junction`` and ``noisy``
 (``docs/synthetic.md``); with ``--train arterial`` the source is the fast ``arterial`` domain
 and the targets are the other (slower, urban-like) development domains — "trained fast, tested
-slow", the shape of the reported highway → urban direction. Each variant runs through ``apekit bench`` (the same training path a
+slow"; with ``--train rural`` a junction-free open road and the urban-like development
+domains except ``urban_lht`` — "trained on open road, tested in town". Both have the shape of
+the reported highway → urban direction. Each variant runs through ``apekit bench`` (the same training path a
 user gets) at the default bench sizes (``--sizes quick``: the ``--quick`` ones) over ``--seeds``.
 The sizes matter: at the ``--quick`` sizes the training split holds too few endpoints for MTR's
 k-means intention points (fewer than 5 per point), so MTR keeps its default fan there and is
@@ -17,6 +19,7 @@ its worst regret over every test set and seed.
 
     python benchmarks/dev_protocol.py --seeds 100,101 --out dev-protocol.json
     python benchmarks/dev_protocol.py --train arterial --support cons,dcons --out dev-arterial.json
+    python benchmarks/dev_protocol.py --train rural --support cons,knn --out dev-rural.json
 """
 
 from __future__ import annotations
@@ -33,10 +36,15 @@ from apekit.bench.runner import run_bench
 from apekit.routing.novelty import needs_bootstrap
 
 DEV_TARGETS = ("urban_lht", "arterial", "stopgo", "junction", "noisy")
-#: Training domains of the protocol: ``urban`` (the reported source) and ``arterial`` (a fast
-#: source, so that "trained fast, tested slow" — the shape of the reported highway → urban
-#: direction — is developed on without touching it).
-DEV_SOURCES = ("urban", "arterial")
+#: Training domains of the protocol: ``urban`` (the reported source), ``arterial`` (a fast
+#: source: "trained fast, tested slow") and ``rural`` (a junction-free open road: "trained on
+#: open road, tested in town"), so that the shape of the reported highway → urban direction is
+#: developed on without touching it.
+DEV_SOURCES = ("urban", "arterial", "rural")
+#: Targets left out per source: from the open-road source, ``urban_lht`` (the mirror image of
+#: the reported ``urban``) would make "rural → urban_lht" a near-copy of the reported
+#: highway → urban shift.
+EXCLUDED_TARGETS = {"rural": ("urban_lht",)}
 VARIANTS: Dict[str, Dict[str, Any]] = {
     "paper (uniform pairs, 1 update/step)": {"router_config": {"pair_weighting": "uniform"},
                                              "training": {"router_updates_per_step": 1, "router_selection": "last"}},
@@ -90,7 +98,8 @@ def main() -> None:
         t0 = time.perf_counter()
         for seed in seeds:
             base = BenchConfig.quick() if args.sizes == "quick" else BenchConfig()
-            tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS if t != args.train]
+            tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS
+                     if t != args.train and t not in EXCLUDED_TARGETS.get(args.train, ())]
             support = [s for s in args.support.split(",") if s]
             cfg = base.replace(train=f"synthetic:{args.train}?n={base.synthetic_scenarios}&seed={seed}", test=tests,
                                routers=["learned"] + (["bootstrap"] if needs_bootstrap(support) else []), support=support,

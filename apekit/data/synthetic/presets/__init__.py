@@ -12,15 +12,15 @@ from __future__ import annotations
 
 from typing import Dict, List, Union
 
-from apekit.data.synthetic.presets.development import ARTERIAL, JUNCTION, NOISY, STOPGO
+from apekit.data.synthetic.presets.development import ARTERIAL, JUNCTION, NOISY, RURAL, STOPGO
 from apekit.data.synthetic.presets.model import Preset, RoadParams
 from apekit.data.synthetic.presets.reported import HIGHWAY, URBAN, URBAN_LHT
 
-__all__ = ["ARTERIAL", "HIGHWAY", "JUNCTION", "NOISY", "Preset", "RoadParams", "STOPGO", "URBAN",
+__all__ = ["ARTERIAL", "HIGHWAY", "JUNCTION", "NOISY", "Preset", "RoadParams", "RURAL", "STOPGO", "URBAN",
            "URBAN_LHT", "get_preset", "list_presets"]
 
 _PRESETS: Dict[str, Preset] = {
-    p.name: p for p in (URBAN, HIGHWAY, URBAN_LHT, ARTERIAL, STOPGO, JUNCTION, NOISY)}
+    p.name: p for p in (URBAN, HIGHWAY, URBAN_LHT, ARTERIAL, STOPGO, JUNCTION, NOISY, RURAL)}
 
 
 def list_presets() -> List[str]:

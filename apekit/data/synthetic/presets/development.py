@@ -4,16 +4,22 @@ choosing router designs on shifts other than the reported urban <-> highway ones
 - ``arterial``: road class and speed (long blocks, 2-3 lanes, desired speeds ~17 m/s);
 - ``stopgo``: longitudinal dynamics (dense traffic, sudden hard braking, slow re-acceleration);
 - ``junction``: junction geometry (skewed grid, 5- to 8-way junctions, curved streets, tight turns);
-- ``noisy``: the sensor (heavy position / heading / velocity noise, dropped observations).
+- ``noisy``: the sensor (heavy position / heading / velocity noise, dropped observations);
+- ``rural``: a development *source* of the highway kind (one lane per direction, tight curves,
+  no junctions, ~22 m/s), for "trained on open road, tested in town" without the reported domains.
 
-Everything not named in a preset is drawn exactly as in ``urban``.
+Everything not named in a preset is drawn exactly as in ``urban`` (``rural`` is built from the
+highway builder and lists all of its values).
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 
+from apekit.data.synthetic.presets.model import Preset
 from apekit.data.synthetic.presets.reported import URBAN
+from apekit.data.synthetic.roads import HighwayParams
+from apekit.data.synthetic.traffic import SensorParams, TrafficParams
 
 _ROADS, _TRAFFIC, _SENSOR = URBAN.roads, URBAN.traffic, URBAN.sensor
 
@@ -77,4 +83,37 @@ NOISY = replace(
 observation model only (the scenes themselves are drawn exactly as in ``urban``, but from
 their own random stream)."""
 
-DEVELOPMENT = (ARTERIAL, STOPGO, JUNCTION, NOISY)
+
+RURAL = Preset(
+    name="rural",
+    summary="rural two-lane road: one lane per direction, narrow median, tight curves, no ramps, "
+    "no junctions, desired speeds ~N(22, 3) m/s",
+    roads=HighwayParams(lanes_per_direction=(1, 1), lane_width_m=(3.2, 3.5), median_width_m=(0.3, 1.0),
+                        shoulder_m=1.0, min_radius_m=150.0, curve_count=(3, 6), curve_width_m=(60.0, 160.0),
+                        on_ramp_probability=0.0, off_ramp_probability=0.0),
+    traffic=TrafficParams(
+        speed_mean_mps=22.0,
+        speed_std_mps=3.0,
+        speed_range_mps=(15.0, 28.0),
+        density_veh_per_km=25.0,
+        inflow_veh_per_h=900.0,
+        turn_probability=0.0,
+        lane_change_rate_per_min=0.0,
+        lateral_accel_mps2=2.5,
+        truck_fraction=0.10,
+        truck_speed_factor=0.85,
+        pedestrians_per_km=0.0,
+        cyclists_per_km=0.0,
+        burn_in_s=4.0,
+    ),
+    sensor=SensorParams(map_radius_m=200.0, sensor_range_m=160.0),
+    predict_radius_m=120.0,
+)
+"""A development *source* of the highway kind without being the highway: a junction-free,
+single-lane-per-direction curving road at speeds between ``arterial`` and ``highway``, seen
+by the urban sensor. Trained on it and tested on the urban-like development domains, a model
+has never seen a junction, a turn or a red light — "trained on open road, tested in town",
+the shape of the reported highway → urban direction on domains that are not the reported
+ones."""
+
+DEVELOPMENT = (ARTERIAL, STOPGO, JUNCTION, NOISY, RURAL)
