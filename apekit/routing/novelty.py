@@ -34,17 +34,23 @@ from apekit.typing import Batch
 
 
 class NoveltyScore(abc.ABC):
-    """``score(features, batch) -> [B]``, higher = further outside the training data."""
+    """``score(features, batch, candidates=None) -> [B]``, higher = further outside the training
+    data. ``candidates`` (the stacked predictions routing already made, when there are) lets a
+    score read the experts' forecasts without running an expert again; it is passed only to
+    scores that set ``reads_candidates = True``, so a subclass written as ``score(features,
+    batch)`` keeps working."""
 
     name: str = ""
+    reads_candidates: bool = False
 
     def fit(self, encoder, batches: Iterable[Batch]) -> "NoveltyScore":
         """Learn the reference set from training batches (``encoder(batch) -> SceneFeatures``)."""
         return self
 
     @abc.abstractmethod
-    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
-        """``[B]`` float novelty scores."""
+    def score(self, features: Optional[SceneFeatures], batch: Batch,
+              candidates: Optional[Candidates] = None) -> torch.Tensor:
+        """``[B]`` float novelty scores (``candidates``: optional, see the class docstring)."""
 
 
 class EmbeddingKNN(NoveltyScore):
@@ -71,7 +77,8 @@ class EmbeddingKNN(NoveltyScore):
         return self
 
     @torch.no_grad()
-    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+    def score(self, features: Optional[SceneFeatures], batch: Batch,
+              candidates: Optional[Candidates] = None) -> torch.Tensor:
         if self.reference is None:
             raise RuntimeError("EmbeddingKNN.score before fit")
         if features is None:
@@ -175,7 +182,8 @@ class KinematicRange(NoveltyScore):
         return self
 
     @torch.no_grad()
-    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+    def score(self, features: Optional[SceneFeatures], batch: Batch,
+              candidates: Optional[Candidates] = None) -> torch.Tensor:
         if self.low is None:
             raise RuntimeError("KinematicRange.score before fit")
         x = self.features(batch).float().cpu()
@@ -192,7 +200,8 @@ class EnsembleDisagreement(NoveltyScore):
     def __init__(self, bootstrap_router) -> None:
         self.router = bootstrap_router
 
-    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+    def score(self, features: Optional[SceneFeatures], batch: Batch,
+              candidates: Optional[Candidates] = None) -> torch.Tensor:
         return self.router.variance(batch).float()
 
 
@@ -210,6 +219,7 @@ class ForecastConsistency(NoveltyScore):
     some mode nearly always does. Needs no reference set: only the calibrated threshold."""
 
     name = "cons"
+    reads_candidates = True
 
     def __init__(self, expert, horizons_s=(1.0,), name: Optional[str] = None, *, direction: bool = False) -> None:
         horizons = tuple(float(h) for h in (horizons_s if isinstance(horizons_s, (tuple, list)) else (horizons_s,)))
@@ -221,12 +231,19 @@ class ForecastConsistency(NoveltyScore):
         self.name = name or ("dcons" if self.direction else "cons")
 
     @torch.no_grad()
-    def score(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+    def score(self, features: Optional[SceneFeatures], batch: Batch,
+              candidates: Optional[Candidates] = None) -> torch.Tensor:
         from apekit.data.layout import dt_s
 
-        if features is None:
-            raise ValueError("ForecastConsistency needs the deep expert's SceneFeatures")
-        traj = self.expert.decode(features, batch).trajectories.detach().float()  # [B, K, F, 2]
+        name = getattr(self.expert, "name", None)
+        if candidates is not None and name in candidates.names:
+            # the forecast routing already made (modes padded by repeating the last one, which
+            # leaves the minimum over modes unchanged): no second decode
+            traj = candidates.trajectories[:, candidates.names.index(name)].detach().float()  # [B, K, F, 2]
+        elif features is None:
+            raise ValueError("ForecastConsistency needs the deep expert's SceneFeatures or its candidates")
+        else:
+            traj = self.expert.decode(features, batch).trajectories.detach().float()  # [B, K, F, 2]
         dt = dt_s(batch).to(traj.device).float()  # [B]
         ar = torch.arange(traj.shape[0], device=traj.device)
         velocity = net_velocity(batch).to(traj.device).float()  # [B, 2] m/s
@@ -297,16 +314,19 @@ class SupportAwareRouter(Router):
         self.thresholds = [float(torch.quantile(torch.cat(acc).double(), self.quantile)) for acc in scores]
         return self
 
-    def novel(self, features: Optional[SceneFeatures], batch: Batch) -> torch.Tensor:
+    def novel(self, features: Optional[SceneFeatures], batch: Batch,
+              candidates: Optional[Candidates] = None) -> torch.Tensor:
         """``[B]`` bool: outside the calibrated support (any score above its threshold)."""
         if self.thresholds is None:
             raise RuntimeError(f"router {self.name!r} is not calibrated: call calibrate() first")
-        flags = [n.score(features, batch).cpu() > t for n, t in zip(self.novelties, self.thresholds)]
+        flags = [(n.score(features, batch, candidates) if getattr(n, "reads_candidates", False)
+                  else n.score(features, batch)).cpu() > t
+                 for n, t in zip(self.novelties, self.thresholds)]
         return torch.stack(flags).any(dim=0)
 
     def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
         scores = self.inner.score(features, batch, candidates).clone()
-        novel = self.novel(features, batch).to(scores.device)
+        novel = self.novel(features, batch, candidates).to(scores.device)
         lifted = scores.max(dim=1).values + 1.0
         scores[:, -1] = torch.where(novel, lifted, scores[:, -1])
         return scores

@@ -1,4 +1,4 @@
-"""Tests of the development presets (``arterial``, ``stopgo``, ``junction``, ``noisy``): each
+"""Tests of the development presets (``arterial``, ``stopgo``, ``junction``, ``noisy``, ``rural``): each
 yields valid scenarios, is deterministic per seed, builds batches, and shifts the statistic it
 is meant to shift relative to ``urban`` (measured here)."""
 
@@ -19,7 +19,7 @@ from apekit.data.synthetic.traffic import vehicle_poses
 
 from synthetic_helpers import generated, scenario_digest
 
-DEV = ["arterial", "stopgo", "junction", "noisy"]
+DEV = ["arterial", "stopgo", "junction", "noisy", "rural"]
 N_STAT = 6  # scenarios per preset for the statistics
 
 
@@ -70,8 +70,12 @@ def test_dev_scenarios_are_valid(preset):
         assert np.all(tr.object_type[ttp] == ObjectType.VEHICLE) and tr.valid[ttp, 10].all()
         assert np.all(tr.valid[ttp].mean(axis=1) >= p.predict_min_valid_fraction)
         types = set(sc.map_features.counts_by_type())
-        assert {"LANE_SURFACE_STREET", "ROAD_EDGE_BOUNDARY", "CROSSWALK"} <= types
-        assert len(sc.dynamic_map_states.lane_id) > 0
+        if preset == "rural":  # open road: no junctions, signals or crosswalks
+            assert {"LANE_FREEWAY", "ROAD_EDGE_BOUNDARY", "ROAD_LINE_SOLID_SINGLE_YELLOW"} <= types
+            assert "CROSSWALK" not in types and len(sc.dynamic_map_states.lane_id) == 0
+        else:
+            assert {"LANE_SURFACE_STREET", "ROAD_EDGE_BOUNDARY", "CROSSWALK"} <= types
+            assert len(sc.dynamic_map_states.lane_id) > 0
 
 
 @pytest.mark.parametrize("preset", DEV)
@@ -99,7 +103,7 @@ def test_dev_presets_build_batches_without_nan(preset, tmp_path):
     assert floats and all(torch.isfinite(v).all() for v in floats)
 
 
-@pytest.mark.parametrize("preset", ["arterial", "junction", "stopgo"])
+@pytest.mark.parametrize("preset", ["arterial", "junction", "stopgo", "rural"])
 def test_dev_lane_graph_is_connected_and_vehicles_do_not_collide(preset):
     g = generated(preset, 0)
     net, trace = g.network, g.trace
@@ -239,3 +243,28 @@ def test_noisy_has_heavier_noise_and_more_dropouts_than_urban():
     assert 0.35 < en < 0.65 and eu < 0.15, (eu, en)
     assert mn > 0.15 and mu < 0.05, (mu, mn)
     assert sum(generated("noisy", i).scenario.tracks_to_predict.size for i in range(N_STAT)) > 0
+
+
+def test_rural_is_an_open_road_with_one_lane_per_direction_tight_curves_and_no_junctions():
+    """``rural`` is a development *source* of the highway kind that is not the highway: one
+    lane per direction (no lane changes, no neighbours), no forks or junctions, tighter curves
+    than the highway, speeds between ``arterial`` and ``highway``, enough vehicles to predict."""
+    curv = {}
+    for preset in ("rural", "highway"):
+        ks = []
+        for i in range(2):
+            net = generated(preset, i).network
+            if preset == "rural":
+                assert (net.left_neighbor < 0).all() and (net.right_neighbor < 0).all()
+                assert (net.successors >= 0).sum(axis=1).max() <= 1 and not net.is_junction.any()
+            lanes = net.lanes
+            for a in range(lanes.offsets.size - 1):
+                p = lanes.points_m[lanes.offsets[a]:lanes.offsets[a + 1], :2]
+                h = np.unwrap(np.arctan2(*np.diff(p, axis=0).T[::-1]))
+                ks.append(np.abs(np.diff(h)).mean() / 0.5)  # mean curvature, 1/m
+        curv[preset] = float(np.mean(ks))
+    assert curv["rural"] > 2.0 * curv["highway"], curv  # measured: ~3.9x
+    r, a, h = (_vehicle_speeds(p) for p in ("rural", "arterial", "highway"))
+    assert a.mean() < r.mean() < h.mean(), (a.mean(), r.mean(), h.mean())
+    n_predict = [generated("rural", i).scenario.tracks_to_predict.size for i in range(N_STAT)]
+    assert np.mean(n_predict) >= 2.0, n_predict

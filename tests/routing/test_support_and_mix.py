@@ -134,6 +134,29 @@ def test_forecast_consistency_flags_forecasts_that_ignore_the_observed_speed():
         ForecastConsistency(_ForecastAt(observed)).score(None, batch)
 
 
+def test_forecast_consistency_reads_the_routed_candidates_instead_of_decoding_again():
+    """Inside the router the deep expert's forecast is already among the candidates: the score
+    reads it there (padded modes and all) and equals the decoded one; the expert is not run."""
+    from apekit.routing.base import stack_candidates
+    from apekit.routing.novelty import ForecastConsistency, net_kinematics
+
+    batch = random_batch(12, past_len=11, future_len=20, seed=4)
+    observed = net_kinematics(batch)[:, 0]
+    feats = SceneFeatures(center=torch.zeros(12, 4))
+    expert = _ForecastAt(observed * torch.linspace(0.2, 1.5, 12), K=3)
+    expert.name = "stub"
+    deep = expert.decode(feats, batch)
+    rule = _ForecastAt(observed, K=6).decode(feats, batch)  # pads the stub's modes to 6
+    rule.expert = "constvel"
+    cands = stack_candidates([deep, rule])
+    decoded = ForecastConsistency(expert).score(feats, batch)
+    calls = []
+    expert.decode = lambda *a: calls.append(a)  # would return None: must not be called
+    from_candidates = ForecastConsistency(expert).score(None, batch, cands)
+    assert not calls
+    assert torch.equal(from_candidates, decoded) and decoded.max() > 0.1
+
+
 class _ForecastAlong(_ForecastAt):
     """A stand-in deep expert whose modes all move at constant ``velocity`` ([B, 2] m/s)."""
 
