@@ -45,6 +45,11 @@ DEV_SOURCES = ("urban", "arterial", "rural")
 #: the reported ``urban``) would make "rural → urban_lht" a near-copy of the reported
 #: highway → urban shift.
 EXCLUDED_TARGETS = {"rural": ("urban_lht",)}
+#: Scenarios of a source domain where the bench's count would leave MTR too few training
+#: endpoints for its k-means intention points (≥ 5 per point): ``rural`` has ~3.5 tracks to
+#: predict per scenario, so 240 scenarios give ~300 endpoints and MTR would keep its fan;
+#: 300 give ≥ 320, as the reported sources have (363-404).
+SOURCE_SCENARIOS = {"rural": 300}
 VARIANTS: Dict[str, Dict[str, Any]] = {
     "paper (uniform pairs, 1 update/step)": {"router_config": {"pair_weighting": "uniform"},
                                              "training": {"router_updates_per_step": 1, "router_selection": "last"}},
@@ -101,7 +106,8 @@ def main() -> None:
             tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS
                      if t != args.train and t not in EXCLUDED_TARGETS.get(args.train, ())]
             support = [s for s in args.support.split(",") if s]
-            cfg = base.replace(train=f"synthetic:{args.train}?n={base.synthetic_scenarios}&seed={seed}", test=tests,
+            n_train = base.synthetic_scenarios if args.sizes == "quick" else SOURCE_SCENARIOS.get(args.train, base.synthetic_scenarios)
+            cfg = base.replace(train=f"synthetic:{args.train}?n={n_train}&seed={seed}", test=tests,
                                routers=["learned"] + (["bootstrap"] if needs_bootstrap(support) else []), support=support,
                                seed=seed, **VARIANTS[name])
             if args.quantile is not None:
