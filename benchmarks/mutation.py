@@ -34,7 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 MODULES: Dict[str, Tuple[str, ...]] = {
     "apekit/routing/ranking.py": ("tests/routing/test_ranking.py", "tests/routing/test_learned_router.py"),
     "apekit/routing/buffer.py": ("tests/routing/test_learned_router.py",),
-    "apekit/routing/concurrent.py": ("tests/routing/test_learned_router.py", "tests/routing/test_one_algorithm.py"),
+    "apekit/routing/concurrent.py": ("tests/routing/test_concurrent_trainer.py", "tests/routing/test_learned_router.py",
+                                     "tests/routing/test_one_algorithm.py"),
     "apekit/routing/ensemble.py": ("tests/routing/test_learned_router.py", "tests/routing/test_router_conformance.py"),
     "apekit/routing/novelty.py": ("tests/routing/test_support_and_mix.py",),
     "apekit/routing/mixing.py": ("tests/routing/test_support_and_mix.py",),
