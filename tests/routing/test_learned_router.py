@@ -328,3 +328,49 @@ def test_functional_score_is_bit_identical_to_the_module_calls(B, kwargs):
         (fn(center, traj, probs) * torch.arange(1.0, E + 1)).sum().backward()
         grads.append([p.grad.clone() for p in router.parameters()])
     assert all(torch.equal(a, b) for a, b in zip(*grads))
+
+
+def test_mode_points_are_evenly_spaced_with_the_last_step_and_capped_at_the_horizon():
+    r = apekit.create_router("learned", embedding_dim=4, future_len=30, num_modes=2, width=8)
+    idx = r.point_index
+    assert idx.numel() == 16 and idx[0] == 0 and idx[-1] == 29
+    steps = torch.diff(idx)
+    assert steps.min() >= 1 and steps.max() - steps.min() <= 1  # even up to rounding
+    short = apekit.create_router("learned", embedding_dim=4, future_len=8, num_modes=2, width=8)
+    assert torch.equal(short.point_index, torch.arange(8))  # fewer steps than points: every step
+    assert short.mode_enc[0].in_features == 8 * 2 + 1
+
+
+def test_regression_objective_is_the_mse_against_minus_log1p_of_the_error():
+    from apekit_plugins.learned_router import regression_loss
+
+    torch.manual_seed(0)
+    router = apekit.create_router("learned", embedding_dim=4, future_len=6, num_modes=2, width=8,
+                                  objective="regression")
+    center, traj, probs = torch.randn(3, 4), torch.randn(3, 2, 2, 6, 2), torch.full((3, 2, 2), 0.5)
+    ade = torch.tensor([[1.0, 3.0], [0.0, 2.0], [-0.5, 4.0]])  # a negative error counts as 0
+    scores = router.score_from_embedding(center, traj, probs)
+    target = -torch.log(1.0 + torch.tensor([[1.0, 3.0], [0.0, 2.0], [0.0, 4.0]]))
+    expected = ((scores - target) ** 2).mean()
+    assert torch.allclose(router.loss(center, traj, probs, ade), expected)
+    assert torch.allclose(regression_loss(scores, ade), expected)
+    with pytest.raises(ValueError, match="objective"):
+        apekit.create_router("learned", embedding_dim=4, future_len=6, objective="hinge")
+    with pytest.raises(ValueError, match="pair_weighting"):
+        apekit.create_router("learned", embedding_dim=4, future_len=6, pair_weighting="squared")
+
+
+def test_a_layer_with_a_hook_is_called_as_a_module_and_the_expert_count_is_bounded():
+    torch.manual_seed(0)
+    router = apekit.create_router("learned", embedding_dim=4, future_len=6, num_modes=2, num_experts=2, width=8)
+    center, traj, probs = torch.randn(3, 4), torch.randn(3, 2, 2, 6, 2), torch.full((3, 2, 2), 0.5)
+    plain = router.score_from_embedding(center, traj, probs)
+    seen = []
+    handle = router.head[0].register_forward_hook(lambda m, i, o: seen.append(o.shape) or o * 0.0)
+    hooked = router.score_from_embedding(center, traj, probs)
+    handle.remove()
+    assert seen == [torch.Size([6, 8])]  # B * E rows through the hooked first head layer
+    assert not torch.allclose(hooked, plain)  # the hook's replaced output was used
+    assert torch.allclose(hooked, hooked[:1, :1].expand_as(hooked))  # all rows equal: zeros in
+    with pytest.raises(ValueError, match="2 experts got 3"):
+        router.score_from_embedding(center, torch.randn(3, 3, 2, 6, 2), torch.full((3, 3, 2), 0.5))
