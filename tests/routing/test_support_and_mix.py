@@ -326,3 +326,94 @@ def test_mix_weights_experts_by_the_tempered_softmax_times_mode_probability():
             mix_candidates(cands, scores, bad)
     with pytest.raises(ValueError, match="temperature"):
         mix_candidates(cands, scores, 2, temperature=0.0)
+
+
+def test_knn_score_equals_a_brute_force_reference_over_chunks_and_a_strided_reference():
+    """Mean distance to the k nearest standardised training embeddings, computed by hand; the
+    same for any chunk size; a reference larger than max_reference is strided evenly (first and
+    last kept); k is capped by the reference size; the score comes back on the input's device."""
+    torch.manual_seed(1)
+    train = torch.randn(37, 4) * torch.tensor([1.0, 5.0, 0.2, 3.0]) + 2.0
+    query = torch.randn(9, 4) * 3.0
+    enc = lambda b: SceneFeatures(center=b)  # noqa: E731
+    mean, std = train.mean(0), train.std(0)
+    ref, q = (train - mean) / std, (query - mean) / std
+    dist = ((q[:, None, :] - ref[None, :, :]) ** 2).sum(-1).sqrt()
+    expected = dist.sort(dim=1).values[:, :4].mean(1)
+    for chunk in (1, 4, 1024):
+        knn = EmbeddingKNN(k=4, chunk=chunk).fit(enc, [train[:20], train[20:]])
+        got = knn.score(SceneFeatures(center=query), None)
+        assert torch.allclose(got, expected, atol=1e-5) and got.shape == (9,)
+    strided = EmbeddingKNN(k=2, max_reference=5).fit(enc, [train])
+    idx = torch.linspace(0, 36, 5).long()
+    assert strided.reference.shape == (5, 4)
+    sub = train[idx]
+    assert torch.allclose(strided.reference, (sub - sub.mean(0)) / sub.std(0), atol=1e-6)
+    capped = EmbeddingKNN(k=50).fit(enc, [train[:3]])  # k > reference: all 3 are averaged
+    r3 = (train[:3] - train[:3].mean(0)) / train[:3].std(0)
+    q3 = (query - train[:3].mean(0)) / train[:3].std(0)
+    assert torch.allclose(capped.score(SceneFeatures(center=query), None),
+                          ((q3[:, None] - r3[None]) ** 2).sum(-1).sqrt().mean(1), atol=1e-5)
+    assert EmbeddingKNN().fit(enc, [train]).score(SceneFeatures(center=torch.zeros(0, 4)), None).shape == (0,)
+    with pytest.raises(RuntimeError, match="before fit"):
+        EmbeddingKNN().score(SceneFeatures(center=query), None)
+    with pytest.raises(ValueError, match="SceneFeatures"):
+        EmbeddingKNN().fit(enc, [train]).score(None, None)
+
+
+def test_kinematic_range_score_is_the_largest_excess_in_training_standard_deviations():
+    feats = {}
+
+    def features(batch):
+        return feats[batch]
+
+    feats["train"] = torch.tensor([[0.0, 10.0], [2.0, 20.0], [4.0, 30.0]])  # std 2 and 10
+    feats["query"] = torch.tensor([[1.0, 15.0],    # inside both: 0
+                                   [7.0, 25.0],    # 3 above the first max: 1.5 std
+                                   [3.0, -10.0],   # 20 below the second min: 2 std
+                                   [-2.0, 45.0]])  # 1 std below, 1.5 std above: the larger
+    kin = KinematicRange(features, name="custom").fit(None, ["train"])
+    assert torch.allclose(kin.score(None, "query"), torch.tensor([0.0, 1.5, 2.0, 1.5]))
+    feats["flat"] = torch.ones(4, 2)
+    flat = KinematicRange(features).fit(None, ["flat"])
+    assert torch.allclose(flat.scale, torch.full((2,), 1e-3))  # a constant feature: floor of the scale
+    with pytest.raises(RuntimeError, match="before fit"):
+        KinematicRange(features).score(None, "query")
+
+
+def test_calibrated_threshold_is_the_quantile_and_a_score_at_it_stays_inside():
+    class Value:
+        name = "v"
+
+        def score(self, features, batch):
+            return features.center[:, 0]
+
+    router = SupportAwareRouter(PreferDeep(), Value(), quantile=0.75)
+    router.calibrate(lambda b: SceneFeatures(center=b), [torch.arange(0.0, 5.0)[:, None], torch.arange(5.0, 9.0)[:, None]])
+    assert router.threshold == pytest.approx(6.0) and router.thresholds == [pytest.approx(6.0)]
+    assert router.novelty.name == "v" and router.config == {"quantile": 0.75, "novelty": "v"}
+    feats = SceneFeatures(center=torch.tensor([[5.9], [6.0], [6.1]]))
+    assert router.novel(feats, None).tolist() == [False, False, True]  # above, not at, the threshold
+    scores = router.score(feats, None, _cands(3))
+    assert torch.equal(scores.argmax(1), torch.tensor([0, 0, 1]))
+    assert scores[2, 1] == pytest.approx(2.0)  # lifted to the inner router's best + 1
+
+
+def test_make_novelty_builds_each_family_and_names_what_it_needs():
+    from apekit.routing.novelty import (NOVELTY_SCORES, EnsembleDisagreement, ForecastConsistency, make_novelty,
+                                        net_kinematics)
+
+    expert = object()
+    assert make_novelty("knn").name == "knn" and isinstance(make_novelty("knn"), EmbeddingKNN)
+    kin, net = make_novelty("kin"), make_novelty("net")
+    assert kin.features is history_kinematics and net.features is net_kinematics and net.name == "net"
+    cons, dcons = make_novelty("cons", expert=expert), make_novelty("dcons", expert=expert)
+    assert isinstance(cons, ForecastConsistency) and not cons.direction and cons.expert is expert
+    assert dcons.direction and dcons.name == "dcons" and cons.name == "cons"
+    bs = make_novelty("bs", bootstrap_router="members")
+    assert isinstance(bs, EnsembleDisagreement) and bs.router == "members"
+    for name, match in (("cons", "deep expert"), ("dcons", "deep expert"), ("bs", "bootstrap router"),
+                        ("nope", "unknown novelty")):
+        with pytest.raises(ValueError, match=match):
+            make_novelty(name)
+    assert set(NOVELTY_SCORES) == {"knn", "kin", "net", "bs", "cons", "dcons"}
