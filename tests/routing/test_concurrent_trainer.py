@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 import apekit
+import apekit.routing.base
 from apekit.data.layout import ground_truth
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
 from apekit.routing import FootprintBuffer, candidate_min_ade, stack_candidates
@@ -277,3 +278,41 @@ def test_deep_update_without_an_optimiser_leaves_the_experts_alone_and_step_trai
     assert len(trainer.buffer) == 6 and trainer.buffer is trainer.router_trainer.buffer
     assert any(not torch.equal(x, y) for x, y in zip(before, ape.router.parameters()))
     assert torch.equal(a.step.detach(), sa)
+
+
+class _PatternRouter(apekit.routing.base.Router):
+    """A trainable router whose choice follows a fixed pattern over the batch (0, 1, 2, 1, ...)."""
+
+    name = "pattern"
+    trainable = True
+
+    def __init__(self, pattern):
+        super().__init__()
+        self.pattern = torch.tensor(pattern)
+        self.w = nn.Parameter(torch.zeros(()))
+
+    def score(self, features, batch, candidates):
+        B, E = candidates.probabilities.shape[:2]
+        s = torch.zeros(B, E) + self.w
+        s[torch.arange(B), self.pattern[:B]] = 1.0
+        return s
+
+    def loss(self, center, trajectories, probabilities, min_ade):
+        return (self.w - 1.0) ** 2
+
+
+def test_predicted_shares_count_each_candidate_exactly_once():
+    g = torch.Generator().manual_seed(0)
+    preds = [Prediction(torch.randn(4, 1, F, 2, generator=g), torch.ones(4, 1), expert=n) for n in ("a", "b", "c")]
+    cands = stack_candidates(preds)
+    trainer = RouterTrainer(_PatternRouter([0, 1, 2, 1]), TrainingConfig())
+    logs = trainer.step(random_batch(4, past_len=11, future_len=F, seed=8), torch.zeros(4, 3), cands)
+    assert (logs["rank/predicted_a"], logs["rank/predicted_b"], logs["rank/predicted_c"]) == (0.25, 0.5, 0.25)
+
+
+def test_buffer_best_shares_of_a_single_footprint():
+    trainer = RouterTrainer(_router(), TrainingConfig())
+    g = torch.Generator().manual_seed(0)
+    trainer.buffer.add(g, features=torch.zeros(1, 3), trajectories=torch.zeros(1, 2, 2, F, 2),
+                       probabilities=torch.ones(1, 2, 2), min_ade=torch.tensor([[2.0, 1.0]]))
+    assert trainer.buffer_best_shares(["deep", "rule"]) == {"deep": 0.0, "rule": 1.0}
