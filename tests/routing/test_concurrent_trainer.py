@@ -316,3 +316,13 @@ def test_buffer_best_shares_of_a_single_footprint():
     trainer.buffer.add(g, features=torch.zeros(1, 3), trajectories=torch.zeros(1, 2, 2, F, 2),
                        probabilities=torch.ones(1, 2, 2), min_ade=torch.tensor([[2.0, 1.0]]))
     assert trainer.buffer_best_shares(["deep", "rule"]) == {"deep": 0.0, "rule": 1.0}
+
+
+def test_default_buffer_follows_the_config_and_a_batch_without_ground_truth_logs_zero_shares():
+    trainer = RouterTrainer(_router(), TrainingConfig(buffer_capacity=7, buffer_policy="fifo"))
+    assert trainer.buffer.capacity == 7 and trainer.buffer.policy == "fifo"
+    batch = random_batch(3, past_len=11, future_len=F, seed=9)
+    batch["input_dict"]["center_gt_trajs_mask"][:] = False
+    logs = trainer.step(batch, torch.zeros(3, 3), _candidates(3))
+    assert logs["rank/best_deep"] == 0.0 and logs["rank/best_rule"] == 0.0
+    assert "router/loss" not in logs and len(trainer.buffer) == 0  # nothing recorded, nothing to replay
