@@ -84,6 +84,54 @@ def test_ablations_from_the_same_pass(tiny_result):
     assert horizon_curve(forced, router="learned", deep="mtr")[-1]["gain_minADE"] >= -1e-9
 
 
+def test_across_seeds_is_the_mean_and_spread_of_each_point():
+    from apekit.bench.ablations import across_seeds
+
+    a = [{"horizon_steps": 1, "gain_minADE": 10.0, "gain_minFDE": 4.0, "n": 5},
+         {"horizon_steps": 2, "gain_minADE": None, "gain_minFDE": 6.0, "n": 0}]
+    b = [{"horizon_steps": 1, "gain_minADE": 20.0, "gain_minFDE": 8.0, "n": 7},
+         {"horizon_steps": 2, "gain_minADE": 30.0, "gain_minFDE": 2.0, "n": 3}]
+    rows = across_seeds([a, b], "horizon_steps")
+    assert rows[0] == {"horizon_steps": 1, "gain_minADE": 15.0, "gain_minADE_std": 5.0, "gain_minFDE": 6.0,
+                       "gain_minFDE_std": 2.0, "n": 12, "seeds": 2}
+    assert rows[1]["gain_minADE"] == 30.0 and rows[1]["gain_minADE_std"] == 0.0  # undefined points skipped
+    assert across_seeds([a], "horizon_steps") == a
+    with pytest.raises(ValueError, match="disagree"):
+        across_seeds([a, b[::-1]], "horizon_steps")
+
+
+def test_ablate_with_several_seeds_reports_every_seeds_curve(tiny_result, tmp_path, monkeypatch):
+    """`apekit ablate --seeds` trains once per seed; the curve is the mean over every seed's own
+    curve (it once reported the last seed's alone)."""
+    import copy
+    import csv
+
+    import apekit.bench.runner as runner
+    from apekit.bench.ablations import across_seeds
+    from apekit.bench.commands import default_router
+    from apekit.cli import main
+
+    first = tiny_result.directions[0]
+    router = default_router(first.collected[("mtr", "urban")])
+    second = copy.copy(first)
+    ood = copy.copy(first.collected[("mtr", "highway")])
+    ood.choices = {**ood.choices, router: 1 - ood.choices[router]}  # every choice flipped (mtr <-> constvel)
+    second.collected = {**first.collected, ("mtr", "highway"): ood}
+    fake = copy.copy(tiny_result)
+    fake.seed_directions = [[first], [second]]
+    monkeypatch.setattr(runner, "run_bench", lambda cfg, progress=True: fake)
+    assert main(["ablate", "horizon", "--quick", "--seeds", "3,4", "--no-progress", "--out", str(tmp_path)]) == 0
+    with open(next(tmp_path.glob("horizon-*.csv"))) as f:
+        got = list(csv.DictReader(f))
+    curves = [horizon_curve(d.collected[("mtr", "highway")], router=router, deep="mtr") for d in (first, second)]
+    want = across_seeds(curves, "horizon_steps")
+    assert len(got) == len(want) == 80 and got[0]["seeds"] == "2"
+    assert max(w["gain_minADE_std"] for w in want) > 0.1  # the two seeds' curves differ
+    for g, w in zip(got, want):
+        assert float(g["gain_minADE"]) == pytest.approx(w["gain_minADE"])
+        assert float(g["gain_minADE_std"]) == pytest.approx(w["gain_minADE_std"])
+
+
 def test_ape_checkpoint_round_trip_and_viz(tiny_result, tmp_path):
     from apekit.bench.viz import draw_cases
 

@@ -9,6 +9,10 @@
   both predictions and the ground truth cut to their first ``h`` steps. The router's decisions
   are the ones made for the full horizon (APE routes once per sample).
 
+With several seeds (``apekit ablate --seeds``) each seed's curve is computed from its own
+training and :func:`across_seeds` reports, per point, the mean over seeds and their standard
+deviation (``*_std``), the samples summed.
+
 Perf Gain is :func:`apekit.metrics.perf_gain` of the mean per-sample minADE_K / minFDE_K
 (:func:`apekit.metrics.min_ade` / :func:`~apekit.metrics.min_fde`: UniTraj's convention, FDE at
 the last valid step) over the samples where both are defined.
@@ -95,6 +99,28 @@ def horizon_curve(data: Collected, *, router: str, deep: str, steps: Optional[Se
              "gain_minFDE": as_row(g_fde[j]), "n": int(n[j])} for j, h in enumerate(steps)]
 
 
+def across_seeds(curves: Sequence[List[Dict[str, float]]], x: str) -> List[Dict[str, float]]:
+    """One curve from one per seed (same points, same order): ``gain_*`` the mean over seeds,
+    ``gain_*_std`` their standard deviation (population; 0 for one seed), ``n`` summed,
+    ``seeds`` the count. A single curve is returned as it is."""
+    if len(curves) == 1:
+        return list(curves[0])
+    out = []
+    for points in zip(*curves):
+        if len({p[x] for p in points}) != 1:
+            raise ValueError(f"across_seeds: the curves disagree on {x}: {[p[x] for p in points]}")
+        row = {k: v for k, v in points[0].items() if not k.startswith("gain_") and k != "n"}
+        for y in ("gain_minADE", "gain_minFDE"):
+            vals = np.array([np.nan if p[y] is None else p[y] for p in points], np.float64)
+            ok = np.isfinite(vals)
+            row[y] = float(vals[ok].mean()) if ok.any() else None
+            row[y + "_std"] = float(vals[ok].std()) if ok.any() else None
+        row["n"] = int(sum(p["n"] for p in points))
+        row["seeds"] = len(points)
+        out.append(row)
+    return out
+
+
 def plot_curve(rows: List[Dict[str, float]], x: str, ys: Sequence[str], path: str, *, title: str, xlabel: str) -> str:
     """A line plot of ``ys`` against ``x`` (Perf Gain in %), saved as PNG."""
     import matplotlib
@@ -109,8 +135,9 @@ def plot_curve(rows: List[Dict[str, float]], x: str, ys: Sequence[str], path: st
         ax.plot(xs, vals, marker="o" if len(xs) <= 20 else None, label=y.replace("gain_", "Perf Gain "))
         std = y + "_std"
         if std in rows[0]:
-            lo = [v - r[std] for v, r in zip(vals, rows)]
-            hi = [v + r[std] for v, r in zip(vals, rows)]
+            sd = [np.nan if r[std] is None else r[std] for r in rows]
+            lo = [v - e for v, e in zip(vals, sd)]
+            hi = [v + e for v, e in zip(vals, sd)]
             ax.fill_between(xs, lo, hi, alpha=0.2)
     ax.axhline(0.0, color="grey", lw=0.8)
     ax.set_xlabel(xlabel)

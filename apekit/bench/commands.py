@@ -123,27 +123,37 @@ def run_ablate_command(args: argparse.Namespace) -> int:
     import csv
     from pathlib import Path
 
-    from apekit.bench.ablations import horizon_curve, ood_mix_curve, plot_curve
+    from apekit.bench.ablations import across_seeds, horizon_curve, ood_mix_curve, plot_curve
     from apekit.bench.runner import run_bench
 
     cfg = _config_from_args(args, one_direction=True)
     if not cfg.test:
         raise ValueError("apekit ablate needs an out-of-distribution --test source")
     result = run_bench(cfg, progress=not args.no_progress)
-    direction = result.directions[0]
+    seed_runs = result.seed_directions or [result.directions]
+    seeds = list(cfg.seeds) if cfg.seeds else [cfg.seed]
+    direction = seed_runs[0][0]
     out = Path(args.out or "apekit-ablate")
     out.mkdir(parents=True, exist_ok=True)
     for deep in direction.apes:
         tests = [t for (d, t) in direction.collected if d == deep]
         source, target = direction.source, next(t for t in tests if t != direction.source)
         router = default_router(direction.collected[(deep, source)])
+        curves = []
+        for seed, run in zip(seeds, seed_runs):  # each seed's curve from its own training
+            data = run[0].collected
+            if args.kind == "ood-mix":
+                curves.append(ood_mix_curve(data[(deep, source)], data[(deep, target)], router=router, deep=deep,
+                                            seed=seed))
+            else:
+                curves.append(horizon_curve(data[(deep, target)], router=router, deep=deep))
         if args.kind == "ood-mix":
-            rows = ood_mix_curve(direction.collected[(deep, source)], direction.collected[(deep, target)],
-                                 router=router, deep=deep, seed=cfg.seed)
             x, xlabel = "ood_share", f"share of OOD ({target}) samples in the test set"
         else:
-            rows = horizon_curve(direction.collected[(deep, target)], router=router, deep=deep)
             x, xlabel = "horizon_steps", f"prediction horizon (steps of {direction.collected[(deep, target)].dt_s} s)"
+        rows = across_seeds(curves, x)
+        if len(curves) > 1:
+            print(f"mean ± std over seeds {seeds} (each seed's curve from its own training)")
         stem = out / f"{args.kind}-{deep}-{source}-to-{target}"
         with open(f"{stem}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))

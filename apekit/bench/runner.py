@@ -75,6 +75,8 @@ class BenchResult:
     diagnostics: List[Dict[str, Any]] = field(default_factory=list)
     directions: List[DirectionResult] = field(default_factory=list)
     per_seed: List[List[Dict[str, Any]]] = field(default_factory=list)
+    #: Every seed's directions, in seed order (``directions`` is the last seed's).
+    seed_directions: List[List[DirectionResult]] = field(default_factory=list)
 
 
 def _progress(it, total, desc, enabled=True):
@@ -359,7 +361,7 @@ def run_bench(cfg: BenchConfig, *, progress: bool = True, out_dir: Optional[str]
                 intervals=_intervals(runs))
     return BenchResult(rows=rows, config=cfg.to_dict(), meta=meta,
                        diagnostics=[g for r in runs for g in r.diagnostics], directions=runs[-1].directions,
-                       per_seed=[r.rows for r in runs])
+                       per_seed=[r.rows for r in runs], seed_directions=[r.directions for r in runs])
 
 
 def _intervals(runs: Sequence[BenchResult]) -> List[Dict[str, Any]]:
