@@ -145,39 +145,39 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
     origin = center_world[:, None, WORLD.position]
     pts = np.asarray(m["map_point_xyz"][pidx.reshape(-1)]).reshape(B, R * P, 3)
-    mm = pmask.astype(np.float32)[..., None]
-    # Every geometry column is computed contiguously and written once into its (strided)
-    # columns of the output by the last operation on it (no separate copy passes).
-    mp = np.zeros((B, R, P, MAP.dim), np.float32)
-    out_pos, out_dir, out_prev = mp[..., MAP.position], mp[..., MAP.direction], mp[..., MAP.prev_position]
     local = np.matmul(pts - origin, rot).reshape(B, R, P, 3)
+    mm = pmask.astype(np.float32)[..., None]
     local *= mm
-    out_pos[...] = local
-    np.multiply(local[:, :, :-1], mm[:, :, 1:], out=out_prev[:, :, 1:])
+    prev = np.empty_like(local)
+    prev[:, :, 1:] = local[:, :, :-1]
     if cfg.map_selection == "pieces":
         # apekit's pieces: the previous point is the real one before a piece, the direction
         # the unit step from it.
         prev_idx = np.where(road_ok, point0 + m["segment_prev"][seg], 0)
-        first = np.matmul(np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3) - origin, rot)
-        np.multiply(first, mm[:, :, 0], out=out_prev[:, :, 0])
-        direction = local - out_prev
+        prev[:, :, 0] = np.matmul(np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3) - origin, rot)
+        prev *= mm
+        direction = local - prev
         dx, dy, dz = direction[..., 0], direction[..., 1], direction[..., 2]
         norm = np.sqrt(dx * dx + dy * dy + dz * dz)[..., None]
-        np.divide(direction, np.where(norm > 1e-6, norm, np.inf), out=out_dir)
+        direction /= np.where(norm > 1e-6, norm, np.inf)
     else:
         # UniTraj: a piece's first point is its own previous point; the direction is the one
         # along the feature's own polyline, before any cut or thinning.
-        np.multiply(local[:, :, 0], mm[:, :, 0], out=out_prev[:, :, 0])
+        prev[:, :, 0] = local[:, :, 0]
+        prev *= mm
         dirs = np.asarray(m["map_point_dir"][pidx.reshape(-1)]).reshape(B, R * P, 3)
-        np.multiply(np.matmul(dirs, rot).reshape(B, R, P, 3), mm, out=out_dir)
+        direction = np.matmul(dirs, rot).reshape(B, R, P, 3) * mm
     if cfg.map_z != "keep":  # UniTraj's masked_attributes z_axis (after the previous points)
-        out_pos[..., 2] = 0.0
+        local[..., 2] = 0.0
         if cfg.map_z == "zero":
-            out_prev[..., 2] = 0.0
+            prev[..., 2] = 0.0
+    mp = np.zeros((B, R, P, MAP.dim), np.float32)
+    mp[..., MAP.position] = local
+    mp[..., MAP.direction] = direction
+    mp[..., MAP.prev_position] = prev
     ptype = np.asarray(m["map_point_type"][pidx.reshape(-1)]).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
-    # one-hot type: one 1-D scatter at flat offsets point * dim + type column
-    mp.reshape(-1)[flat_valid * MAP.dim + (MAP.type_offset + ptype[flat_valid])] = 1.0
+    mp.reshape(-1, mp.shape[-1])[flat_valid, MAP.type_offset + ptype[flat_valid]] = 1.0
     # Mean of the (kept) points = the stored world-frame segment centre, rotated.
     mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
 
