@@ -308,6 +308,8 @@ def test_predicted_shares_count_each_candidate_exactly_once():
     trainer = RouterTrainer(_PatternRouter([0, 1, 2, 1]), TrainingConfig())
     logs = trainer.step(random_batch(4, past_len=11, future_len=F, seed=8), torch.zeros(4, 3), cands)
     assert (logs["rank/predicted_a"], logs["rank/predicted_b"], logs["rank/predicted_c"]) == (0.25, 0.5, 0.25)
+    best = [logs[f"rank/best_{n}"] for n in ("a", "b", "c")]
+    assert sum(best) == pytest.approx(1.0)  # each footprint counted for exactly one candidate
 
 
 def test_buffer_best_shares_of_a_single_footprint():
