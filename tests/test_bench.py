@@ -188,3 +188,27 @@ def test_several_deep_experts_give_one_ape_each_plus_ape_over_all(tmp_path, monk
     all_data = res.directions[0].collected[("all", "highway")]
     assert all_data.names == ("mtr", "wayformer", "constvel")
     assert all_data.scores["learned"].shape[1] == 3
+
+
+def test_config_file_routers_and_experts_hold_unless_the_command_line_names_them(tmp_path):
+    """`--config` sets any BenchConfig field; the CLI's --router / --experts override it only when
+    given (a config's routers were once silently replaced by the CLI default)."""
+    from apekit.bench.commands import _config_from_args
+    from apekit.cli import build_parser
+
+    cfg_file = tmp_path / "c.json"
+    cfg_file.write_text(json.dumps({"routers": ["learned"], "experts": ["wayformer", "constvel"]}))
+    parser = build_parser()
+    for command in ("bench", "ablate"):
+        extra = ["horizon"] if command == "ablate" else []
+        cfg = _config_from_args(parser.parse_args([command, *extra, "--config", str(cfg_file)]),
+                                one_direction=command == "ablate")
+        assert cfg.routers == ("learned",) and cfg.experts == ("wayformer", "constvel")
+        cfg = _config_from_args(parser.parse_args([command, *extra, "--config", str(cfg_file), "--router",
+                                                   "learned,bootstrap", "--experts", "mtr,constvel"]),
+                                one_direction=command == "ablate")
+        assert cfg.routers == ("learned", "bootstrap") and cfg.experts == ("mtr", "constvel")
+        plain = _config_from_args(parser.parse_args([command, *extra]), one_direction=command == "ablate")
+        assert plain.routers == ("learned", "bootstrap") and plain.experts == ("mtr", "constvel")
+    with pytest.raises(ValueError, match="--router accepts"):
+        _config_from_args(parser.parse_args(["bench", "--router", "oracle"]))

@@ -7,7 +7,8 @@ import argparse
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
     """Arguments shared by bench, ablate and viz (what to train and test)."""
-    p.add_argument("--experts", default="mtr,constvel", help="registered expert names (default mtr,constvel)")
+    p.add_argument("--experts", help="registered expert names, comma-separated (default mtr,constvel, or the "
+                                     "--config file's)")
     p.add_argument("--train", help="training source (ScenarioNet dir, WOMD TFRecords, AV2 dir, synthetic:<preset>)")
     p.add_argument("--test", nargs="*", default=[], help="zero-shot test sources")
     p.add_argument("--config", help="JSON file overriding any BenchConfig field")
@@ -29,7 +30,9 @@ def add_ablate_command(sub) -> None:
                                    "default synthetic urban → highway), then write the curve as CSV and PNG.")
     p.add_argument("kind", choices=("ood-mix", "horizon"))
     _add_run_args(p)
-    p.set_defaults(func=run_ablate_command, router="learned,bootstrap", both_ways=False)
+    p.add_argument("--router", help="routers to train: learned, bootstrap or both comma-separated (default both, "
+                                    "or the --config file's); the curve is the default APE's (learned+cons)")
+    p.set_defaults(func=run_ablate_command, both_ways=False)
 
 
 def add_viz_command(sub) -> None:
@@ -52,7 +55,8 @@ def add_bench_command(sub) -> None:
                     "embedded synthetic urban and highway domains, both ways.",
     )
     _add_run_args(p)
-    p.add_argument("--router", default="learned,bootstrap", help="routers: learned, bootstrap or both comma-separated (default both)")
+    p.add_argument("--router", help="routers: learned, bootstrap or both comma-separated (default both, or the "
+                                    "--config file's)")
     p.add_argument("--both-ways", action="store_true", help="also train on the first --test and test on --train")
     p.set_defaults(func=run_bench_command)
 
@@ -63,8 +67,12 @@ def _config_from_args(args: argparse.Namespace, *, one_direction: bool = False):
     cfg = BenchConfig.quick() if args.quick else BenchConfig()
     if args.config:
         cfg = cfg.with_file(args.config)
-    changes = {"experts": [e for e in args.experts.split(",") if e],
-               "routers": [r for r in args.router.split(",") if r]}
+    # the command line overrides the --config file only where it is given
+    changes = {}
+    if args.experts is not None:
+        changes["experts"] = [e for e in args.experts.split(",") if e]
+    if getattr(args, "router", None) is not None:
+        changes["routers"] = [r for r in args.router.split(",") if r]
     if args.train:
         changes.update(train=args.train, test=args.test, both_ways=args.both_ways)
     elif args.test:
@@ -79,7 +87,7 @@ def _config_from_args(args: argparse.Namespace, *, one_direction: bool = False):
             raise ValueError(f"--seeds takes comma-separated integers, got {args.seeds!r}") from err
     if args.device:
         changes["accelerator"] = args.device
-    bad = [r for r in changes["routers"] if r not in ("learned", "bootstrap")]
+    bad = [r for r in changes.get("routers", cfg.routers) if r not in ("learned", "bootstrap")]
     if bad:
         raise ValueError(f"--router accepts learned and bootstrap, not {bad}")
     if one_direction and not args.train:
