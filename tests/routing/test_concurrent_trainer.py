@@ -328,3 +328,13 @@ def test_default_buffer_follows_the_config_and_a_batch_without_ground_truth_logs
     logs = trainer.step(batch, torch.zeros(3, 3), _candidates(3))
     assert logs["rank/best_deep"] == 0.0 and logs["rank/best_rule"] == 0.0
     assert "router/loss" not in logs and len(trainer.buffer) == 0  # nothing recorded, nothing to replay
+
+
+def test_a_single_fresh_footprint_still_joins_every_update():
+    router = _router()
+    recorder = _RecordingLoss(router)
+    router.loss = recorder
+    trainer = RouterTrainer(router, TrainingConfig(router_updates_per_step=2, router_batch_size=3))
+    batch = random_batch(1, past_len=11, future_len=F, seed=11)
+    trainer.update(1, trainer.record(batch, torch.randn(1, 3), _candidates(1)))
+    assert recorder.rows == [1 + 3, 1 + 3]
