@@ -338,3 +338,11 @@ def test_a_single_fresh_footprint_still_joins_every_update():
     batch = random_batch(1, past_len=11, future_len=F, seed=11)
     trainer.update(1, trainer.record(batch, torch.randn(1, 3), _candidates(1)))
     assert recorder.rows == [1 + 3, 1 + 3]
+
+
+def test_concurrent_trainer_seeds_its_replay_for_rank_zero_by_default():
+    ape, _, _ = _two_deep_ape()
+    cfg = TrainingConfig(seed=3)
+    default = ConcurrentTrainer(ape, cfg).router_trainer.generator
+    assert torch.equal(default.get_state(), RouterTrainer(ape.router, cfg, rank=0).generator.get_state())
+    assert not torch.equal(default.get_state(), ConcurrentTrainer(ape, cfg, rank=1).router_trainer.generator.get_state())
