@@ -417,3 +417,60 @@ def test_make_novelty_builds_each_family_and_names_what_it_needs():
         with pytest.raises(ValueError, match=match):
             make_novelty(name)
     assert set(NOVELTY_SCORES) == {"knn", "kin", "net", "bs", "cons", "dcons"}
+
+
+def test_net_turn_rate_yaw_rate_and_a_single_valid_step_on_known_histories():
+    """Sample 0 drives along (1, 1) at 10 m/s to step 5, then turns 90° left for 5 more steps,
+    seen from step 1: net turn π/2 over 9 steps, yaw rate π/2 per step, net speed |Δp| / 9 dt. Sample 1 is seen at its
+    first history step only: no motion, whatever the zeroed invalid steps hold."""
+    from apekit.data.layout import AgentColumns, dt_s
+    from apekit.routing.novelty import net_kinematics, net_velocity
+
+    batch = random_batch(2, past_len=11, future_len=8, seed=3)
+    d = batch["input_dict"]
+    obj, mask = d["obj_trajs"].clone(), d["obj_trajs_mask"].clone()
+    d["obj_trajs"], d["obj_trajs_mask"] = obj, mask
+    cols = AgentColumns.of(obj)
+    dt = float(dt_s(batch)[0])
+    idx = d["track_index_to_predict"].long()
+    u, v = torch.tensor([1.0, 1.0]) / 2 ** 0.5, torch.tensor([-1.0, 1.0]) / 2 ** 0.5
+    step = 10.0 * dt
+    xy = torch.stack([u * step * k if k <= 5 else u * step * 5 + v * step * (k - 5) for k in range(11)])
+    heading = torch.tensor([torch.pi / 4 if k <= 5 else 3 * torch.pi / 4 for k in range(11)])
+    vel = torch.stack([u * 10.0 if k <= 5 else v * 10.0 for k in range(11)])
+    row = obj[0, idx[0]]
+    row[:, cols.xy], row[:, cols.velocity] = xy, vel
+    row[:, cols.heading_sin], row[:, cols.heading_cos] = heading.sin(), heading.cos()
+    mask[0, idx[0]] = True
+    mask[0, idx[0], 0] = False  # first valid step 1: 9 steps of history (an elapsed time other than 1 s)
+    obj[1, idx[1], :] = 0.0
+    obj[1, idx[1], 0, cols.xy] = torch.tensor([3.0, 4.0])
+    mask[1, idx[1]] = False
+    mask[1, idx[1], 0] = True
+    net = net_kinematics(batch)
+    elapsed = 9 * dt
+    assert net[0, 0] == pytest.approx(float((xy[10] - xy[1]).norm()) / elapsed, rel=1e-5)
+    assert net[0, 1] == pytest.approx((torch.pi / 2) / elapsed, rel=1e-5)
+    assert history_kinematics(batch)[0, 3] == pytest.approx((torch.pi / 2) / dt, rel=1e-4)
+    assert torch.allclose(net_velocity(batch)[1], torch.zeros(2)) and net[1, 0] == 0.0
+
+
+def test_support_router_keeps_every_inner_score_inside_and_lifts_only_the_rule_outside():
+    class Value:
+        name = "v"
+
+        def score(self, features, batch):
+            return features.center[:, 0]
+
+    class Fixed(Router):
+        name = "fixed"
+
+        def score(self, features, batch, candidates):
+            return torch.tensor([[3.0, 1.0, 2.0], [0.5, 4.0, -1.0]])
+
+    router = SupportAwareRouter(Fixed(), Value(), quantile=1.0)
+    router.thresholds = [0.0]
+    cands = Candidates(torch.zeros(2, 3, 1, 4, 2), torch.ones(2, 3, 1), ("mtr", "wayformer", "constvel"))
+    scores = router.score(SceneFeatures(center=torch.tensor([[-1.0], [1.0]])), None, cands)
+    assert torch.equal(scores[0], torch.tensor([3.0, 1.0, 2.0]))  # inside: the inner router's scores
+    assert torch.equal(scores[1], torch.tensor([0.5, 4.0, 5.0]))  # outside: the rule lifted above the best
