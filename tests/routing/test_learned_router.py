@@ -311,6 +311,7 @@ def _module_score(router, center, traj, probs):
 
 @pytest.mark.parametrize("B", [1, 5])
 @pytest.mark.parametrize("kwargs", [{}, {"compare_candidates": True, "num_experts": 3},
+                                    {"compare_candidates": True, "num_experts": 2},
                                     {"use_expert_embedding": False, "width": 32}])
 def test_functional_score_is_bit_identical_to_the_module_calls(B, kwargs):
     """The fused score path (functional layers, in-place ReLU) gives the module-by-module

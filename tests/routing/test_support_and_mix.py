@@ -474,3 +474,20 @@ def test_support_router_keeps_every_inner_score_inside_and_lifts_only_the_rule_o
     scores = router.score(SceneFeatures(center=torch.tensor([[-1.0], [1.0]])), None, cands)
     assert torch.equal(scores[0], torch.tensor([3.0, 1.0, 2.0]))  # inside: the inner router's scores
     assert torch.equal(scores[1], torch.tensor([0.5, 4.0, 5.0]))  # outside: the rule lifted above the best
+
+
+def test_mean_acceleration_is_the_mean_speed_change_over_dt():
+    from apekit.data.layout import AgentColumns, dt_s
+
+    batch = random_batch(1, past_len=11, future_len=8, seed=5)
+    d = batch["input_dict"]
+    obj, mask = d["obj_trajs"].clone(), d["obj_trajs_mask"].clone()
+    d["obj_trajs"], d["obj_trajs_mask"] = obj, mask
+    cols = AgentColumns.of(obj)
+    dt = float(dt_s(batch)[0])
+    i = int(d["track_index_to_predict"][0])
+    mask[0, i] = True
+    obj[0, i, :, cols.velocity] = torch.stack([torch.arange(11.0) * 0.25, torch.zeros(11)], dim=1)  # +0.25 m/s a step
+    kin = history_kinematics(batch)[0]
+    assert kin[0] == pytest.approx(2.5) and kin[1] == pytest.approx(2.5)  # current and max speed
+    assert kin[2] == pytest.approx(0.25 / dt, rel=1e-5)  # m/s²
