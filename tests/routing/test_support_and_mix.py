@@ -419,20 +419,25 @@ def test_make_novelty_builds_each_family_and_names_what_it_needs():
     assert set(NOVELTY_SCORES) == {"knn", "kin", "net", "bs", "cons", "dcons"}
 
 
+def _editable_history(B: int, seed: int):
+    """A random batch whose agent features and mask may be edited in place; returns
+    ``(batch, obj_trajs, obj_trajs_mask, columns, dt seconds, centre track indices)``."""
+    from apekit.data.layout import AgentColumns, dt_s
+
+    batch = random_batch(B, past_len=11, future_len=8, seed=seed)
+    d = batch["input_dict"]
+    obj, mask = d["obj_trajs"].clone(), d["obj_trajs_mask"].clone()
+    d["obj_trajs"], d["obj_trajs_mask"] = obj, mask
+    return batch, obj, mask, AgentColumns.of(obj), float(dt_s(batch)[0]), d["track_index_to_predict"].long()
+
+
 def test_net_turn_rate_yaw_rate_and_a_single_valid_step_on_known_histories():
     """Sample 0 drives along (1, 1) at 10 m/s to step 5, then turns 90° left for 5 more steps,
     seen from step 1: net turn π/2 over 9 steps, yaw rate π/2 per step, net speed |Δp| / 9 dt. Sample 1 is seen at its
     first history step only: no motion, whatever the zeroed invalid steps hold."""
-    from apekit.data.layout import AgentColumns, dt_s
     from apekit.routing.novelty import net_kinematics, net_velocity
 
-    batch = random_batch(2, past_len=11, future_len=8, seed=3)
-    d = batch["input_dict"]
-    obj, mask = d["obj_trajs"].clone(), d["obj_trajs_mask"].clone()
-    d["obj_trajs"], d["obj_trajs_mask"] = obj, mask
-    cols = AgentColumns.of(obj)
-    dt = float(dt_s(batch)[0])
-    idx = d["track_index_to_predict"].long()
+    batch, obj, mask, cols, dt, idx = _editable_history(2, seed=3)
     u, v = torch.tensor([1.0, 1.0]) / 2 ** 0.5, torch.tensor([-1.0, 1.0]) / 2 ** 0.5
     step = 10.0 * dt
     xy = torch.stack([u * step * k if k <= 5 else u * step * 5 + v * step * (k - 5) for k in range(11)])
@@ -477,15 +482,8 @@ def test_support_router_keeps_every_inner_score_inside_and_lifts_only_the_rule_o
 
 
 def test_mean_acceleration_is_the_mean_speed_change_over_dt():
-    from apekit.data.layout import AgentColumns, dt_s
-
-    batch = random_batch(1, past_len=11, future_len=8, seed=5)
-    d = batch["input_dict"]
-    obj, mask = d["obj_trajs"].clone(), d["obj_trajs_mask"].clone()
-    d["obj_trajs"], d["obj_trajs_mask"] = obj, mask
-    cols = AgentColumns.of(obj)
-    dt = float(dt_s(batch)[0])
-    i = int(d["track_index_to_predict"][0])
+    batch, obj, mask, cols, dt, idx = _editable_history(1, seed=5)
+    i = int(idx[0])
     mask[0, i] = True
     obj[0, i, :, cols.velocity] = torch.stack([torch.arange(11.0) * 0.25, torch.zeros(11)], dim=1)  # +0.25 m/s a step
     kin = history_kinematics(batch)[0]
