@@ -52,7 +52,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_wayformer import CONFIGS, SHAPES, build_steps, timed  # noqa: E402  (the same model configs, batch and steps)
+from bench_wayformer import CONFIGS, SHAPES, build_steps, timed, timing_summary  # noqa: E402  (the same model configs, batch and steps)
 
 #: UniTraj's Wayformer on this kind of machine (B = 32, 2 threads): train step, quiet machine.
 UNITRAJ_TRAIN_S = 28.5
@@ -150,12 +150,7 @@ def run(name: str, batch_size: int, steps: int, peak_size: int) -> dict:
         "train_gflop_by_op": {k: v / 1e9 for k, v in sorted(train_by_op.items(), key=lambda kv: -kv[1])},
         "infer_gflop": infer_flops / 1e9,
         "infer_gflop_by_op": {k: v / 1e9 for k, v in sorted(infer_by_op.items(), key=lambda kv: -kv[1])},
-        "train_s": statistics.median(t for t, _ in train),
-        "train_all_s": [t for t, _ in train],
-        "train_cpu_s": statistics.median(c for _, c in train),
-        "infer_s": statistics.median(t for t, _ in inference),
-        "infer_all_s": [t for t, _ in inference],
-        "infer_cpu_s": statistics.median(c for _, c in inference),
+        **timing_summary(train, inference),
         "load_avg_1min": load,
     }
 

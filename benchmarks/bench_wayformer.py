@@ -64,6 +64,19 @@ def timed(fn):
     return time.perf_counter() - t0, time.process_time() - c0
 
 
+def timing_summary(train, inference) -> dict:
+    """Medians (and every sample) of the ``timed`` train and inference steps: ``train_s``,
+    ``train_all_s``, ``train_cpu_s``, ``infer_s``, ``infer_all_s``, ``infer_cpu_s`` (seconds)."""
+    return {
+        "train_s": statistics.median(t for t, _ in train),
+        "train_all_s": [t for t, _ in train],
+        "train_cpu_s": statistics.median(c for _, c in train),
+        "infer_s": statistics.median(t for t, _ in inference),
+        "infer_all_s": [t for t, _ in inference],
+        "infer_cpu_s": statistics.median(c for _, c in inference),
+    }
+
+
 def build_steps(name: str, batch_size: int):
     """``(model, batch, train_step, infer)`` of configuration ``name`` (seeded): ``train_step``
     is forward + loss + backward + AdamW step, ``infer`` a no-grad forward (shared with
@@ -111,12 +124,7 @@ def child(name: str, batch_size: int, steps: int, threads: int) -> dict:
     return {
         "name": name,
         "params": count_parameters(model),
-        "train_s": statistics.median(t for t, _ in train),
-        "train_all_s": [t for t, _ in train],
-        "train_cpu_s": statistics.median(c for _, c in train),
-        "infer_s": statistics.median(t for t, _ in inference),
-        "infer_all_s": [t for t, _ in inference],
-        "infer_cpu_s": statistics.median(c for _, c in inference),
+        **timing_summary(train, inference),
         "load_avg_1min": [load_before, os.getloadavg()[0]],
         "infer_ms_per_sample": 1000 * statistics.median(t for t, _ in inference) / batch_size,
         "peak_rss_gib": _peak_rss_gib(),
