@@ -14,8 +14,9 @@ The sizes matter: at the ``--quick`` sizes the training split holds too few endp
 k-means intention points (fewer than 5 per point), so MTR keeps its default fan there and is
 a different model from the default bench's. The script prints, per variant and test
 domain, the mean per-sample minADE_K of the deep expert, constant velocity, each APE row and
-the oracle, and a summary: mean regret of each APE row against the best single expert (m), and
-its worst regret over every test set and seed.
+the oracle, the composed-modes row ``mix`` (the bench's ``APE (<deep>, mix)``), and a summary:
+mean regret of each APE row against the best single expert (m), and its worst regret over
+every test set and seed.
 
     python benchmarks/dev_protocol.py --seeds 100,101 --out dev-protocol.json
     python benchmarks/dev_protocol.py --train arterial --support cons,dcons --out dev-arterial.json
@@ -78,6 +79,15 @@ def summarise(result) -> List[Dict[str, Any]]:
             for router, choice in data.choices.items():
                 if router != "oracle":
                     entry[router] = float(ade[rows, choice[ok]].mean())
+            # the composed-modes row (`APE (<deep>, mix)`: the table's row, scored by the bench
+            # over the samples with a valid ground truth, the same ones as above)
+            mixed = [r for r in direction.rows if r.get("router") == "mix" and r["test"] == test
+                     and r["method"] == f"APE ({deep}, mix)"]
+            if mixed:
+                if mixed[0]["num_samples"] != entry["n"]:
+                    raise RuntimeError(f"mix row of {test!r} scored {mixed[0]['num_samples']} samples, "
+                                       f"the per-sample table {entry['n']}")
+                entry["mix"] = float(mixed[0]["minADE"])
             out.append(entry)
     return out
 
