@@ -201,6 +201,27 @@ def test_reservoir_keeps_every_footprint_with_equal_probability():
     assert abs(sum(means) / len(means) - 999.5) < 60
 
 
+def test_reservoir_inclusion_is_exactly_capacity_over_stream_length():
+    """Algorithm R's invariant on a stream short enough to see an off-by-one in the draw: four
+    footprints into two slots leave each one kept with probability exactly 2/4 (a draw over
+    ``[0, position)`` keeps the last one with probability 2/3, over ``[0, position − 1)``
+    always)."""
+    trials, kept = 4000, torch.zeros(4)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(trials):
+        buf = FootprintBuffer(capacity=2, policy="reservoir")
+        buf.add(g, step=torch.arange(4, dtype=torch.float32)[:, None])
+        kept[buf.field("step").long().flatten()] += 1
+    # sd of a frequency at p = 1/2 over 4000 trials ≈ 0.008
+    assert torch.allclose(kept / trials, torch.full((4,), 0.5), atol=0.04), kept / trials
+
+
+def test_sampling_an_empty_buffer_says_it_is_empty():
+    buf = FootprintBuffer(capacity=4)
+    with pytest.raises(ValueError, match="footprint buffer is empty"):
+        buf.sample(3, torch.Generator().manual_seed(0))
+
+
 def _tiny_ape(F=12):
     torch.manual_seed(0)
     mtr = apekit.create_expert("mtr", variant="small", future_len=F, num_input_attr_agent=29, d_model=32,
