@@ -489,3 +489,70 @@ def test_mean_acceleration_is_the_mean_speed_change_over_dt():
     kin = history_kinematics(batch)[0]
     assert kin[0] == pytest.approx(2.5) and kin[1] == pytest.approx(2.5)  # current and max speed
     assert kin[2] == pytest.approx(0.25 / dt, rel=1e-5)  # m/s²
+
+
+def test_net_turn_rate_splits_the_seen_history_at_its_middle_step():
+    """Seen from step 2 to step 10 (middle step 6): along u to step 6, then along v ⟂ u — the
+    two halves are 90° apart. Splitting at step 5 instead would give atan(4) ≈ 1.33 rad."""
+    from apekit.routing.novelty import net_kinematics
+
+    batch, obj, mask, cols, dt, idx = _editable_history(1, seed=4)
+    u, v = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])
+    step = 10.0 * dt
+    xy = torch.stack([u * step * k if k <= 6 else u * step * 6 + v * step * (k - 6) for k in range(11)])
+    xy = xy - xy[10]  # the centre agent at the origin at its current step
+    row = obj[0, idx[0]]
+    row[:, cols.xy] = xy
+    mask[0, idx[0]] = True
+    mask[0, idx[0], :2] = False
+    row[:2] = 0.0
+    elapsed = 8 * dt
+    assert net_kinematics(batch)[0, 1] == pytest.approx((torch.pi / 2) / elapsed, rel=1e-5)
+
+
+def _stand_in_deep(future_len: int):
+    """A deep expert whose scene embedding is the centre agent's current velocity and whose one
+    mode stays put."""
+    from apekit.interfaces import DeepExpert, Prediction
+
+    class StandInDeep(DeepExpert):
+        name, num_modes, embedding_dim = "deep", 1, 2
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.future_len, self.config = future_len, {}
+            self.w = torch.nn.Parameter(torch.ones(()))
+
+        def encode(self, batch):
+            from apekit.data.layout import AgentColumns
+
+            obj = batch["input_dict"]["obj_trajs"]
+            return SceneFeatures(center=obj[:, 0, -1, AgentColumns.of(obj).velocity].float() * self.w)
+
+        def decode(self, features, batch):
+            B = features.center.shape[0]
+            return Prediction(torch.zeros(B, 1, future_len, 2) * self.w, torch.ones(B, 1), expert=self.name)
+
+        def loss(self, batch, prediction):
+            return {"loss": prediction.trajectories.sum() * 0.0}
+
+    return StandInDeep()
+
+
+def test_support_aware_calibrates_on_batch_lists_or_factories_and_needs_a_deep_expert():
+    import apekit
+    from apekit.routing.ensemble import APE
+    from apekit.routing.novelty import support_aware
+
+    train = [random_batch(12, past_len=11, future_len=8, seed=s) for s in (1, 2)]
+    val = [random_batch(12, past_len=11, future_len=8, seed=s) for s in (3, 4)]
+    ape = APE([_stand_in_deep(8), apekit.create_expert("constvel", future_len=8)], PreferDeep())
+    from_lists = support_aware(ape, "knn+kin", train_batches=train, val_batches=val)
+    from_factories = support_aware(ape, "knn+kin", train_batches=lambda: iter(train), val_batches=lambda: iter(val))
+    assert from_lists.thresholds == from_factories.thresholds
+    assert from_lists.thresholds[0] > 0.0 == from_lists.thresholds[1]  # kNN distances; kin in range
+    assert from_lists.threshold == from_lists.thresholds[0]  # the first score's
+    rules = APE([apekit.create_expert("constvel", future_len=8), apekit.create_expert("constacc", future_len=8)],
+                PreferDeep())
+    with pytest.raises(ValueError, match="needs a deep expert"):
+        support_aware(rules, "kin", train_batches=train, val_batches=val)
