@@ -31,7 +31,8 @@ def mix_candidates(candidates: Candidates, scores: torch.Tensor, k: int, *, temp
     expert_w = torch.softmax(scores.float() / temperature, dim=1)  # [B, E]
     probs = candidates.probabilities / candidates.probabilities.sum(dim=2, keepdim=True).clamp(min=1e-12)
     joint = (expert_w[:, :, None] * probs).reshape(B, E * K)
-    top = joint.topk(k, dim=1, sorted=True).indices  # [B, k]
+    # a stable descending sort: equal joint weights keep the lower expert, then mode, index first
+    top = torch.sort(joint, dim=1, descending=True, stable=True).indices[:, :k]  # [B, k]
     traj = candidates.trajectories.reshape(B, E * K, *candidates.trajectories.shape[3:])
     ar = torch.arange(B, device=top.device)[:, None]
     w = joint[ar, top]

@@ -326,6 +326,22 @@ def test_mix_weights_experts_by_the_tempered_softmax_times_mode_probability():
             mix_candidates(cands, scores, bad)
     with pytest.raises(ValueError, match="temperature"):
         mix_candidates(cands, scores, 2, temperature=0.0)
+    # the default temperature is 1: the plain softmax of the scores
+    w = torch.softmax(scores, dim=1)[0]
+    joint = torch.stack([w[0] * 0.75, w[0] * 0.25, w[1] * 0.9, w[1] * 0.1])
+    order = joint.argsort(descending=True)[:3]
+    assert torch.allclose(mix_candidates(cands, scores, 3).probabilities[0], joint[order] / joint[order].sum(), atol=1e-6)
+
+
+def test_mix_gives_an_expert_without_probability_mass_no_weight():
+    """An expert whose modes all carry probability 0 (a failed or empty prediction) adds no
+    weight and no NaN: the output comes from the other expert."""
+    traj = torch.randn(2, 2, 2, 3, 2)
+    probs = torch.tensor([[[0.0, 0.0], [0.7, 0.3]], [[0.5, 0.5], [0.0, 0.0]]])
+    mixed = mix_candidates(Candidates(traj, probs, ("deep", "rule")), torch.zeros(2, 2), 2)
+    assert torch.isfinite(mixed.probabilities).all()
+    assert torch.allclose(mixed.probabilities, torch.tensor([[0.7, 0.3], [0.5, 0.5]]))
+    assert torch.equal(mixed.trajectories[0], traj[0, 1]) and torch.equal(mixed.trajectories[1], traj[1, 0])
 
 
 def test_knn_score_equals_a_brute_force_reference_over_chunks_and_a_strided_reference():
