@@ -321,3 +321,20 @@ def test_extra_columns_are_ignored():
     gt4 = np.concatenate([gt, np.ones(gt.shape[:2] + (2,))], -1)  # x, y, vx, vy
     assert official_min_ade(gmm, probs, gt4).value == pytest.approx(official_min_ade(pred, probs, gt).value)
     assert min_ade(gmm, gt4).tolist() == pytest.approx(min_ade(pred, gt).tolist())
+
+
+def test_horizons_inside_the_future_are_accepted_and_beyond_it_refused():
+    from apekit.metrics.displacement import check_horizons
+
+    assert check_horizons([1, 5], 10).tolist() == [1, 5]  # a maximum below the future length
+    assert check_horizons(None, 10).tolist() == [10]
+    for bad in ([11], [0, 3], [2, 10, 12]):
+        with pytest.raises(InvalidValueError, match=r"1\.\.10"):
+            check_horizons(bad, 10)
+
+
+def test_last_valid_index_is_minus_one_before_any_valid_step():
+    from apekit.metrics.displacement import last_valid_index
+
+    valid = np.array([[False, False, True, False, True], [False] * 5])
+    assert last_valid_index(valid).tolist() == [[-1, -1, 2, 2, 4], [-1] * 5]
