@@ -175,3 +175,24 @@ def test_map_is_none_not_zero_when_every_step_is_invalid():
                  current_velocity=np.ones((5, 2)), trajectory_type=np.ones(5, int))
     assert (r.minADE, r.minFDE, r.miss_rate, r.mAP, r.soft_mAP) == (None, None, None, None, None)
     assert any("no mAP" in n for n in r.notes)
+
+
+def test_torch_mode_errors_take_one_mode_one_sample_or_no_batch_dimension():
+    """The shape checks accept every legal shape: one mode ``[N, 1, F, 2]``, one sample
+    ``[1, K, F, 2]``, no batch dimension ``[K, F, 2]`` with ``gt`` ``[F, 2]``."""
+    g = torch.Generator().manual_seed(0)
+    for pred_shape, gt_shape in (((3, 1, 4, 2), (3, 4, 2)), ((1, 2, 4, 2), (1, 4, 2)), ((2, 4, 2), (4, 2))):
+        pred, gt = torch.randn(*pred_shape, generator=g), torch.randn(*gt_shape, generator=g)
+        dist, valid = thd.mode_errors(pred, gt)
+        assert dist.shape == pred_shape[:-1] and valid.shape == gt_shape[:-1] and valid.all()
+        assert torch.allclose(dist, (pred - gt[..., None, :, :]).norm(dim=-1))
+
+
+def test_torch_mode_errors_name_the_expected_shape_of_a_wrong_one():
+    pred, gt = torch.zeros(3, 2, 4, 2), torch.zeros(3, 4, 2)
+    with pytest.raises(InvalidValueError, match=r"gt_valid must have shape \[3, 4\], got \[3, 5\]"):
+        thd.mode_errors(pred, gt, torch.ones(3, 5, dtype=torch.bool))
+    with pytest.raises(InvalidValueError, match="predictions must have shape"):
+        thd.mode_errors(torch.zeros(3, 2, 4, 1), gt)
+    with pytest.raises(InvalidValueError, match="ground_truth must have shape"):
+        thd.mode_errors(pred, torch.zeros(3, 4, 1))
