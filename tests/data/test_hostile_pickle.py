@@ -317,6 +317,23 @@ def test_placeholders_in_sets_and_keys_are_refused():
     arr = _array((1,), struct.pack("<d", 1.0))
     _corrupt(_pickle(b"\x8f(" + arr + b"\x90"), "")  # EMPTY_SET, MARK, array, ADDITEMS
     _corrupt(_pickle(b"}" + arr + _int(1) + b"s"), "dict key")
+    pair = _array((2,), struct.pack("<2d", 1.0, 2.0))  # no truth value: refused by identity, not by ==
+    _corrupt(_pickle(b"}" + pair + _int(1) + b"s"), "dict key")
+
+
+def test_the_dtypes_and_shapes_real_files_hold_load_as_numpy_reads_them():
+    """Strings longer than a few characters (scenario ids, lane states), complex64, the
+    object dtype a 32-bit numpy writes (``O4``) and a 32-dimensional array (the shape
+    bound) load as plain pickle loads them."""
+    obj = {"ids": np.array(["scenario-" + "x" * 100, "b"]), "raw": np.array([b"y" * 300]),
+           "c8": np.array([1 + 2j, -3j], dtype=np.complex64), "deep": np.zeros((1,) * 32, np.float32)}
+    data = pickle.dumps(obj, protocol=4)
+    ours = loads_pickle_safely(data)
+    for key, ref in pickle.loads(data).items():
+        assert ours[key].dtype == ref.dtype and ours[key].shape == ref.shape
+        np.testing.assert_array_equal(ours[key], ref)
+    o4 = pickle.dumps(np.array([None, 1], dtype=object), protocol=2).replace(b"O8", b"O4")
+    assert loads_pickle_safely(o4).tolist() == pickle.loads(o4).tolist() == [None, 1]
 
 
 @pytest.mark.parametrize("opcode", [b"\x8e", b"\x96", b"\x8d"])  # BINBYTES8, BYTEARRAY8, BINUNICODE8
