@@ -302,3 +302,17 @@ def test_invalid_utf8_in_a_string_column_is_corrupt_file_error(av2_copy):
         load_av2_scenario(av2_copy)
     _located(err.value, path, "UTF8")
     assert err.value.field == "track_id"
+
+
+def test_truncated_second_record_reports_the_bytes_left_after_its_header(tmp_path):
+    """One whole record (5 bytes of data), then a header declaring 1,000 bytes with 40 left:
+    the message counts the bytes after that header (the file size less the offset and the
+    12-byte header), naming record #1."""
+    data = b"hello"
+    whole = _header(len(data)) + data + struct.pack("<I", masked_crc32c(data))
+    path = tmp_path / "cut.tfrecord"
+    path.write_bytes(whole + _header(1000) + b"\x00" * 40)
+    with pytest.raises(CorruptFileError) as err:
+        list(iter_records(path))
+    _located(err.value, path, "record #1", "field data", "truncated record data: 40 of 1000 bytes",
+             f"at byte {len(whole)}")
