@@ -287,11 +287,8 @@ class ConstantVelocity(_KinematicExpert):
 
     name = "constvel"
 
-    def _rollout(self, st, t):
-        out = torch.empty(t.shape[0], 1, t.shape[1], 2, dtype=t.dtype, device=t.device)
-        return _constant_velocity_into(out, st["pos"], st["vel"], t)[:, 0]
-
     def _rollout_into(self, out, st, t):
+        # written straight into every mode of ``out``: no [B, F, 2] rollout to copy from
         _constant_velocity_into(out, st["pos"], st["vel"], t)
 
     def _replicate(self, batch):

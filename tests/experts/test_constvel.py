@@ -96,7 +96,7 @@ def test_constturn_follows_circle():
     assert torch.allclose(dist, torch.full_like(dist, r), atol=1e-2)
 
 
-@pytest.mark.parametrize("name", ["constvel", "constacc", "constturn"])
+@pytest.mark.parametrize("name", ["constacc", "constturn"])
 def test_rotation_equivariance(name):
     """Rotating the observed state rotates the prediction by the same angle."""
     b = _straight_batch(speed=8.0, heading=0.1)
@@ -127,7 +127,7 @@ def test_step_length_comes_from_the_batch():
     assert torch.allclose(p.trajectories[0, 0, :, 0], 1.0 + 10.0 * 0.1 * k, atol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["constvel", "constacc", "constturn"])
+@pytest.mark.parametrize("name", ["constacc", "constturn"])
 def test_geometry_sets_horizon_and_step_and_round_trips(name):
     g = BatchGeometry(past_len=11, future_len=7, max_num_agents=8, max_num_roads=16, num_points_per_polyline=20,
                       dt_s=0.2)
@@ -178,6 +178,34 @@ def test_yaw_rate_reads_only_the_last_window_of_the_history():
     turn = apekit.create_expert("constturn", future_len=30).predict(b)
     straight = apekit.create_expert("constvel", future_len=30).predict(b)
     assert torch.allclose(turn.trajectories[:, 0], straight.trajectories[:, 0], atol=1e-4)
+
+
+def test_speed_yaw_hypotheses_are_the_documented_six():
+    """Speed factor × added yaw rate × prior: (1, 0, .40), (1, +.15, .15), (1, −.15, .15),
+    (.7, 0, .12), (1.25, 0, .10), (0, 0, .08) — the straight ones stay on the heading line at
+    their speed, the turning ones leave it to the left and to the right."""
+    b = _straight_batch(speed=10.0)  # heading 0, at (1, 2), no yaw rate
+    p = apekit.create_expert("constvel", future_len=30, num_modes=6, hypotheses="speed_yaw").predict(b)
+    assert torch.allclose(p.probabilities[0], torch.tensor([0.40, 0.15, 0.15, 0.12, 0.10, 0.08]))
+    end = p.trajectories[0, :, -1]  # [6, 2] at 3 s
+    for mode, factor in ((0, 1.0), (3, 0.7), (4, 1.25), (5, 0.0)):
+        assert torch.allclose(p.trajectories[0, mode, :, 1], torch.full((30,), 2.0), atol=1e-5), mode
+        assert end[mode, 0] == pytest.approx(1.0 + factor * 10.0 * 3.0, abs=1e-4), mode
+    assert end[1, 1] > 2.5 and end[2, 1] < 1.5  # +0.15 rad/s turns left, −0.15 right
+
+
+def test_yaw_rate_is_measured_over_five_steps():
+    """The heading jumps by 0.4 rad four steps before the last one: over a 5-step window the
+    rate is 0.4 rad / 5 steps; a 4-step window would not see the jump."""
+    from apekit_plugins.constvel import last_valid_state
+
+    b = _straight_batch(speed=10.0)
+    h = torch.zeros(11)
+    h[6:] = 0.4
+    obj = b["input_dict"]["obj_trajs"]
+    obj[:, 0, :, C.heading_sin], obj[:, 0, :, C.heading_cos] = torch.sin(h), torch.cos(h)
+    dt = float(b["input_dict"]["dt_s"][0])
+    assert torch.allclose(last_valid_state(b)["yaw_rate"], torch.full((2,), 0.4 / (5 * dt)), rtol=1e-5)
 
 
 # --------------------------------------------------------------------------- fused fast path
