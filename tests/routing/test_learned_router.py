@@ -382,6 +382,20 @@ def test_regression_objective_is_the_mse_against_minus_log1p_of_the_error():
         apekit.create_router("learned", embedding_dim=4, future_len=6, pair_weighting="squared")
 
 
+def test_the_default_objective_is_the_bradley_terry_loss_of_the_scores():
+    from apekit_plugins.learned_router import bradley_terry_loss
+
+    torch.manual_seed(0)
+    for weighting in ("uniform", "regret"):
+        router = apekit.create_router("learned", embedding_dim=4, future_len=6, num_modes=2, width=8,
+                                      pair_weighting=weighting)
+        center, traj, probs = torch.randn(3, 4), torch.randn(3, 2, 2, 6, 2), torch.full((3, 2, 2), 0.5)
+        ade = torch.tensor([[1.0, 3.0], [2.5, 2.0], [0.5, 4.0]])
+        scores = router.score_from_embedding(center, traj, probs)
+        assert router.config["objective"] == "bradley_terry"
+        assert torch.allclose(router.loss(center, traj, probs, ade), bradley_terry_loss(scores, ade, weighting))
+
+
 def test_a_layer_with_a_hook_is_called_as_a_module_and_the_expert_count_is_bounded():
     torch.manual_seed(0)
     router = apekit.create_router("learned", embedding_dim=4, future_len=6, num_modes=2, num_experts=2, width=8)
