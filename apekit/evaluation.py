@@ -48,6 +48,7 @@ class Collected:
     dt_s: float
     choices: Dict[str, np.ndarray] = field(default_factory=dict)  # router → [N]
     scores: Dict[str, np.ndarray] = field(default_factory=dict)  # router → [N, E]
+    outside_support: Dict[str, np.ndarray] = field(default_factory=dict)  # support-aware router → [N] bool
 
     def __len__(self) -> int:
         return int(self.gt.shape[0])
@@ -75,6 +76,7 @@ class Collected:
             pick(self.gt_valid), pick(self.gt_heading), pick(self.gt_velocity), pick(self.current_velocity),
             pick(self.object_type), pick(self.trajectory_type), pick(self.dataset), self.dt_s,
             {k: pick(v) for k, v in self.choices.items()}, {k: pick(v) for k, v in self.scores.items()},
+            {k: pick(v) for k, v in self.outside_support.items()},
         )
 
     @staticmethod
@@ -87,6 +89,7 @@ class Collected:
             cat("trajectory_type"), cat("dataset"), first.dt_s,
             {k: np.concatenate([p.choices[k] for p in parts]) for k in first.choices},
             {k: np.concatenate([p.scores[k] for p in parts]) for k in first.scores},
+            {k: np.concatenate([p.outside_support[k] for p in parts]) for k in first.outside_support},
         )
 
 
@@ -128,17 +131,19 @@ def collect(ape: APE, batches: Iterable[Batch], routers: Optional[Dict[str, Rout
         t = _truth(batch)
         gt, valid = ground_truth(batch)
         ade = candidate_min_ade(cands, gt.to(cands.trajectories.dtype), valid)
-        choices, scores = {}, {}
+        choices, scores, outside = {}, {}, {}
         for name, router in routers.items():
             router.eval()
             dec = router.select(features, batch, cands)
             choices[name] = to_numpy(dec.choice)
             scores[name] = to_numpy(dec.scores.float())
+            if dec.outside_support is not None:
+                outside[name] = to_numpy(dec.outside_support).astype(bool)
         dt = float(batch["input_dict"]["dt_s"][0]) if "dt_s" in batch["input_dict"] else dt
         parts.append(Collected(
             cands.names, to_numpy(cands.trajectories), to_numpy(cands.probabilities), to_numpy(ade),
             t["gt"], t["gt_valid"], t["gt_heading"], t["gt_velocity"], t["current_velocity"], t["object_type"],
-            t["trajectory_type"], t["dataset"], dt, choices, scores,
+            t["trajectory_type"], t["dataset"], dt, choices, scores, outside,
         ))
     if not parts:
         raise ValueError("collect got no batch")

@@ -84,6 +84,50 @@ def test_ablations_from_the_same_pass(tiny_result):
     assert horizon_curve(forced, router="learned", deep="mtr")[-1]["gain_minADE"] >= -1e-9
 
 
+def test_the_set_level_row_is_its_support_row_or_the_rule_everywhere(tiny_result):
+    """``learned+cons@set`` (the default APE) takes ``learned+cons``'s choices on a set at most
+    ``set_fallback_share`` of which is outside the support, the rule expert everywhere on the
+    others; its table row is scored from those choices."""
+    cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
+    share = cfg.set_fallback_share
+    for d in tiny_result.directions:
+        for (deep, test), data in d.collected.items():
+            outside = data.outside_support["learned+cons"]
+            assert outside.dtype == bool and outside.shape == (len(data),)
+            at_set, base = data.choices["learned+cons@set"], data.choices["learned+cons"]
+            if outside.mean() > share:
+                assert (at_set == len(data.names) - 1).all()
+            else:
+                assert np.array_equal(at_set, base)
+            row = next(r for r in d.rows if r["method"] == f"APE ({deep}, learned+cons@set)" and r["test"] == test)
+            from apekit.bench.runner import _metrics_row
+
+            again = _metrics_row("x", test, d.source, *data.routed("learned+cons@set"), data, cfg)
+            assert row["minADE"] == pytest.approx(again["minADE"]) and row["router"] == "learned+cons@set"
+    from apekit.bench.commands import default_router
+
+    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set"
+
+
+def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_result):
+    import copy
+
+    d = tiny_result.directions[0]
+    pools = []
+    for test in ("urban", "highway"):
+        data = copy.copy(d.collected[("mtr", test)])
+        rule = np.full(len(data), len(data.names) - 1)
+        data.choices = {**data.choices, "rule": rule}
+        data.outside_support = {**data.outside_support, "learned+cons": np.ones(len(data), bool)}
+        pools.append(data)
+    everywhere = ood_mix_curve(*pools, router="rule", deep="mtr", repeats=2)
+    at_set = ood_mix_curve(*pools, router="learned+cons@set", deep="mtr", repeats=2, max_share=0.5)
+    assert [r["gain_minADE"] for r in at_set] == pytest.approx([r["gain_minADE"] for r in everywhere])
+    never = ood_mix_curve(*pools, router="learned+cons@set", deep="mtr", repeats=2, max_share=1.0)
+    base = ood_mix_curve(*pools, router="learned+cons", deep="mtr", repeats=2)
+    assert [r["gain_minADE"] for r in never] == pytest.approx([r["gain_minADE"] for r in base], nan_ok=True)
+
+
 def test_across_seeds_is_the_mean_and_spread_of_each_point():
     from apekit.bench.ablations import across_seeds
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from apekit.evaluation import Collected
 from apekit.metrics import min_ade, min_ade_fde_at_horizons, min_fde, perf_gain
+from apekit.routing.set_fallback import DEFAULT_MAX_SHARE, split_support
 
 
 def _gains(proposed: np.ndarray, baseline: np.ndarray) -> np.ndarray:
@@ -46,17 +47,25 @@ def _routed_and_deep(data: Collected, router: str, deep: str):
 
 def _per_sample(data: Collected, router: str, deep: str) -> np.ndarray:
     """``[n, 4]`` (routed minADE, routed minFDE, deep minADE, deep minFDE) of the samples with
-    a valid ground-truth step."""
-    routed, deep_traj = _routed_and_deep(data, router, deep)
-    cols = [f(t, data.gt, data.gt_valid) for t in (routed, deep_traj) for f in (min_ade, min_fde)]
+    a valid ground-truth step; for a set-level router (``<router>@set``) ``[n, 7]``: the
+    per-sample router's two, the deep expert's two, the rule expert's two and the
+    outside-the-support flag (the set-level choice depends on the drawn set)."""
+    base, at_set = split_support(router)
+    routed, deep_traj = _routed_and_deep(data, base if at_set else router, deep)
+    trajs = (routed, deep_traj) + ((data.trajectories[:, -1],) if at_set else ())
+    cols = [f(t, data.gt, data.gt_valid) for t in trajs for f in (min_ade, min_fde)]
+    if at_set:
+        cols.append(data.outside_support[base].astype(np.float64))
     m = np.stack(cols, axis=1)
     return m[np.isfinite(m).all(axis=1)]
 
 
 def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep: str,
                   shares: Sequence[float] = tuple(np.linspace(0.0, 1.0, 11)), n: Optional[int] = None,
-                  repeats: int = 5, seed: int = 0) -> List[Dict[str, float]]:
-    """Rows ``{ood_share, gain_minADE, gain_minFDE, gain_minADE_std, gain_minFDE_std, n}``."""
+                  repeats: int = 5, seed: int = 0, max_share: float = DEFAULT_MAX_SHARE) -> List[Dict[str, float]]:
+    """Rows ``{ood_share, gain_minADE, gain_minFDE, gain_minADE_std, gain_minFDE_std, n}``.
+    A set-level router (``<router>@set``) decides on each drawn test set: all of it to the
+    rule expert when more than ``max_share`` of it is outside the support."""
     per = {"id": _per_sample(id_data, router, deep), "ood": _per_sample(ood_data, router, deep)}
     size = int(n or min(len(per["id"]), len(per["ood"])))
     if size < 1:
@@ -70,7 +79,11 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
         for _ in range(repeats):
             pick_ood = per["ood"][rng.choice(len(per["ood"]), n_ood, replace=n_ood > len(per["ood"]))]
             pick_id = per["id"][rng.choice(len(per["id"]), n_id, replace=n_id > len(per["id"]))]
-            means.append(np.concatenate([pick_id, pick_ood], axis=0).mean(axis=0))
+            drawn = np.concatenate([pick_id, pick_ood], axis=0)
+            if drawn.shape[1] == 7:  # set-level: the routed columns of this set
+                fall_back = drawn.shape[0] > 0 and drawn[:, 6].mean() > max_share
+                drawn = drawn[:, [4, 5, 2, 3]] if fall_back else drawn[:, :4]
+            means.append(drawn.mean(axis=0))
         m = np.asarray(means)  # [repeats, 4]
         g = _gains(m[:, :2], m[:, 2:])  # [repeats, (minADE, minFDE)]
         rows.append({"ood_share": float(share), "gain_minADE": float(g[:, 0].mean()), "gain_minFDE": float(g[:, 1].mean()),

@@ -31,7 +31,7 @@ def add_ablate_command(sub) -> None:
     p.add_argument("kind", choices=("ood-mix", "horizon"))
     _add_run_args(p)
     p.add_argument("--router", help="routers to train: learned, bootstrap or both comma-separated (default both, "
-                                    "or the --config file's); the curve is the default APE's (learned+cons)")
+                                    "or the --config file's); the curve is the default APE's (learned+cons@set)")
     p.set_defaults(func=run_ablate_command, both_ways=False)
 
 
@@ -119,7 +119,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 #: The default APE's router, in order of preference (``benchmarks/dev_protocol.py`` chose it).
-DEFAULT_ROUTERS = ("learned+cons", "learned+bs", "learned")
+DEFAULT_ROUTERS = ("learned+cons@set", "learned+cons", "learned+bs", "learned")
 
 
 def default_router(data) -> str:
@@ -152,7 +152,7 @@ def run_ablate_command(args: argparse.Namespace) -> int:
             data = run[0].collected
             if args.kind == "ood-mix":
                 curves.append(ood_mix_curve(data[(deep, source)], data[(deep, target)], router=router, deep=deep,
-                                            seed=seed))
+                                            seed=seed, max_share=cfg.set_fallback_share))
             else:
                 curves.append(horizon_curve(data[(deep, target)], router=router, deep=deep))
         if args.kind == "ood-mix":

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
 from apekit.routing.config import TrainingConfig
+from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
 
 @dataclass
 class BenchConfig:
@@ -29,10 +30,14 @@ class BenchConfig:
         routers: ``learned`` and/or ``bootstrap`` (the oracle is always reported).
         support: novelty scores of the support-aware learned-router rows (``knn``, ``kin``,
             ``net``, ``bs``, ``cons``, or several joined by ``+``; :mod:`apekit.routing.novelty`);
-            each is one ``APE (<deep>, learned+<name>)`` row. ``learned+cons`` is the default APE
-            (chosen on the development shifts of ``benchmarks/dev_protocol.py``; README,
-            "Development protocol").
+            each is one ``APE (<deep>, learned+<name>)`` row. An entry ending in ``@set``
+            (``cons@set``) is that row with the set-level fallback
+            (:mod:`apekit.routing.set_fallback`): a test set more than ``set_fallback_share`` of
+            whose samples are outside the support goes to the rule expert as a whole.
+            ``learned+cons@set`` is the default APE (chosen on the development shifts of
+            ``benchmarks/dev_protocol.py``; README, "Development protocol").
         support_quantile: their threshold, a quantile of the score on the source's validation split.
+        set_fallback_share: the share of the ``@set`` rows.
         train: training source (any path/spec the data layer reads); None = embedded default.
         test: test sources evaluated zero-shot.
         both_ways: also train on the (first) test source and test on the training source.
@@ -60,8 +65,9 @@ class BenchConfig:
 
     experts: Tuple[str, ...] = ("mtr", "constvel")
     routers: Tuple[str, ...] = ("learned", "bootstrap")
-    support: Tuple[str, ...] = ("knn", "kin", "net", "bs", "cons")
+    support: Tuple[str, ...] = ("knn", "kin", "net", "bs", "cons", "cons@set")
     support_quantile: float = 0.95
+    set_fallback_share: float = DEFAULT_MAX_SHARE
     train: Optional[str] = None
     test: Tuple[str, ...] = ()
     both_ways: bool = False

@@ -95,11 +95,14 @@ class RoutingDecision:
         choice: ``[B]`` int64 index of the chosen candidate.
         scores: ``[B, E]`` the router's scores.
         prediction: the routed prediction (the chosen candidate's K modes).
+        outside_support: ``[B]`` bool, the samples a support-aware router found outside its
+            calibrated support (None for other routers).
     """
 
     choice: torch.Tensor
     scores: torch.Tensor
     prediction: Prediction
+    outside_support: Optional[torch.Tensor] = None
 
 
 class Router(nn.Module, abc.ABC):

@@ -24,12 +24,12 @@ when *any* of them exceeds its own calibrated threshold.
 from __future__ import annotations
 
 import abc
-from typing import Iterable, List, Optional
+from typing import Iterable, List, Optional, Tuple
 
 import torch
 
 from apekit.interfaces import SceneFeatures
-from apekit.routing.base import Candidates, Router
+from apekit.routing.base import Candidates, Router, RoutingDecision
 from apekit.typing import Batch
 
 
@@ -324,12 +324,26 @@ class SupportAwareRouter(Router):
                  for n, t in zip(self.novelties, self.thresholds)]
         return torch.stack(flags).any(dim=0)
 
-    def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
+    def score_and_novel(self, features: Optional[SceneFeatures], batch: Batch,
+                        candidates: Candidates) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``([B, E] scores, [B] outside the support)``: the inner router's scores with the rule
+        expert's lifted above every other where the sample is outside."""
         scores = self.inner.score(features, batch, candidates).clone()
         novel = self.novel(features, batch, candidates).to(scores.device)
         lifted = scores.max(dim=1).values + 1.0
         scores[:, -1] = torch.where(novel, lifted, scores[:, -1])
-        return scores
+        return scores, novel
+
+    def score(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> torch.Tensor:
+        return self.score_and_novel(features, batch, candidates)[0]
+
+    def select(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> RoutingDecision:
+        """The routed decision, with ``outside_support`` set (the novelty is scored once)."""
+        scores, novel = self.score_and_novel(features, batch, candidates)
+        choice = scores.argmax(dim=1)
+        pred = candidates.take(choice)
+        pred.expert = f"ape:{self.name}"
+        return RoutingDecision(choice=choice, scores=scores, prediction=pred, outside_support=novel)
 
 
 def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootstrap_router=None,
@@ -375,7 +389,9 @@ def make_novelties(spec: str, bootstrap_router=None, expert=None) -> List[Novelt
 
 def needs_bootstrap(support: Iterable[str]) -> bool:
     """Whether any support entry uses the bootstrap members' disagreement (``bs``)."""
-    return any("bs" in str(entry).split("+") for entry in support)
+    from apekit.routing.set_fallback import split_support
+
+    return any("bs" in split_support(entry)[0].split("+") for entry in support)
 
 
 def make_novelty(name: str, bootstrap_router=None, expert=None) -> NoveltyScore:

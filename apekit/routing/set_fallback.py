@@ -1,0 +1,106 @@
+"""Set-level fallback (beyond the paper): a test set most of whose samples lie outside the
+calibrated support is out of distribution as a whole, and every sample of it goes to the rule
+expert.
+
+A support-aware router (:class:`~apekit.routing.novelty.SupportAwareRouter`) decides per
+sample: outside the support it falls back, inside it trusts the learned router. On a shift
+where the deep model is wrong everywhere, the samples it scores as inside the support are not
+the ones where the deep model is right; they are the ones where its error is unremarkable
+(README, "Development protocol", item 7). The share of samples outside the support tells the
+two kinds of shift apart: calibrated at the source's validation quantile q, about 1 − q of
+in-distribution samples are outside (on the development sources' test splits 2.5–27%, the
+validation split being small); on the development shifts where the router should still decide
+it stayed at or below 34%, on those where the deep model fails everywhere at or above 56%.
+
+:func:`set_fallback` applies the rule to one set (what ``apekit bench`` and ``apekit eval``
+report as ``learned+<novelty>@set``); :class:`SupportShareMonitor` is its streaming form for a
+deployment that sees its domain batch by batch.
+"""
+
+from __future__ import annotations
+
+from typing import Tuple, Union
+
+import numpy as np
+import torch
+
+ArrayLike = Union[np.ndarray, torch.Tensor]
+
+#: The share above which a set falls back, chosen on the development shifts only
+#: (``benchmarks/dev_protocol.py``; README, "Development protocol", item 7).
+DEFAULT_MAX_SHARE = 0.45
+
+
+#: Suffix of a support entry (``apekit bench --support``) with the set-level fallback.
+SET_SUFFIX = "@set"
+
+
+def split_support(entry: str) -> Tuple[str, bool]:
+    """``(novelty spec, set-level)`` of a support entry: ``"cons@set"`` → ``("cons", True)``."""
+    entry = str(entry)
+    return (entry[: -len(SET_SUFFIX)], True) if entry.endswith(SET_SUFFIX) else (entry, False)
+
+
+def _check_share(max_share: float) -> float:
+    share = float(max_share)
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"max_share must be in [0, 1], got {max_share!r}")
+    return share
+
+
+def set_fallback(choice: ArrayLike, outside: ArrayLike, *, rule_index: int,
+                 max_share: float = DEFAULT_MAX_SHARE) -> ArrayLike:
+    """``choice`` ``[N]`` unchanged, or every entry ``rule_index`` when more than ``max_share``
+    of ``outside`` ``[N]`` (bool: the sample is outside the support) is true. Same type (numpy
+    or torch) as ``choice``; an empty set is returned unchanged."""
+    share = _check_share(max_share)
+    if tuple(choice.shape) != tuple(outside.shape) or len(choice.shape) != 1:
+        raise ValueError(f"choice and outside must both be [N], got {tuple(choice.shape)} and {tuple(outside.shape)}")
+    n = int(choice.shape[0])
+    if n == 0:
+        return choice
+    frac = float(outside.sum()) / n
+    if frac <= share:
+        return choice
+    if isinstance(choice, torch.Tensor):
+        return torch.full_like(choice, int(rule_index))
+    return np.full_like(choice, int(rule_index))
+
+
+class SupportShareMonitor:
+    """The streaming form of :func:`set_fallback` for one deployment domain.
+
+    :meth:`update` adds a batch's outside-the-support flags; :attr:`falls_back` is True once at
+    least ``min_samples`` samples were seen and more than ``max_share`` of them were outside.
+    :meth:`route` applies it to a batch's choices.
+    """
+
+    def __init__(self, max_share: float = DEFAULT_MAX_SHARE, *, min_samples: int = 200) -> None:
+        self.max_share = _check_share(max_share)
+        if int(min_samples) < 1:
+            raise ValueError(f"min_samples must be >= 1, got {min_samples!r}")
+        self.min_samples = int(min_samples)
+        self.seen = 0
+        self.outside = 0
+
+    @property
+    def share(self) -> float:
+        """Share of the samples seen so far that were outside the support (NaN before any)."""
+        return self.outside / self.seen if self.seen else float("nan")
+
+    @property
+    def falls_back(self) -> bool:
+        return self.seen >= self.min_samples and self.share > self.max_share
+
+    def update(self, outside: ArrayLike) -> "SupportShareMonitor":
+        self.seen += int(outside.shape[0])
+        self.outside += int(outside.sum())
+        return self
+
+    def route(self, choice: ArrayLike, *, rule_index: int) -> ArrayLike:
+        """``choice`` unchanged, or all ``rule_index`` while :attr:`falls_back`."""
+        if not self.falls_back:
+            return choice
+        if isinstance(choice, torch.Tensor):
+            return torch.full_like(choice, int(rule_index))
+        return np.full_like(choice, int(rule_index))

@@ -1,0 +1,80 @@
+"""The set-level fallback (:mod:`apekit.routing.set_fallback`) and the outside-the-support flags
+a support-aware router reports with its decision."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from apekit.interfaces import SceneFeatures
+from apekit.routing.base import Candidates, Router
+from apekit.routing.novelty import SupportAwareRouter
+from apekit.routing.set_fallback import (DEFAULT_MAX_SHARE, SupportShareMonitor, set_fallback,
+                                         split_support)
+
+
+def test_a_set_falls_back_only_above_the_share():
+    choice = np.array([0, 0, 1, 0, 0])
+    two = np.array([True, True, False, False, False])  # 40% outside
+    assert set_fallback(choice, two, rule_index=1, max_share=0.4).tolist() == [0, 0, 1, 0, 0]  # at: kept
+    assert set_fallback(choice, two, rule_index=1, max_share=0.39).tolist() == [1] * 5
+    t = set_fallback(torch.tensor(choice), torch.tensor(two), rule_index=2, max_share=0.2)
+    assert isinstance(t, torch.Tensor) and t.tolist() == [2] * 5
+    empty = np.zeros(0, np.int64)
+    assert set_fallback(empty, np.zeros(0, bool), rule_index=1).shape == (0,)
+    with pytest.raises(ValueError, match=r"\[N\]"):
+        set_fallback(choice, two[:3], rule_index=1)
+    with pytest.raises(ValueError, match="max_share"):
+        set_fallback(choice, two, rule_index=1, max_share=1.5)
+    assert 0.0 < DEFAULT_MAX_SHARE < 1.0
+
+
+def test_support_entries_name_their_set_level_form():
+    assert split_support("cons@set") == ("cons", True)
+    assert split_support("knn+cons") == ("knn+cons", False)
+    from apekit.routing.novelty import needs_bootstrap
+
+    assert needs_bootstrap(["bs@set"]) and not needs_bootstrap(["cons@set"])
+
+
+def test_the_monitor_falls_back_once_enough_samples_say_so():
+    m = SupportShareMonitor(0.4, min_samples=10)
+    assert np.isnan(m.share) and not m.falls_back
+    m.update(np.ones(6, bool))  # 6 of 6 outside, but fewer than 10 seen
+    assert m.share == 1.0 and not m.falls_back
+    assert m.route(np.zeros(3, np.int64), rule_index=1).tolist() == [0, 0, 0]
+    m.update(torch.zeros(6, dtype=torch.bool))  # 6 of 12
+    assert m.share == 0.5 and m.falls_back
+    assert m.route(torch.zeros(3, dtype=torch.long), rule_index=1).tolist() == [1, 1, 1]
+    with pytest.raises(ValueError, match="min_samples"):
+        SupportShareMonitor(min_samples=0)
+
+
+class _PreferDeep(Router):
+    name = "deep"
+
+    def score(self, features, batch, candidates):
+        s = torch.zeros(candidates.probabilities.shape[:2])
+        s[:, 0] = 1.0
+        return s
+
+
+class _Value:
+    name = "v"
+
+    def score(self, features, batch):
+        return features.center[:, 0]
+
+
+def test_a_support_aware_decision_reports_which_samples_were_outside():
+    router = SupportAwareRouter(_PreferDeep(), _Value(), quantile=1.0)
+    router.thresholds = [1.0]
+    feats = SceneFeatures(center=torch.tensor([[0.5], [2.0], [1.0], [3.0]]))
+    cands = Candidates(torch.randn(4, 2, 3, 4, 2), torch.full((4, 2, 3), 1 / 3), ("mtr", "constvel"))
+    dec = router.select(feats, None, cands)
+    assert dec.outside_support.tolist() == [False, True, False, True]
+    assert dec.choice.tolist() == [0, 1, 0, 1]
+    assert torch.equal(dec.scores, router.score(feats, None, cands))
+    assert torch.equal(dec.prediction.trajectories, cands.trajectories[torch.arange(4), dec.choice])
+    assert _PreferDeep().select(feats, None, cands).outside_support is None
