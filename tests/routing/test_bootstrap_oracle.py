@@ -332,3 +332,47 @@ def test_default_calibration_quantile_is_the_documented_0_9():
     router = BootstrapRouter([ShiftMember(0.0), ShiftMember(1.0)])
     router.fit_threshold(_disagreement_batch(torch.linspace(0.0, 1.0, 101)))
     assert router.quantile_ == 0.9
+
+
+class _OneTooMany(ShiftMember):
+    """A broken member: one sample more than the batch holds."""
+
+    def predict(self, batch) -> Prediction:
+        p = super().predict(batch)
+        return Prediction(torch.cat([p.trajectories, p.trajectories[:1]]), torch.cat([p.probabilities, p.probabilities[:1]]),
+                          expert=self.name)
+
+
+def test_members_predicting_more_samples_than_the_batch_are_refused():
+    router = BootstrapRouter([_OneTooMany(0.0), _OneTooMany(1.0)], cache=False)
+    with pytest.raises(InvalidValueError, match="members predicted 4 samples for a batch of 3"):
+        router.variance(_disagreement_batch(torch.tensor([0.0, 1.0, 2.0])))
+
+
+def test_scores_of_a_batch_larger_than_small_int_caching():
+    """B = 300 (beyond CPython's cached small integers): the size checks compare values."""
+    router = BootstrapRouter([ShiftMember(0.0), ShiftMember(1.0)]).set_threshold(0.5)
+    d = torch.linspace(0.0, 2.0, 300)
+    scores = router.score(None, _disagreement_batch(d), _two_candidates(300))
+    assert scores.shape == (300, 2)
+    assert torch.equal(scores.argmax(1), (0.25 * d**2 > 0.5).long())
+
+
+def test_a_renamed_batch_key_misses_the_cache():
+    """Same tensors, one key renamed: the members run again (and here fail: they read the old key)."""
+    router = BootstrapRouter([ShiftMember(0.0), ShiftMember(1.0)])
+    b = _disagreement_batch(torch.tensor([1.0, 2.0]))
+    router.variance(b)
+    renamed = {"batch_size": 2, "input_dict": {("kd" if k == "kalman_difficulty" else k): v
+                                               for k, v in b["input_dict"].items()}}
+    with pytest.raises(KeyError, match="kalman_difficulty"):
+        router.variance(renamed)
+
+
+def test_the_factory_defaults_are_three_members_and_a_cached_statistic():
+    import inspect
+
+    defaults = inspect.signature(create_bootstrap_router).parameters
+    assert defaults["n"].default == 3 and defaults["cache"].default is True
+    made = create_bootstrap_router(expert="mtr", **TINY_MTR)
+    assert made.config["num_members"] == 3 and made.config["cache"] is True
