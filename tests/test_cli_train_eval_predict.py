@@ -203,6 +203,28 @@ def test_predict_writes_one_documented_row_per_sample(run, capsys, tmp_path):
     assert p["candidate_modes"].shape == (n, 2, 6, 80, 2)
 
 
+def test_predict_with_the_set_level_router_falls_back_for_the_whole_set_or_not_at_all(run, capsys, tmp_path):
+    from apekit.commands.predict import read_predictions
+
+    got = {}
+    for router in ("learned+cons", "learned+cons@set"):
+        path = tmp_path / f"{router}.parquet"
+        rc, out, err = _apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
+                               "--out", path, "--all-candidates", "--router", router, "--no-progress")
+        assert rc == 0, err
+        got[router] = (read_predictions(path), out)
+    base, (at_set, out) = got["learned+cons"][0], got["learned+cons@set"]
+    assert at_set["metadata"]["apekit.router"] == "learned+cons@set" and "outside the support:" in out
+    share = float(out.split("outside the support: ")[1].split("%")[0]) / 100
+    n = len(at_set["expert_index"])
+    if share > 0.45 + 0.005:
+        assert (at_set["expert_index"] == 1).all()
+    elif share < 0.45 - 0.005:
+        assert np.array_equal(at_set["expert_index"], base["expert_index"])
+    chosen = at_set["candidate_modes"][np.arange(n), at_set["expert_index"]]
+    assert np.array_equal(at_set["modes"], chosen)
+
+
 # --------------------------------------------------------------------------- errors
 def test_missing_files_are_one_line_errors(capsys, tmp_path):
     line = _one_line_error(*_apekit(capsys, "train", "--config", tmp_path / "nope.yaml")[::2])

@@ -29,7 +29,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
@@ -49,7 +49,8 @@ def add_predict_command(sub) -> None:
     p.add_argument("--split", choices=("all", "test"), default="all",
                    help="all samples (default) or the held-out test split apekit train's seed and fractions make")
     p.add_argument("--router", help="router to route with: the checkpoint's (default) or a support-aware "
-                                    "learned+<novelty> (calibrated as apekit eval does)")
+                                    "learned+<novelty> (calibrated as apekit eval does), or learned+<novelty>@set "
+                                    "(the set-level fallback over the whole --data set)")
     p.add_argument("--all-candidates", action="store_true", help="also write every expert's modes and probabilities")
     p.set_defaults(func=run_predict_command)
 
@@ -64,8 +65,14 @@ def _nested(values: np.ndarray):
     return arr
 
 
-def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool) -> Dict[str, Any]:
-    """Per-sample arrays of ``ape`` routed by ``router`` over ``dataset`` (CPU, in order)."""
+def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
+                 set_share: Optional[float] = None) -> Dict[str, Any]:
+    """Per-sample arrays of ``ape`` routed by ``router`` over ``dataset`` (CPU, in order).
+
+    ``set_share`` (with a support-aware ``router``): the set-level fallback over the whole
+    ``dataset`` — every sample to the rule expert (the last candidate) when more than this
+    share of them is outside the support (:func:`apekit.routing.set_fallback.set_fallback`).
+    """
     import torch
 
     from apekit.data.layout import WORLD
@@ -76,7 +83,8 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool)
     router.eval()
     device = module_device(ape)
     parts: Dict[str, List[Any]] = {k: [] for k in ("scenario_id", "track_id", "dataset", "choice", "scores", "modes",
-                                                   "probabilities", "origin", "cand_modes", "cand_probs")}
+                                                   "probabilities", "origin", "cand_modes", "cand_probs",
+                                                   "outside", "rule_modes", "rule_probs")}
     names = None
     with torch.no_grad():
         for batch in dataset.loader(batch_size=batch_size):
@@ -97,10 +105,25 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool)
             if all_candidates:
                 parts["cand_modes"].append(to_numpy(cands.trajectories[..., :2].float()).astype(np.float32))
                 parts["cand_probs"].append(to_numpy(cands.probabilities.float()).astype(np.float32))
+            if set_share is not None:
+                if dec.outside_support is None:
+                    raise ValueError(f"the set-level fallback needs a support-aware router, got {router.name!r}")
+                parts["outside"].append(to_numpy(dec.outside_support).astype(bool))
+                parts["rule_modes"].append(to_numpy(cands.trajectories[:, -1, ..., :2].float()).astype(np.float32))
+                parts["rule_probs"].append(to_numpy(cands.probabilities[:, -1].float()).astype(np.float32))
     if names is None:
         raise ValueError("the data set holds no sample to predict")
     out = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in parts.items()}
     out["names"] = tuple(names)
+    rule_modes, rule_probs, outside = out.pop("rule_modes"), out.pop("rule_probs"), out.pop("outside")
+    if set_share is not None:
+        from apekit.routing.set_fallback import set_fallback
+
+        rule = len(names) - 1
+        out["choice"] = set_fallback(out["choice"], outside, rule_index=rule, max_share=set_share)
+        if outside.mean() > set_share:  # the whole set went to the rule expert
+            out["modes"], out["probabilities"] = rule_modes, rule_probs
+        out["outside_share"] = float(outside.mean())
     return out
 
 
@@ -190,24 +213,33 @@ def run_predict_command(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     domain = split_domain(args.data, run.builder(), run.bench(), progress=progress)
     dataset = domain.test if args.split == "test" else domain.all
-    router = ape.router
+    router, set_share = ape.router, None
     if args.router and args.router != ape.router.name:
-        wanted = args.router[len("learned+"):] if args.router.startswith("learned+") else args.router
+        from apekit.routing.set_fallback import split_support
+
+        name, at_set = split_support(args.router)
+        wanted = name[len("learned+"):] if name.startswith("learned+") else name
         routers = eval_routers(ape, run, progress=progress, support=[wanted])
-        if args.router not in routers:
+        if name not in routers:
             raise ConfigError(f"--router {args.router!r}: not available for this checkpoint; available: "
                               f"{[r for r in routers if r != 'oracle'] + ['oracle']}")
-        router = routers[args.router]
-    rows = predict_rows(ape, router, dataset, batch_size=run.eval_batch_size, all_candidates=args.all_candidates)
+        router = routers[name]
+        if at_set:
+            set_share = run.bench().set_fallback_share
+    rows = predict_rows(ape, router, dataset, batch_size=run.eval_batch_size, all_candidates=args.all_candidates,
+                        set_share=set_share)
     builder = run.builder()
     table = predictions_table(rows, metadata={
-        "apekit.router": getattr(router, "name", type(router).__name__), "apekit.checkpoint": str(opened.path),
+        "apekit.router": args.router if set_share is not None else getattr(router, "name", type(router).__name__),
+        "apekit.checkpoint": str(opened.path),
         "apekit.frame": "centre-agent", "apekit.dt_s": builder.dt_s, "apekit.future_len": rows["modes"].shape[2],
         "apekit.num_modes": rows["modes"].shape[1], "apekit.source": args.data, "apekit.split": args.split})
     path = write_predictions(table, args.out)
     shares = np.bincount(rows["choice"], minlength=len(rows["names"])) / max(len(rows["choice"]), 1)
+    outside = (f"; outside the support: {100 * rows['outside_share']:.0f}% (set-level fallback above "
+               f"{100 * set_share:.0f}%)" if set_share is not None else "")
     print(f"wrote {path}: {table.num_rows} predictions of {args.data} ({args.split}); routed: "
-          + ", ".join(f"{n} {100 * s:.0f}%" for n, s in zip(rows["names"], shares)), file=sys.stdout)
+          + ", ".join(f"{n} {100 * s:.0f}%" for n, s in zip(rows["names"], shares)) + outside, file=sys.stdout)
     return 0
 
 
