@@ -70,7 +70,7 @@ def test_propose_hands_back_the_primary_deep_experts_prediction():
     first, second = _OffsetExpert("first", 1.0), _OffsetExpert("second", 3.0)
     ape = APE([first, second, apekit.create_expert("constvel", future_len=F)], _oracle())
     features, deep_pred, cands = ape.propose(_batch())
-    assert deep_pred.expert == "first"
+    assert deep_pred.expert == "first" and ape.primary is first
     assert torch.allclose(deep_pred.trajectories[:, 0, -1, 0], torch.full((4,), 1.0 * F))
     assert torch.allclose(features.center, torch.ones(4, 2))
     assert cands.names == ("first", "second", "constvel")
