@@ -369,3 +369,28 @@ def test_oversized_or_unholdable_files_are_refused_naming_them(tmp_path, monkeyp
     with pytest.raises(LimitExceededError, match="cannot be held in memory") as exc:
         read_file_bytes(path)
     assert exc.value.file == str(path)
+
+
+def test_str_of_bytes_with_an_encoding_and_an_error_handler_is_built():
+    """``str(b, encoding)`` and ``str(b, encoding, errors)`` are what pickles of text need; a
+    fourth argument, or an encoding of something that is not bytes, is refused."""
+    call = lambda *args: _pickle(_global("__builtin__", "str") + _tuple(*args) + b"R")  # noqa: E731
+    assert loads_pickle_safely(call(_bytes(b"abc"), _text("ascii"))) == "abc"
+    assert loads_pickle_safely(call(_bytes(b"abc"), _text("utf-8"), _text("strict"))) == "abc"
+    _corrupt(call(_bytes(b"abc"), _text("utf-8"), _text("strict"), _text("x")), "encoding")
+    _corrupt(call(_text("abc"), _text("utf-8")), "encoding")
+
+
+def test_float16_arrays_fortran_flag_as_an_integer_and_arrays_inside_tuples_load():
+    half = np.arange(4, dtype=np.float16)
+    data = pickle.dumps({"half": half, "pair": (np.arange(2.0), np.arange(3))}, protocol=4)
+    ours = loads_pickle_safely(data)
+    assert ours["half"].dtype == np.float16 and np.array_equal(ours["half"], half)
+    assert isinstance(ours["pair"], tuple) and np.array_equal(ours["pair"][0], [0.0, 1.0])
+    assert np.array_equal(ours["pair"][1], [0, 1, 2])
+    # is_fortran written as the integer 1 (as numpy's own __setstate__ accepts)
+    head = _global("numpy.core.multiarray", "_reconstruct") + _tuple(
+        _global("numpy", "ndarray"), _tuple(_int(0)), _bytes(b"b")) + b"R"
+    state = _tuple(_int(1), _tuple(_int(2), _int(2)), _dtype(), _int(1), _bytes(struct.pack("<4d", 1, 2, 3, 4)))
+    f = loads_pickle_safely(_pickle(head + state + b"b"))
+    assert f.flags.f_contiguous and f.tolist() == [[1.0, 3.0], [2.0, 4.0]]
