@@ -1,5 +1,6 @@
-"""The set-level fallback (:mod:`apekit.routing.set_fallback`) and the outside-the-support flags
-a support-aware router reports with its decision."""
+"""The set-level fallback (:mod:`apekit.routing.set_fallback`); the outside-the-support flags a
+support-aware decision carries are tested with the support-aware router
+(``test_support_and_mix.py``)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from apekit.interfaces import SceneFeatures
-from apekit.routing.base import Candidates, Router
-from apekit.routing.novelty import SupportAwareRouter
 from apekit.routing.set_fallback import (DEFAULT_MAX_SHARE, SupportShareMonitor, set_fallback,
                                          split_support)
 
@@ -49,32 +47,3 @@ def test_the_monitor_falls_back_once_enough_samples_say_so():
     assert m.route(torch.zeros(3, dtype=torch.long), rule_index=1).tolist() == [1, 1, 1]
     with pytest.raises(ValueError, match="min_samples"):
         SupportShareMonitor(min_samples=0)
-
-
-class _PreferDeep(Router):
-    name = "deep"
-
-    def score(self, features, batch, candidates):
-        s = torch.zeros(candidates.probabilities.shape[:2])
-        s[:, 0] = 1.0
-        return s
-
-
-class _Value:
-    name = "v"
-
-    def score(self, features, batch):
-        return features.center[:, 0]
-
-
-def test_a_support_aware_decision_reports_which_samples_were_outside():
-    router = SupportAwareRouter(_PreferDeep(), _Value(), quantile=1.0)
-    router.thresholds = [1.0]
-    feats = SceneFeatures(center=torch.tensor([[0.5], [2.0], [1.0], [3.0]]))
-    cands = Candidates(torch.randn(4, 2, 3, 4, 2), torch.full((4, 2, 3), 1 / 3), ("mtr", "constvel"))
-    dec = router.select(feats, None, cands)
-    assert dec.outside_support.tolist() == [False, True, False, True]
-    assert dec.choice.tolist() == [0, 1, 0, 1]
-    assert torch.equal(dec.scores, router.score(feats, None, cands))
-    assert torch.equal(dec.prediction.trajectories, cands.trajectories[torch.arange(4), dec.choice])
-    assert _PreferDeep().select(feats, None, cands).outside_support is None

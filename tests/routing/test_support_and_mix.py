@@ -572,3 +572,15 @@ def test_support_aware_calibrates_on_batch_lists_or_factories_and_needs_a_deep_e
                 PreferDeep())
     with pytest.raises(ValueError, match="needs a deep expert"):
         support_aware(rules, "kin", train_batches=train, val_batches=val)
+
+
+def test_a_support_aware_decision_reports_which_samples_were_outside():
+    router = SupportAwareRouter(PreferDeep(), _Fixed("v", torch.tensor([0.5, 2.0, 1.0, 3.0])), quantile=1.0)
+    router.thresholds = [1.0]
+    cands = _cands(4)
+    dec = router.select(None, None, cands)
+    assert dec.outside_support.tolist() == [False, True, False, True]  # above, not at, the threshold
+    assert dec.choice.tolist() == [0, 1, 0, 1]
+    assert torch.equal(dec.scores, router.score(None, None, cands))
+    assert torch.equal(dec.prediction.trajectories, cands.trajectories[torch.arange(4), dec.choice])
+    assert PreferDeep().select(None, None, cands).outside_support is None
