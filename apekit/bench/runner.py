@@ -235,7 +235,7 @@ def evaluate_tests(result: DirectionResult, ape: APE, deep_name: str, rule_names
     """Score ``ape`` and ``routers`` on every set of ``result.test_sets`` (one :func:`collect`
     pass each) and add the table rows and routing diagnostics to ``result``: what ``apekit
     bench`` and ``apekit eval`` print. ``rule_names``: the experts reported beside the deep one."""
-    set_rows = set_fallback_rows(cfg) if any(r in routers for r in set_fallback_rows(cfg).values()) else {}
+    set_rows = {row: base for row, base in set_fallback_rows(cfg).items() if base in routers}
     names = []  # row order: each ``@set`` row after the row it falls back from
     for r in routers:
         names.append(r)
