@@ -124,13 +124,18 @@ class Router(nn.Module, abc.ABC):
 
     def select(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> RoutingDecision:
         """Route: the candidate with the highest score (first one on exact ties)."""
-        scores = self.score(features, batch, candidates)
+        return self.decide(self.score(features, batch, candidates), candidates)
+
+    def decide(self, scores: torch.Tensor, candidates: Candidates,
+               outside_support: Optional[torch.Tensor] = None) -> RoutingDecision:
+        """The decision of ``scores`` ``[B, E]`` on ``candidates``: the highest-scoring
+        candidate per sample (first one on exact ties)."""
         if scores.shape != candidates.probabilities.shape[:2]:
             raise ValueError(f"router {self.name!r} returned scores {tuple(scores.shape)}, expected [B, E]")
         choice = scores.argmax(dim=1)
         pred = candidates.take(choice)
         pred.expert = f"ape:{self.name}"
-        return RoutingDecision(choice=choice, scores=scores, prediction=pred)
+        return RoutingDecision(choice=choice, scores=scores, prediction=pred, outside_support=outside_support)
 
     def loss(self, center: torch.Tensor, trajectories: torch.Tensor, probabilities: torch.Tensor,
              min_ade: torch.Tensor) -> torch.Tensor:

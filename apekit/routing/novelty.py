@@ -340,10 +340,7 @@ class SupportAwareRouter(Router):
     def select(self, features: Optional[SceneFeatures], batch: Batch, candidates: Candidates) -> RoutingDecision:
         """The routed decision, with ``outside_support`` set (the novelty is scored once)."""
         scores, novel = self.score_and_novel(features, batch, candidates)
-        choice = scores.argmax(dim=1)
-        pred = candidates.take(choice)
-        pred.expert = f"ape:{self.name}"
-        return RoutingDecision(choice=choice, scores=scores, prediction=pred, outside_support=novel)
+        return self.decide(scores, candidates, outside_support=novel)
 
 
 def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootstrap_router=None,

@@ -60,8 +60,11 @@ def set_fallback(choice: ArrayLike, outside: ArrayLike, *, rule_index: int,
     if n == 0:
         return choice
     frac = float(outside.sum()) / n
-    if frac <= share:
-        return choice
+    return choice if frac <= share else _all(choice, rule_index)
+
+
+def _all(choice: ArrayLike, rule_index: int) -> ArrayLike:
+    """``choice`` with every entry ``rule_index`` (numpy or torch, as given)."""
     if isinstance(choice, torch.Tensor):
         return torch.full_like(choice, int(rule_index))
     return np.full_like(choice, int(rule_index))
@@ -99,8 +102,4 @@ class SupportShareMonitor:
 
     def route(self, choice: ArrayLike, *, rule_index: int) -> ArrayLike:
         """``choice`` unchanged, or all ``rule_index`` while :attr:`falls_back`."""
-        if not self.falls_back:
-            return choice
-        if isinstance(choice, torch.Tensor):
-            return torch.full_like(choice, int(rule_index))
-        return np.full_like(choice, int(rule_index))
+        return _all(choice, rule_index) if self.falls_back else choice
