@@ -34,6 +34,7 @@ import numpy as np
 
 from apekit.bench.config import BenchConfig
 from apekit.bench.runner import run_bench
+from apekit.evaluation import score
 from apekit.routing.novelty import needs_bootstrap
 
 DEV_TARGETS = ("urban_lht", "arterial", "stopgo", "junction", "noisy")
@@ -63,11 +64,28 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     "paper, router selected on val regret": {"router_config": {"pair_weighting": "uniform"},
                                              "training": {"router_updates_per_step": 1,
                                                           "router_selection": "val_regret"}},
+    # The bench's own defaults, and the same with candidates ranked by the mean of minADE_K and
+    # minFDE_K (``TrainingConfig.rank_metric``; the paper ranks "by minADE / minFDE").
+    "defaults": {},
+    "defaults, ranked by (minADE+minFDE)/2": {"training": {"rank_metric": "min_ade+min_fde"}},
 }
 
 
-def summarise(result) -> List[Dict[str, Any]]:
-    """Per test domain and router: mean per-sample minADE_K of deep, rule, APE, oracle (all seeds)."""
+def endpoint_metrics(data, cfg) -> Dict[str, Dict[str, float]]:
+    """``{"minFDE": {row: m}, "miss_rate": {row: share}}`` of the deep expert, the rule expert
+    and every routed row of one test set, scored as the bench scores its table."""
+    names = {"deep": data.candidate(data.names[0]), "rule": data.candidate(data.names[-1])}
+    names.update({r: data.routed(r) for r in data.choices if r != "oracle"})
+    out: Dict[str, Dict[str, float]] = {"minFDE": {}, "miss_rate": {}}
+    for row, (traj, probs) in names.items():
+        r = score(traj, probs, data, convention=cfg.convention, k=cfg.k)
+        out["minFDE"][row], out["miss_rate"][row] = float(r.minFDE), float(r.miss_rate)
+    return out
+
+
+def summarise(result, cfg) -> List[Dict[str, Any]]:
+    """Per test domain and router: mean per-sample minADE_K of deep, rule, APE, oracle (all seeds);
+    on the source's own test split also minFDE_K and miss rate (:func:`endpoint_metrics`)."""
     out = []
     for direction in [result.directions[-1]]:
         for (deep, test), data in direction.collected.items():
@@ -88,6 +106,8 @@ def summarise(result) -> List[Dict[str, Any]]:
                     raise RuntimeError(f"mix row of {test!r} scored {mixed[0]['num_samples']} samples, "
                                        f"the per-sample table {entry['n']}")
                 entry["mix"] = float(mixed[0]["minADE"])
+            if test == direction.source:
+                entry["endpoints"] = endpoint_metrics(data, cfg)
             out.append(entry)
     return out
 
@@ -122,15 +142,19 @@ def main() -> None:
                                seed=seed, **VARIANTS[name])
             if args.quantile is not None:
                 cfg = cfg.replace(support_quantile=args.quantile)
-            per_seed.append(summarise(run_bench(cfg, progress=False)))
+            per_seed.append(summarise(run_bench(cfg, progress=False), cfg))
         merged = []
         for i, entry in enumerate(per_seed[0]):
-            keys = [k for k in entry if k not in ("test", "n")]
+            keys = [k for k in entry if k not in ("test", "n", "endpoints")]
             merged.append({"test": entry["test"], "n": sum(p[i]["n"] for p in per_seed),
                            **{k: float(np.mean([p[i][k] for p in per_seed])) for k in keys}})
+        for i, entry in enumerate(per_seed[0]):
+            if "endpoints" in entry:
+                merged[i]["endpoints"] = {m: {r: float(np.mean([p[i]["endpoints"][m][r] for p in per_seed]))
+                                              for r in entry["endpoints"][m]} for m in entry["endpoints"]}
         report[name] = {"seconds": round(time.perf_counter() - t0, 1), "per_test": merged, "per_seed": per_seed}
         print(f"== {name}  ({report[name]['seconds']} s, seeds {seeds}; mean per-sample minADE_K, m)")
-        routers = [k for k in merged[0] if k not in ("test", "n", "deep", "rule", "oracle")]
+        routers = [k for k in merged[0] if k not in ("test", "n", "deep", "rule", "oracle", "endpoints")]
         cols = ["deep", "rule", *routers, "oracle"]
         width = {c: max(12, len(c) + 2) for c in cols}
         print("test".ljust(10) + "n".rjust(8) + "".join(c.rjust(width[c]) for c in cols))
@@ -142,6 +166,14 @@ def main() -> None:
             wins = sum(x <= 1e-9 for x in regret)
             print(f"  {r}: mean regret vs best single {np.mean(regret):+.3f} m; worst set×seed {worst:+.3f} m; "
                   f"≤ best single on {wins}/{len(regret)} sets")
+        for m in merged:
+            if "endpoints" in m:
+                for metric, rows in m["endpoints"].items():
+                    print(f"  in distribution ({m['test']}) {metric}: "
+                          + ", ".join(f"{r} {v:.3f}" for r, v in rows.items())
+                          + "; per seed " + ", ".join(f"{r} " + "/".join(
+                              f"{ps[merged.index(m)]['endpoints'][metric][r]:.3f}" for ps in per_seed)
+                              for r in rows))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(report, f, indent=2)

@@ -2,7 +2,8 @@
 router's updates (the APE paper's "all footprints" buffer, separate from the training set).
 
 Each entry is one sample: scene features ``[D]`` (detached), the E candidates (``[E, K, F, 2]``
-trajectories, ``[E, K]`` probabilities) and their minADE_K ``[E]`` (metres). Policies:
+trajectories, ``[E, K]`` probabilities) and their ranking error ``[E]`` (metres; minADE_K
+under the default ``TrainingConfig.rank_metric``). Policies:
 ``"reservoir"`` (default, a uniform sample of all footprints) or ``"fifo"``. Stored in CPU
 memory; randomness from the ``torch.Generator`` passed in (restorable via :meth:`state_dict`).
 Details: ``docs/routing.md`` (The footprint buffer).
@@ -16,7 +17,7 @@ import torch
 
 
 class FootprintBuffer:
-    """Bounded replay buffer of (features, candidates, minADE) per sample.
+    """Bounded replay buffer of (features, candidates, ranking error) per sample.
 
     Attributes:
         device: where :meth:`sample` puts the replayed minibatch (default CPU; the training
@@ -44,7 +45,7 @@ class FootprintBuffer:
 
     def add(self, generator: torch.Generator, **fields: torch.Tensor) -> None:
         """Add a batch: every field has a leading batch dimension (``features``,
-        ``trajectories``, ``probabilities``, ``min_ade``)."""
+        ``trajectories``, ``probabilities``, ``rank_error``)."""
         fields = {k: v.detach().to("cpu") for k, v in fields.items()}
         n = next(iter(fields.values())).shape[0]
         if not self._data:

@@ -1,8 +1,8 @@
 """Algorithm 1's training step, written once: every trainer (Lightning, ``apekit bench``,
 ``apekit.wrap``) calls these two classes.
 
-- :class:`RouterTrainer`: steps 3-4 for one router — rank the candidates by minADE_K against the
-  ground truth, push them into the footprint buffer, then ``router_updates_per_step`` updates,
+- :class:`RouterTrainer`: steps 3-4 for one router — rank the candidates by ``config.rank_metric`` (minADE_K by
+  default) against the ground truth, push them into the footprint buffer, then ``router_updates_per_step`` updates,
   each on this batch's fresh footprints plus a minibatch replayed from the buffer (features
   detached: the encoder is frozen for the router update).
 - :class:`ConcurrentTrainer`: steps 1-2 (every expert's prediction, the deep update with each
@@ -22,7 +22,7 @@ from apekit.routing.base import Candidates, Router
 from apekit.routing.buffer import FootprintBuffer
 from apekit.routing.config import TrainingConfig
 from apekit.routing.ensemble import APE
-from apekit.routing.ranking import candidate_min_ade, ground_truth, oracle_choice
+from apekit.routing.ranking import candidate_rank_error, ground_truth, oracle_choice
 from apekit.seeding import SEED_BUFFER, mix_seed
 from apekit.typing import Batch
 
@@ -88,17 +88,17 @@ class RouterTrainer:
         buffer. ``center`` ``[B, D]`` is the scene embedding the router reads (detached here).
 
         Returns this batch's footprints (``features`` ``[B', D]``, ``trajectories``
-        ``[B', E, K, F, 2]``, ``probabilities`` ``[B', E, K]``, ``min_ade`` ``[B', E]``; only the
-        samples with a valid ground-truth step)."""
+        ``[B', E, K, F, 2]``, ``probabilities`` ``[B', E, K]``, ``rank_error`` ``[B', E]``: the
+        ``config.rank_metric`` error, metres; only the samples with a valid ground-truth step)."""
         gt, valid = ground_truth(batch)
         dev = candidates.trajectories.device
         gt, valid = gt.to(dev).float(), valid.to(dev)
-        ade = candidate_min_ade(candidates, gt, valid)
+        err = candidate_rank_error(candidates, gt, valid, self.config.rank_metric)
         keep = valid.any(dim=1)
         if center is None:
-            center = ade.new_zeros(ade.shape[0], 1)
+            center = err.new_zeros(err.shape[0], 1)
         fresh = {"features": center.detach()[keep], "trajectories": candidates.trajectories[keep],
-                 "probabilities": candidates.probabilities[keep], "min_ade": ade[keep]}
+                 "probabilities": candidates.probabilities[keep], "rank_error": err[keep]}
         if keep.any():
             self.buffer.add(self.generator, **fresh)
         return fresh
@@ -112,13 +112,13 @@ class RouterTrainer:
             return {}
         if self.optimizer is None:
             self.optimizer = OptimizerStep(router_optimizer(router, self.config), grad_clip=self.config.grad_clip)
-        self.buffer.device = fresh["min_ade"].device if fresh is not None else self.buffer.device
+        self.buffer.device = fresh["rank_error"].device if fresh is not None else self.buffer.device
         losses = []
         for _ in range(self.config.router_updates_per_step):
             mb = self.buffer.sample(self.config.router_batch_size or batch_size, self.generator)
-            if fresh is not None and fresh["min_ade"].shape[0] > 0:
+            if fresh is not None and fresh["rank_error"].shape[0] > 0:
                 mb = {k: torch.cat([fresh[k].to(v.dtype), v], dim=0) for k, v in mb.items()}
-            loss = router.loss(mb["features"], mb["trajectories"], mb["probabilities"], mb["min_ade"])
+            loss = router.loss(mb["features"], mb["trajectories"], mb["probabilities"], mb["rank_error"])
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
@@ -127,7 +127,7 @@ class RouterTrainer:
 
     def step(self, batch: Batch, center: Optional[torch.Tensor], candidates: Candidates) -> Dict[str, float]:
         """Steps 3-4 on one batch. Logs ``router/loss``, ``rank/best_<expert>`` (the share of this
-        batch's samples where that candidate had the lowest minADE_K) and, for a trainable
+        batch's samples where that candidate had the lowest ranking error) and, for a trainable
         router, ``rank/predicted_<expert>`` (the share it routes there, before its update)."""
         fresh = self.record(batch, center, candidates)
         logs: Dict[str, float] = {}
@@ -137,14 +137,14 @@ class RouterTrainer:
             for i, name in enumerate(candidates.names):
                 logs[f"rank/predicted_{name}"] = float((choice == i).float().mean())
         logs.update(self.update(int(batch["batch_size"]), fresh))
-        best = oracle_choice(fresh["min_ade"])
+        best = oracle_choice(fresh["rank_error"])
         for i, name in enumerate(candidates.names):
             logs[f"rank/best_{name}"] = float((best == i).float().mean()) if best.numel() else 0.0
         return logs
 
     def buffer_best_shares(self, names) -> Dict[str, float]:
-        """Share of the buffered footprints where each candidate had the lowest minADE_K."""
-        ade = self.buffer.field("min_ade")
+        """Share of the buffered footprints where each candidate had the lowest ranking error."""
+        ade = self.buffer.field("rank_error")
         if ade is None or ade.shape[0] == 0:
             return {n: float("nan") for n in names}
         best = oracle_choice(ade)
@@ -154,7 +154,11 @@ class RouterTrainer:
         return {"buffer": self.buffer.state_dict(), "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: Dict[str, object]) -> None:
-        self.buffer.load_state_dict(state["buffer"])
+        buffer = dict(state["buffer"])
+        data = buffer.get("data") or {}
+        if "min_ade" in data and "rank_error" not in data:  # a checkpoint from before rank_metric
+            buffer["data"] = {("rank_error" if k == "min_ade" else k): v for k, v in data.items()}
+        self.buffer.load_state_dict(buffer)
         self.generator.set_state(state["generator"].to(torch.uint8).cpu())
 
 

@@ -16,6 +16,8 @@ import numbers
 from dataclasses import dataclass
 from typing import Any, Dict, Optional
 
+from apekit.routing.ranking import RANK_METRICS
+
 BUFFER_POLICIES = ("reservoir", "fifo")
 #: ``TrainingConfig.router_selection`` values (:mod:`apekit.training.router_selection`).
 ROUTER_SELECTIONS = ("last", "val_regret")
@@ -41,6 +43,9 @@ class TrainingConfig:
             per validation epoch) with the lowest source-validation regret beside the final
             deep experts (:mod:`apekit.training.router_selection`; without validation data
             nothing is selected); ``"last"`` (the paper) keeps the router of the last step.
+        rank_metric: the error the router's training ranks candidates by, and its snapshot
+            selection scores regret in (:data:`apekit.routing.ranking.RANK_METRICS`):
+            ``"min_ade"`` (the paper) or ``"min_ade+min_fde"`` (their mean).
         seed: seeds the per-step RNG, the buffer's generator and the sampler.
     """
 
@@ -55,6 +60,7 @@ class TrainingConfig:
     buffer_policy: str = "reservoir"
     grad_clip: Optional[float] = None
     router_selection: str = "val_regret"
+    rank_metric: str = "min_ade"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -73,6 +79,9 @@ class TrainingConfig:
         if self.router_selection not in ROUTER_SELECTIONS:
             raise ValueError(f"TrainingConfig.router_selection must be one of {ROUTER_SELECTIONS}, "
                              f"not {self.router_selection!r}")
+        if self.rank_metric not in RANK_METRICS:
+            raise ValueError(f"TrainingConfig.rank_metric must be one of {RANK_METRICS}, "
+                             f"not {self.rank_metric!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"TrainingConfig.grad_clip must be > 0 or None, got {self.grad_clip!r}")
 

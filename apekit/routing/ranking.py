@@ -38,6 +38,25 @@ def candidate_min_fde(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: tor
     return tdisp.min_fde(candidates.trajectories, gt_xy[:, None], gt_valid[:, None])
 
 
+#: ``TrainingConfig.rank_metric`` values: the error candidates are ranked by when the router is
+#: trained (and its snapshots selected). ``"min_ade"`` is the paper's; ``"min_ade+min_fde"`` is
+#: the mean of minADE_K and minFDE_K, each minimised over the modes on its own (the paper ranks
+#: "by minADE / minFDE"; this reads the endpoint as well as the path).
+RANK_METRICS = ("min_ade", "min_ade+min_fde")
+
+
+def candidate_rank_error(candidates: Candidates, gt_xy: torch.Tensor, gt_valid: torch.Tensor,
+                         metric: str = "min_ade") -> torch.Tensor:
+    """``[B, E]`` the ranking error (metres) of each candidate under ``metric``
+    (:data:`RANK_METRICS`); NaN for a sample with no valid step. Same arguments as
+    :func:`candidate_min_ade`."""
+    if metric == "min_ade":
+        return candidate_min_ade(candidates, gt_xy, gt_valid)
+    if metric == "min_ade+min_fde":
+        return 0.5 * (candidate_min_ade(candidates, gt_xy, gt_valid) + candidate_min_fde(candidates, gt_xy, gt_valid))
+    raise ValueError(f"rank metric must be one of {RANK_METRICS}, not {metric!r}")
+
+
 def oracle_choice(ade: torch.Tensor) -> torch.Tensor:
     """``[B]`` index of the best candidate by ``ade`` ``[B, E]`` (:func:`~apekit.metrics.ties.best_index`:
     ties go to the later candidate; a sample whose values are all NaN gets the last one)."""

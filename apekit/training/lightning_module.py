@@ -348,7 +348,8 @@ class APELightningModule(pl.LightningModule):
         loaders = loaders if isinstance(loaders, (list, tuple)) else [loaders]
         batches = (b for loader in loaders for b in loader)
         with evaluation_mode(self.ape):
-            regrets = self.router_snapshots.regrets(self.ape, batches, device=self.device, reduce_sum=self._reduce_sum)
+            regrets = self.router_snapshots.regrets(self.ape, batches, device=self.device, reduce_sum=self._reduce_sum,
+                                                    rank_metric=self.config.rank_metric)
         best = self.router_snapshots.select(regrets)
         if best is None:
             return

@@ -4,7 +4,8 @@ The router co-evolves with the deep expert, so an earlier router scored beside a
 model says little about it beside the final one. :class:`RouterSnapshots` therefore keeps the
 router's weights after every validation epoch and, at the end of training, scores *every*
 snapshot beside the *final* deep experts on the source's validation split: regret = mean over
-samples of (minADE_K of the routed candidate − minADE_K of the best candidate), metres. The
+samples of (error of the routed candidate − error of the best candidate), metres, in the
+error the router is trained to rank by (``TrainingConfig.rank_metric``; minADE_K by default). The
 snapshot with the lowest regret is restored (ties: the latest). The candidates and scene
 features are computed once per validation batch; only the router runs once per snapshot.
 """
@@ -20,7 +21,7 @@ import torch
 from apekit.devices import move_batch
 from apekit.routing.config import ROUTER_SELECTIONS  # noqa: F401 - re-exported
 from apekit.routing.ensemble import APE
-from apekit.routing.ranking import candidate_min_ade, ground_truth
+from apekit.routing.ranking import candidate_rank_error, ground_truth
 from apekit.typing import Batch
 
 
@@ -46,17 +47,18 @@ class RouterSnapshots:
 
     @torch.no_grad()
     def regrets(self, ape: APE, batches: Iterable[Batch], *, device: torch.device,
-                reduce_sum: Callable[[torch.Tensor], torch.Tensor] = lambda t: t) -> torch.Tensor:
-        """``[S]`` mean validation regret (m) of each snapshot beside ``ape``'s current deep
-        experts; ``reduce_sum`` sums ``[2, S]`` (regret sum, count) over ranks. NaN without a
-        valid sample."""
+                reduce_sum: Callable[[torch.Tensor], torch.Tensor] = lambda t: t,
+                rank_metric: str = "min_ade") -> torch.Tensor:
+        """``[S]`` mean validation regret (m, in ``rank_metric``'s error) of each snapshot beside
+        ``ape``'s current deep experts; ``reduce_sum`` sums ``[2, S]`` (regret sum, count) over
+        ranks. NaN without a valid sample."""
         router = copy.deepcopy(ape.router)
         sums = torch.zeros(2, len(self.snapshots), dtype=torch.float64)
         for batch in batches:
             batch = move_batch(batch, device)
             features, _, candidates = ape.propose(batch)
             gt, valid = ground_truth(batch)
-            ade = candidate_min_ade(candidates, gt.float(), valid)  # [B, E]
+            ade = candidate_rank_error(candidates, gt.float(), valid, rank_metric)  # [B, E]
             ok = valid.any(dim=1)
             if not bool(ok.any()):
                 continue

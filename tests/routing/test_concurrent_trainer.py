@@ -14,6 +14,7 @@ import apekit.routing.base
 from apekit.data.layout import ground_truth
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
 from apekit.routing import FootprintBuffer, candidate_min_ade, stack_candidates
+from apekit.routing.ranking import candidate_min_fde
 from apekit.routing.concurrent import ConcurrentTrainer, OptimizerStep, RouterTrainer, router_optimizer
 from apekit.routing.config import TrainingConfig
 from apekit.routing.ensemble import APE
@@ -154,15 +155,15 @@ def test_record_keeps_the_samples_with_ground_truth_detached():
     assert len(trainer.buffer) == 4
     assert not fresh["features"].requires_grad and torch.equal(fresh["features"], center.detach()[keep])
     assert torch.equal(fresh["trajectories"], cands.trajectories[keep])
-    assert torch.equal(fresh["min_ade"], candidate_min_ade(cands, *ground_truth(batch))[keep])
-    assert torch.equal(trainer.buffer.field("min_ade"), fresh["min_ade"])
+    assert torch.equal(fresh["rank_error"], candidate_min_ade(cands, *ground_truth(batch))[keep])
+    assert torch.equal(trainer.buffer.field("rank_error"), fresh["rank_error"])
     # no embedding (a router that reads none): one zero feature per sample
     plain = RouterTrainer(_router(), TrainingConfig()).record(batch, None, cands)["features"]
     assert plain.shape == (4, 1) and not plain.any()
     # a batch without any valid future adds nothing
     batch["input_dict"]["center_gt_trajs_mask"][:] = False
     empty = RouterTrainer(_router(), TrainingConfig())
-    assert empty.record(batch, center, cands)["min_ade"].shape[0] == 0 and len(empty.buffer) == 0
+    assert empty.record(batch, center, cands)["rank_error"].shape[0] == 0 and len(empty.buffer) == 0
 
 
 @pytest.mark.parametrize("router_batch_size, expected_replay", [(None, 6), (3, 3)])
@@ -178,7 +179,7 @@ def test_update_replays_the_configured_minibatch_each_update_and_logs_the_mean_l
     assert recorder.rows == [6 + expected_replay] * 3  # this batch + the replay, three times
     assert logs["router/loss"] == pytest.approx(sum(recorder.values) / 3)
     assert trainer.optimizer.grad_clip == 0.5  # built at the first update from the config
-    assert trainer.buffer.device == fresh["min_ade"].device
+    assert trainer.buffer.device == fresh["rank_error"].device
     recorder.rows.clear()
     assert "router/loss" in trainer.update(4)  # replay alone (no fresh footprints given)
     assert recorder.rows == [expected_replay if router_batch_size else 4] * 3
@@ -208,6 +209,29 @@ def test_state_dict_resumes_the_same_replay_draws():
     assert all(torch.equal(da[k], db[k]) for k in da)
 
 
+def test_record_ranks_by_the_configured_metric():
+    batch = random_batch(5, past_len=11, future_len=F, seed=2)
+    cands = _candidates(5, seed=3)
+    gt = ground_truth(batch)
+    both = RouterTrainer(_router(), TrainingConfig(rank_metric="min_ade+min_fde")).record(batch, torch.randn(5, 3), cands)
+    expected = 0.5 * (candidate_min_ade(cands, *gt) + candidate_min_fde(cands, *gt))
+    assert torch.allclose(both["rank_error"], expected)
+    plain = RouterTrainer(_router(), TrainingConfig()).record(batch, torch.randn(5, 3), cands)
+    assert not torch.allclose(plain["rank_error"], both["rank_error"])  # FDE is not ADE here
+
+
+def test_a_buffer_saved_before_rank_metric_loads_as_the_ranking_error():
+    a = RouterTrainer(_router(), TrainingConfig(seed=5))
+    a.record(random_batch(4, past_len=11, future_len=F, seed=10), torch.randn(4, 3), _candidates(4))
+    state = a.state_dict()
+    state["buffer"] = {**state["buffer"], "data": {("min_ade" if k == "rank_error" else k): v
+                                                   for k, v in state["buffer"]["data"].items()}}
+    b = RouterTrainer(_router(), TrainingConfig(seed=5))
+    b.load_state_dict(state)
+    assert torch.equal(b.buffer.field("rank_error"), a.buffer.field("rank_error"))
+    assert b.buffer.field("min_ade") is None
+
+
 def test_reseed_depends_on_the_seed_and_the_rank():
     def draws(seed, rank):
         t = RouterTrainer(_router(), TrainingConfig(seed=seed), rank=rank)
@@ -227,7 +251,7 @@ def test_buffer_best_shares_are_the_oracle_shares_of_every_footprint():
     g = torch.Generator().manual_seed(0)
     ade = torch.tensor([[1.0, 2.0], [3.0, 1.0], [0.5, 0.7], [2.0, 2.5]])  # best: 0, 1, 0, 0
     trainer.buffer.add(g, features=torch.zeros(4, 3), trajectories=torch.zeros(4, 2, 2, F, 2),
-                       probabilities=torch.ones(4, 2, 2), min_ade=ade)
+                       probabilities=torch.ones(4, 2, 2), rank_error=ade)
     assert trainer.buffer_best_shares(["deep", "rule"]) == {"deep": 0.75, "rule": 0.25}
 
 
@@ -316,7 +340,7 @@ def test_buffer_best_shares_of_a_single_footprint():
     trainer = RouterTrainer(_router(), TrainingConfig())
     g = torch.Generator().manual_seed(0)
     trainer.buffer.add(g, features=torch.zeros(1, 3), trajectories=torch.zeros(1, 2, 2, F, 2),
-                       probabilities=torch.ones(1, 2, 2), min_ade=torch.tensor([[2.0, 1.0]]))
+                       probabilities=torch.ones(1, 2, 2), rank_error=torch.tensor([[2.0, 1.0]]))
     assert trainer.buffer_best_shares(["deep", "rule"]) == {"deep": 0.0, "rule": 1.0}
 
 

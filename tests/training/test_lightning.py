@@ -142,7 +142,7 @@ def test_training_config_validates():
     assert TrainingConfig().effective_router_lr == 1e-4
     assert TrainingConfig.from_dict(TrainingConfig(lr=2e-4).to_dict()).lr == 2e-4
     for bad in (dict(lr=-1.0), dict(lr_step_epochs=0), dict(buffer_policy="lifo"), dict(grad_clip=0.0),
-                dict(router_batch_size=0), dict(buffer_capacity=0)):
+                dict(router_batch_size=0), dict(buffer_capacity=0), dict(rank_metric="min_fde")):
         with pytest.raises(ValueError):
             TrainingConfig(**bad)
     with pytest.raises(ValueError, match="unknown"):
@@ -366,8 +366,8 @@ def test_two_process_ddp_trains_in_sync_and_matches_one_process_metrics(tmp_path
     assert math.isfinite(r0["history"][0]["router_loss"]) and math.isfinite(r0["history"][0]["deep_loss"])
     ck = torch.load(tmp_path / "last.ckpt", weights_only=True)
     ranks = ck["apekit"]["ranks"]
-    assert len(ranks) == 2 and not torch.equal(ranks[0]["buffer"]["data"]["min_ade"],
-                                               ranks[1]["buffer"]["data"]["min_ade"])
+    assert len(ranks) == 2 and not torch.equal(ranks[0]["buffer"]["data"]["rank_error"],
+                                               ranks[1]["buffer"]["data"]["rank_error"])
     ddp = json.loads((tmp_path / "ddp_metrics.json").read_text())
     single = validate_ape(load_ape_module(tmp_path / "last.ckpt"), RandomBatchDataset(17, seed=5, stop_below_speed=6.0),
                           batch_size=4)

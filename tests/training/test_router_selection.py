@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from apekit.routing.persistence import load_ape
-from apekit.routing.ranking import candidate_min_ade, ground_truth
+from apekit.routing.ranking import candidate_rank_error, ground_truth
 from apekit.training import TrainingConfig, fit_ape
 from apekit.training.router_selection import RouterSnapshots
 
@@ -23,8 +23,8 @@ torch.set_num_threads(1)
 CFG = dict(seed=0, lr=1e-3, router_lr=3e-3, buffer_capacity=64, router_batch_size=16)
 
 
-def _regret(ape, dataset):
-    """Mean (routed − best) minADE_K over the dataset, computed independently of the module."""
+def _regret(ape, dataset, rank_metric="min_ade"):
+    """Mean (routed − best) ranking error over the dataset, computed independently of the module."""
     from torch.utils.data import DataLoader
 
     from apekit.data.collate import collate
@@ -35,7 +35,7 @@ def _regret(ape, dataset):
         for batch in DataLoader(dataset, batch_size=8, collate_fn=collate):
             out = ape(batch)
             gt, valid = ground_truth(batch)
-            ade = candidate_min_ade(out.candidates, gt.float(), valid)
+            ade = candidate_rank_error(out.candidates, gt.float(), valid, rank_metric)
             ok = valid.any(dim=1)
             rows = torch.arange(ade.shape[0])
             total += float((ade[rows, out.choice] - ade.min(dim=1).values)[ok].sum())
@@ -62,6 +62,17 @@ def test_val_regret_selection_restores_the_best_snapshot_and_saves_it(tmp_path):
     saved = load_ape(tmp_path / "last.ckpt")
     for k, v in saved.router.state_dict().items():
         assert torch.equal(v, snap.state_dict[k])
+
+
+def test_selection_scores_regret_in_the_rank_metric(tmp_path):
+    train = RandomBatchDataset(32, seed=0, stop_below_speed=6.0)
+    val = RandomBatchDataset(16, seed=5, stop_below_speed=6.0)
+    module = fit_ape(tiny_ape(seed=0), train, val, max_epochs=2, batch_size=8, out_dir=tmp_path, logger=False,
+                     config=TrainingConfig(**CFG, rank_metric="min_ade+min_fde"))
+    last = module.history[-1]
+    chosen = last["router_selected_epoch"]
+    assert _regret(module.ape, val, "min_ade+min_fde") == pytest.approx(last[f"router_regret_epoch{chosen}"], abs=1e-5)
+    assert _regret(module.ape, val, "min_ade+min_fde") != pytest.approx(_regret(module.ape, val), abs=1e-5)
 
 
 def test_last_selection_keeps_the_final_router_and_takes_no_snapshots(tmp_path):
