@@ -9,12 +9,19 @@ preset:
 UniTraj anchors on this kind of machine (../shared/specs/unitraj-batch.md): build 10-36
 samples/s, load 130-190 samples/s, 1.5-2.1 MB per sample.
 
-Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1]
+With ``--baseline FILE`` (another version of ``apekit/data/collate.py``, e.g. ``git show
+REV:apekit/data/collate.py > /tmp/collate_old.py``) the load figure is an A/B in one process:
+the baseline's ``assemble_batch`` (A) and this tree's (B) on the same batches, alternating
+A,B / B,A, with the median batch time of each, their ratio, and whether every key of the two
+batches is bit-identical.
+
+Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1] [--baseline FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import shutil
 import tempfile
 import time
@@ -36,13 +43,59 @@ def dir_bytes(p: Path) -> int:
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
 
 
+def load_baseline(path: str):
+    """The module of another ``collate.py`` (it imports apekit as this tree has it)."""
+    spec = importlib.util.spec_from_file_location("_collate_baseline", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"--baseline: cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def same_batch(a, b) -> bool:
+    """Every key of two collated batches holds bit-identical values."""
+    x, y = a["input_dict"], b["input_dict"]
+    if set(x) != set(y):
+        return False
+    for k in x:
+        u, v = x[k], y[k]
+        if isinstance(u, torch.Tensor) or isinstance(u, np.ndarray):
+            u, v = np.asarray(u), np.asarray(v)
+            if u.shape != v.shape or u.dtype != v.dtype or u.tobytes() != v.tobytes():
+                return False
+        elif u != v:
+            return False
+    return True
+
+
+def ab_load(store, order, cfg, batch: int, baseline) -> dict:
+    """Median seconds per batch of the baseline (A) and this tree (B), alternating order."""
+    times = {"A": [], "B": []}
+    identical = True
+    for i, start in enumerate(range(0, len(order) - batch + 1, batch)):
+        ids = order[start:start + batch]
+        out = {}
+        for k in (("A", "B") if i % 2 == 0 else ("B", "A")):
+            fn = baseline.assemble_batch if k == "A" else assemble_batch
+            t0 = time.perf_counter()
+            out[k] = fn(store, ids, cfg)
+            times[k].append(time.perf_counter() - t0)
+        identical &= same_batch(out["A"], out["B"])
+        del out
+    return {"A": float(np.median(times["A"])), "B": float(np.median(times["B"])), "identical": identical,
+            "batches": len(times["A"])}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--stride", type=int, default=1, help="sliding-window stride (1: every step)")
     ap.add_argument("--presets", default="unitraj-mtr,unitraj-wayformer,small")
+    ap.add_argument("--baseline", help="another collate.py to time batch assembly against (A/B, see above)")
     args = ap.parse_args()
+    baseline = load_baseline(args.baseline) if args.baseline else None
     torch.set_num_threads(1)
     sources = [str(Path(args.data) / "scenarionet" / "nuscenes-boston"),
                str(Path(args.data) / "scenarionet" / "nuscenes-singapore")]
@@ -68,12 +121,18 @@ def main() -> None:
                 assemble_batch(cached, order[start : start + args.batch], cfg)
                 done += args.batch
             load_s = time.perf_counter() - t0
+            ab = ab_load(cached, order, cfg, args.batch, baseline) if baseline is not None else None
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         b_rate, l_rate, per = n / build_s, done / load_s, nbytes / n
         print(f"{preset:<18} {n:>7} {b_rate:>9.0f} {b_rate / ANCHOR_BUILD[1]:>6.0f}-{b_rate / ANCHOR_BUILD[0]:.0f}x "
               f"{l_rate:>8.0f} {l_rate / ANCHOR_LOAD[1]:>6.1f}-{l_rate / ANCHOR_LOAD[0]:.1f}x "
               f"{per / 1e3:>10.1f} {ANCHOR_BYTES[0] / per:>6.0f}-{ANCHOR_BYTES[1] / per:.0f}x smaller")
+        if ab is not None:
+            print(f"  A/B batch assembly ({ab['batches']} batches of {args.batch}, alternating): baseline "
+                  f"{1e3 * ab['A']:.1f} ms ({args.batch / ab['A']:.0f} samples/s), this tree {1e3 * ab['B']:.1f} ms "
+                  f"({args.batch / ab['B']:.0f} samples/s): {ab['B'] / ab['A']:.2f}x the baseline's time; "
+                  f"batches bit-identical: {ab['identical']}")
     print("targets: build >= 1000 samples/s per core, load >= 5000 samples/s, <= 300 kB per sample")
 
 

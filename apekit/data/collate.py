@@ -71,15 +71,16 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
             + t_cl[:, None, :])
     win = np.asarray(a["track_states"][flat.reshape(-1)]).reshape(B, N, T + F, WORLD.dim)
-    valid = (win[..., WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
+    state = np.ascontiguousarray(np.moveaxis(win, -1, 0))  # [10, B, N, T+F]: one contiguous plane per column
+    valid = (state[WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
 
     center_world = win[:, 0, T - 1].copy()  # [B, 10] the centre agent at the current step
     cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (WORLD.x, WORLD.y, WORLD.z, WORLD.heading))
     cos, sin = np.cos(ch), np.sin(ch)
-    lx, ly = _rotate(win[..., WORLD.x] - cx, win[..., WORLD.y] - cy, cos, sin)
-    lvx, lvy = _rotate(win[..., WORLD.vx], win[..., WORLD.vy], cos, sin)
-    lz = win[..., WORLD.z] - cz
-    lh = win[..., WORLD.heading] - ch
+    lx, ly = _rotate(state[WORLD.x] - cx, state[WORLD.y] - cy, cos, sin)
+    lvx, lvy = _rotate(state[WORLD.vx], state[WORLD.vy], cos, sin)
+    lz = state[WORLD.z] - cz
+    lh = state[WORLD.heading] - ch
     vmask = valid.astype(np.float32)
 
     # ---- past features [B, N, T, 18 + T]
@@ -129,57 +130,9 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     src = win[:, 0].copy()
     src[~valid[:, 0]] = 0.0
 
-    # ---- map [B, R, P, 29]: runs of the point table → [B, R, P] point indices, one batched
-    # rotation, then three 3-wide writes and a one-hot scatter
-    road = np.asarray(a["sample_road_rows"][ids], dtype=np.int64)
-    road_ok = road >= 0
-    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0)
-    R = road.shape[1]
-    P = cfg.num_points_per_polyline
-    m = _map_arrays(a)
-    point0 = a["scene_point_offset"][scn][:, None]  # [B, 1]
-    count = np.where(road_ok, m["segment_count"][seg], 0)
-    pidx, pmask = segment_point_index(point0 + m["segment_start"][seg], count, P)  # [B, R, P]
-    rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
-    ch0, sh0 = np.cos(center_world[:, WORLD.heading]), np.sin(center_world[:, WORLD.heading])
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
-    origin = center_world[:, None, WORLD.position]
-    pts = np.asarray(m["map_point_xyz"][pidx.reshape(-1)]).reshape(B, R * P, 3)
-    local = np.matmul(pts - origin, rot).reshape(B, R, P, 3)
-    mm = pmask.astype(np.float32)[..., None]
-    local *= mm
-    prev = np.empty_like(local)
-    prev[:, :, 1:] = local[:, :, :-1]
-    if cfg.map_selection == "pieces":
-        # apekit's pieces: the previous point is the real one before a piece, the direction
-        # the unit step from it.
-        prev_idx = np.where(road_ok, point0 + m["segment_prev"][seg], 0)
-        prev[:, :, 0] = np.matmul(np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3) - origin, rot)
-        prev *= mm
-        direction = local - prev
-        dx, dy, dz = direction[..., 0], direction[..., 1], direction[..., 2]
-        norm = np.sqrt(dx * dx + dy * dy + dz * dz)[..., None]
-        direction /= np.where(norm > 1e-6, norm, np.inf)
-    else:
-        # UniTraj: a piece's first point is its own previous point; the direction is the one
-        # along the feature's own polyline, before any cut or thinning.
-        prev[:, :, 0] = local[:, :, 0]
-        prev *= mm
-        dirs = np.asarray(m["map_point_dir"][pidx.reshape(-1)]).reshape(B, R * P, 3)
-        direction = np.matmul(dirs, rot).reshape(B, R, P, 3) * mm
-    if cfg.map_z != "keep":  # UniTraj's masked_attributes z_axis (after the previous points)
-        local[..., 2] = 0.0
-        if cfg.map_z == "zero":
-            prev[..., 2] = 0.0
-    mp = np.zeros((B, R, P, MAP.dim), np.float32)
-    mp[..., MAP.position] = local
-    mp[..., MAP.direction] = direction
-    mp[..., MAP.prev_position] = prev
-    ptype = np.asarray(m["map_point_type"][pidx.reshape(-1)]).astype(np.int64)
-    flat_valid = np.flatnonzero(pmask)
-    mp.reshape(-1, mp.shape[-1])[flat_valid, MAP.type_offset + ptype[flat_valid]] = 1.0
-    # Mean of the (kept) points = the stored world-frame segment centre, rotated.
-    mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    # ---- map [B, R, P, 29]
+    mp, pmask, mcenter = _map_polylines(a, scn, np.asarray(a["sample_road_rows"][ids], dtype=np.int64),
+                                        center_world, cfg)
 
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]
@@ -208,6 +161,77 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
         "trajectory_type": np.asarray(a["sample_trajectory_type"][ids], np.int64),
         "dt_s": np.full(B, cfg.dt_s, np.float32),
     }
+
+
+# the planes of _map_polylines are written as one block: position, direction, previous position
+assert (MAP.position, MAP.direction, MAP.prev_position) == (slice(0, 3), slice(3, 6), slice(6, 9))
+
+
+def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, center_world: np.ndarray,
+                   cfg: BuilderConfig):
+    """``(map_polylines [B, R, P, 29], map_polylines_mask [B, R, P], map_polylines_center [B, R, 3])``
+    of the samples whose scenes are ``scn`` ``[B]`` and road rows ``road`` ``[B, R]`` (−1: none).
+
+    The runs of the point table become ``[B, R, P]`` point indices; the points are gathered and
+    rotated component-major (``[B, 9, R·P]``: position, direction, previous position, each a
+    long contiguous plane, so every elementwise pass runs over long rows), then written into the
+    29-column layout in one strided copy, and the type one-hot set by one flat scatter. The
+    rotation is the same batched ``matmul`` (transposed) as a row-vector rotation by −heading.
+    """
+    B, R = road.shape
+    P = cfg.num_points_per_polyline
+    road_ok = road >= 0
+    seg = np.where(road_ok, a["scene_segment_offset"][scn][:, None] + road, 0)
+    m = _map_arrays(a)
+    point0 = a["scene_point_offset"][scn][:, None]  # [B, 1]
+    count = np.where(road_ok, m["segment_count"][seg], 0)
+    pidx, pmask = segment_point_index(point0 + m["segment_start"][seg], count, P)  # [B, R, P]
+    RP = R * P
+    rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
+    ch0, sh0 = np.cos(center_world[:, WORLD.heading]), np.sin(center_world[:, WORLD.heading])
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
+    rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))  # column-vector form, for [B, 3, RP] planes
+    origin = center_world[:, None, WORLD.position]  # [B, 1, 3]
+    flat = pidx.reshape(-1)
+    planes = np.empty((B, 9, R, P), np.float32)  # position, direction, previous position
+    flat_planes = planes.reshape(B, 9, RP)
+    rel = np.take(m["map_point_xyz"], flat, axis=0).T.reshape(3, B, RP) - origin.transpose(2, 0, 1)
+    np.matmul(rot_t, rel.transpose(1, 0, 2), out=flat_planes[:, 0:3])
+    valid = pmask[:, None].astype(np.float32)  # [B, 1, R, P]
+    local, direction, prev = planes[:, 0:3], planes[:, 3:6], planes[:, 6:9]
+    local *= valid
+    prev[..., 1:] = local[..., :-1]
+    if cfg.map_selection == "pieces":
+        # apekit's pieces: the previous point is the real one before a piece, the direction
+        # the unit step from it.
+        prev_idx = np.where(road_ok, point0 + m["segment_prev"][seg], 0)
+        first = np.matmul(np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3) - origin, rot)
+        prev[..., 0] = first.transpose(0, 2, 1)
+        prev *= valid
+        np.subtract(local, prev, out=direction)
+        dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
+        norm = np.sqrt(dx * dx + dy * dy + dz * dz)[:, None]
+        direction /= np.where(norm > 1e-6, norm, np.inf)
+    else:
+        # UniTraj: a piece's first point is its own previous point; the direction is the one
+        # along the feature's own polyline, before any cut or thinning.
+        prev[..., 0] = local[..., 0]
+        prev *= valid
+        dirs = np.take(m["map_point_dir"], flat, axis=0).T.reshape(3, B, RP).transpose(1, 0, 2)
+        np.matmul(rot_t, dirs, out=flat_planes[:, 3:6])
+        direction *= valid
+    if cfg.map_z != "keep":  # UniTraj's masked_attributes z_axis (after the previous points)
+        local[:, 2] = 0.0
+        if cfg.map_z == "zero":
+            prev[:, 2] = 0.0
+    mp = np.zeros((B, R, P, MAP.dim), np.float32)
+    mp[..., MAP.position.start:MAP.prev_position.stop] = planes.transpose(0, 2, 3, 1)
+    ptype = np.asarray(m["map_point_type"][flat]).astype(np.int64)
+    flat_valid = np.flatnonzero(pmask)
+    mp.reshape(-1)[flat_valid * MAP.dim + MAP.type_offset + ptype[flat_valid]] = 1.0
+    # Mean of the (kept) points = the stored world-frame segment centre, rotated.
+    mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    return mp, pmask, mcenter
 
 
 _SEGMENT_ARRAYS = ("segment_start", "segment_count", "segment_prev", "segment_center")

@@ -1,0 +1,44 @@
+"""benchmarks/bench_data.py's A/B of batch assembly: alternating timings of a baseline
+``collate.py`` and this tree's, with a bit-for-bit comparison of every batch key."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from apekit.data import collate
+from apekit.data.cache_build import build_store
+from apekit.data.config import builder_config
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_data.py"
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_data", _PATH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class _OffByOneUlp:
+    """A baseline whose map features differ from this tree's in one bit of one value."""
+
+    @staticmethod
+    def assemble_batch(store, ids, cfg):
+        out = collate.assemble_batch(store, ids, cfg)
+        mp = out["input_dict"]["map_polylines"].clone()
+        mp.view(-1)[0] = float(np.nextafter(np.float32(mp.view(-1)[0].item()), np.float32(np.inf)))
+        out["input_dict"]["map_polylines"] = mp
+        return out
+
+
+def test_ab_load_times_both_and_compares_every_bit():
+    bench = _bench()
+    cfg = builder_config("small")
+    store = build_store("synthetic:urban?n=4&seed=0", cfg, workers=1, progress=False)
+    order = np.arange(len(store))
+    same = bench.ab_load(store, order, cfg, 8, bench.load_baseline(str(Path(collate.__file__))))
+    assert same["identical"] and same["batches"] == len(store) // 8 and same["A"] > 0 and same["B"] > 0
+    assert not bench.ab_load(store, order, cfg, 8, _OffByOneUlp)["identical"]
