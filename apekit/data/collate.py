@@ -71,16 +71,15 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
             + t_cl[:, None, :])
     win = np.asarray(a["track_states"][flat.reshape(-1)]).reshape(B, N, T + F, WORLD.dim)
-    state = np.ascontiguousarray(np.moveaxis(win, -1, 0))  # [10, B, N, T+F]: one contiguous plane per column
-    valid = (state[WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
+    valid = (win[..., WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
 
     center_world = win[:, 0, T - 1].copy()  # [B, 10] the centre agent at the current step
     cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (WORLD.x, WORLD.y, WORLD.z, WORLD.heading))
     cos, sin = np.cos(ch), np.sin(ch)
-    lx, ly = _rotate(state[WORLD.x] - cx, state[WORLD.y] - cy, cos, sin)
-    lvx, lvy = _rotate(state[WORLD.vx], state[WORLD.vy], cos, sin)
-    lz = state[WORLD.z] - cz
-    lh = state[WORLD.heading] - ch
+    lx, ly = _rotate(win[..., WORLD.x] - cx, win[..., WORLD.y] - cy, cos, sin)
+    lvx, lvy = _rotate(win[..., WORLD.vx], win[..., WORLD.vy], cos, sin)
+    lz = win[..., WORLD.z] - cz
+    lh = win[..., WORLD.heading] - ch
     vmask = valid.astype(np.float32)
 
     # ---- past features [B, N, T, 18 + T]
