@@ -4,7 +4,8 @@ A head on the deep expert's shared scene encoder (``SceneFeatures.center`` ``[B,
 and a candidate encoder over each candidate's K modes (``[F, 2]`` trajectories and their
 probabilities), then 3 dense layers of width ``width`` (256) to a scalar score per candidate.
 Objectives: ``"bradley_terry"`` (:func:`bradley_terry_loss`, logistic sigmoid over pairs
-ranked by minADE_K, ``pair_weighting="uniform"`` or ``"regret"``) or ``"regression"``.
+ranked by the footprints' ranking error, minADE_K by default; ``pair_weighting="uniform"`` or
+``"regret"``) or ``"regression"``.
 Details: ``docs/routing.md`` (The learned router).
 """
 
@@ -167,12 +168,12 @@ class LearnedRouter(Router):
         return self.score_from_embedding(features.center, candidates.trajectories, candidates.probabilities)
 
     def loss(self, center: torch.Tensor, trajectories: torch.Tensor, probabilities: torch.Tensor,
-             min_ade: torch.Tensor) -> torch.Tensor:
+             rank_error: torch.Tensor) -> torch.Tensor:
         """The configured objective on one (replayed) minibatch (module docstring)."""
         scores = self.score_from_embedding(center, trajectories, probabilities)
         if self.config["objective"] == "regression":
-            return regression_loss(scores, min_ade)
-        return bradley_terry_loss(scores, min_ade, self.config["pair_weighting"])
+            return regression_loss(scores, rank_error)
+        return bradley_terry_loss(scores, rank_error, self.config["pair_weighting"])
 
 
 @hookimpl

@@ -87,6 +87,8 @@ KEYS: Dict[str, Key] = {
     "buffer_policy": Key("training", "buffer_policy", "str", False, "reservoir or fifo"),
     "router_selection": Key("training", "router_selection", "str", False,
                             "last, or val_regret (router snapshot with the lowest validation regret)"),
+    "rank_metric": Key("training", "rank_metric", "str", False,
+                       "min_ade, or min_ade+min_fde (the error the router ranks candidates by)"),
     "seed": Key("bench", "seed", "int", True, "seeds the split, the experts' initialisation and training"),
     "max_train_batches": Key("bench", "max_train_batches", "int?", False, "cap on training batches per epoch"),
     # hardware

@@ -138,13 +138,14 @@ class Router(nn.Module, abc.ABC):
         return RoutingDecision(choice=choice, scores=scores, prediction=pred, outside_support=outside_support)
 
     def loss(self, center: torch.Tensor, trajectories: torch.Tensor, probabilities: torch.Tensor,
-             min_ade: torch.Tensor) -> torch.Tensor:
+             rank_error: torch.Tensor) -> torch.Tensor:
         """Training loss of one minibatch of footprints (trainable routers implement it).
 
         Args:
             center: ``[B, D]`` scene embeddings (detached).
             trajectories: ``[B, E, K, F, 2]`` candidates (metres); probabilities ``[B, E, K]``.
-            min_ade: ``[B, E]`` each candidate's minADE_K against the ground truth (metres).
+            rank_error: ``[B, E]`` each candidate's ranking error against the ground truth (metres;
+                minADE_K under the default ``TrainingConfig.rank_metric``).
         """
         raise NotImplementedError(f"router {self.name!r} is not trainable and has no loss")
 
