@@ -14,6 +14,11 @@ Most of what is left is the output itself: a fresh ``[B, K, F, 2]`` float32 tens
 at the default size and the first write to each of its 4 KiB pages is a page fault. Running
 with ``THP_MEM_ALLOC_ENABLE=1`` (PyTorch's CPU allocator then asks for transparent huge pages)
 removes most of that cost where the kernel allows it (``/sys/kernel/mm/transparent_hugepage``).
+So the two are timed twice in one process: first under glibc's default allocation (a fresh
+``mmap`` per large tensor, page faults on every call), then after
+:func:`apekit.data.memory.reuse_freed_memory` — what any process that assembles apekit batches
+runs with (``apekit.data.collate`` applies it; ``APEKIT_NO_MALLOPT=1`` turns it off) — where a
+freed output's pages are reused by the next call.
 
 Usage: python benchmarks/bench_constvel.py [--batch 200000] [--reps 7]
 """
@@ -60,17 +65,33 @@ def main() -> None:
     if not torch.equal(cv.predict(batch).trajectories, plain_constvel(batch, args.future)):
         raise SystemExit("constvel differs from the plain reference")
     fns = {"plain": lambda: plain_constvel(batch, args.future), "constvel": lambda: cv.predict(batch)}
-    times = {name: [] for name in fns}
-    for i in range(args.reps):  # alternating: A, B, B, A, ...
-        for name in (("plain", "constvel") if i % 2 == 0 else ("constvel", "plain")):
-            t0 = time.perf_counter()
+    fresh = None
+    for allocation in ("glibc default (fresh pages per call)", "apekit.data.memory.reuse_freed_memory()"):
+        if fresh is not None:
+            from apekit.data.memory import reuse_freed_memory
+
+            if not reuse_freed_memory():
+                print("reuse_freed_memory is off here (not glibc, or APEKIT_NO_MALLOPT=1): one condition only")
+                break
+        times = {name: [] for name in fns}
+        for name in fns:  # warm-up under this allocation policy
             fns[name]()
-            times[name].append(time.perf_counter() - t0)
-    for name in ("plain", "constvel"):
-        med = statistics.median(times[name])
-        print(f"{name:<10} {med * 1e3:8.1f} ms  {args.batch / med:12,.0f} agents/s")
-    ratio = statistics.median(times["constvel"]) / statistics.median(times["plain"])
-    print(f"{'':<10} constvel / plain = {ratio:.3f} (same run, alternating)")
+        for i in range(args.reps):  # alternating: A, B, B, A, ...
+            for name in (("plain", "constvel") if i % 2 == 0 else ("constvel", "plain")):
+                t0 = time.perf_counter()
+                fns[name]()
+                times[name].append(time.perf_counter() - t0)
+        print(f"allocation: {allocation}")
+        for name in ("plain", "constvel"):
+            med = statistics.median(times[name])
+            print(f"{name:<10} {med * 1e3:8.1f} ms  {args.batch / med:12,.0f} agents/s")
+        ratio = statistics.median(times["constvel"]) / statistics.median(times["plain"])
+        print(f"{'':<10} constvel / plain = {ratio:.3f} (same run, alternating)")
+        if fresh is None:
+            fresh = statistics.median(times["constvel"])
+        else:
+            print(f"{'':<10} constvel with reuse / constvel with fresh pages = "
+                  f"{statistics.median(times['constvel']) / fresh:.3f} (same process)")
     for name in ("constacc", "constturn"):
         expert = apekit.create_expert(name, future_len=args.future)
         expert.predict(batch)
