@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -12,14 +11,11 @@ from apekit.data import collate
 from apekit.data.cache_build import build_store
 from apekit.data.config import builder_config
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_data.py"
+from _scripts import load_script
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_data", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/bench_data.py", "bench_data")
 
 
 class _OffByOneUlp:

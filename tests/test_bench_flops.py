@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_flops.py"
+from _scripts import load_script
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_flops", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/bench_flops.py", "bench_flops")
 
 
 def test_counts_matmuls_and_cpu_sdpa_forward_and_backward():

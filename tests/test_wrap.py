@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -15,14 +14,13 @@ import apekit
 from apekit.testing import random_batch
 from apekit.wrapping import default_feature_fn, unitraj_to_prediction
 
+from _scripts import load_script
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wrap_custom_model.py"
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("wrap_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("examples/wrap_custom_model.py", "wrap_example")
 
 
 def test_example_runs_and_its_apekit_part_is_short():
