@@ -73,6 +73,17 @@ def test_ablations_from_the_same_pass(tiny_result):
     assert all(np.isfinite(r["gain_minADE"]) for r in rows)
     h = horizon_curve(ood_data, router="learned", deep="mtr")
     assert [r["horizon_steps"] for r in h] == list(range(1, 81))
+    # the minADEs the gain comes from: over the whole horizon they are the table's per-sample
+    # minADE_K of the deep expert, the rule expert and the routed choice
+    ok = np.isfinite(ood_data.min_ade).all(axis=1)
+    ade = ood_data.min_ade[ok]
+    routed = ade[np.arange(ade.shape[0]), ood_data.choices["learned"][ok]]
+    last = h[-1]
+    assert last["deep_minADE"] == pytest.approx(ade[:, 0].mean(), rel=1e-5)
+    assert last["rule_minADE"] == pytest.approx(ade[:, -1].mean(), rel=1e-5)
+    assert last["ape_minADE"] == pytest.approx(routed.mean(), rel=1e-5)
+    for r in (h[0], h[39], last):
+        assert r["gain_minADE"] == pytest.approx(100.0 * (1.0 - r["ape_minADE"] / r["deep_minADE"]), abs=1e-6)
     # APE routes per sample: choosing the deep expert everywhere gains exactly 0 at every
     # horizon; the oracle's choice (lowest minADE over the whole horizon) gains >= 0 there.
     import copy
@@ -174,6 +185,10 @@ def test_ablate_with_several_seeds_reports_every_seeds_curve(tiny_result, tmp_pa
     for g, w in zip(got, want):
         assert float(g["gain_minADE"]) == pytest.approx(w["gain_minADE"])
         assert float(g["gain_minADE_std"]) == pytest.approx(w["gain_minADE_std"])
+        assert float(g["ape_minADE"]) == pytest.approx(w["ape_minADE"])  # averaged, not the first seed's
+    assert any(abs(a["ape_minADE"] - b["ape_minADE"]) > 1e-6 for a, b in zip(*curves))
+    assert got[-1]["ape_minADE"] and float(got[-1]["ape_minADE"]) == pytest.approx(
+        (curves[0][-1]["ape_minADE"] + curves[1][-1]["ape_minADE"]) / 2)
 
 
 def test_ape_checkpoint_round_trip_and_viz(tiny_result, tmp_path):

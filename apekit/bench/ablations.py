@@ -6,8 +6,9 @@
   the OOD pool and the rest from the in-distribution pool, without replacement, ``repeats``
   times with a seeded generator; the curve is the mean (and standard deviation) over repeats.
 - :func:`horizon_curve`: Perf Gain vs prediction horizon ``h = 1..F`` steps (Fig. 4, right):
-  both predictions and the ground truth cut to their first ``h`` steps. The router's decisions
-  are the ones made for the full horizon (APE routes once per sample).
+  both predictions and the ground truth cut to their first ``h`` steps, with the three minADEs
+  the gain comes from. The router's decisions are the ones made for the full horizon (APE
+  routes once per sample).
 
 With several seeds (``apekit ablate --seeds``) each seed's curve is computed from its own
 training and :func:`across_seeds` reports, per point, the mean over seeds and their standard
@@ -92,14 +93,18 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
 
 
 def horizon_curve(data: Collected, *, router: str, deep: str, steps: Optional[Sequence[int]] = None) -> List[Dict[str, float]]:
-    """Rows ``{horizon_steps, horizon_s, gain_minADE, gain_minFDE, n}`` for ``h`` in ``steps``
-    (default every step 1..F); ``n`` counts the samples with a valid step among the first ``h``
-    (gains None where there is none, or the deep expert's error is 0)."""
+    """Rows ``{horizon_steps, horizon_s, gain_minADE, gain_minFDE, ape_minADE, deep_minADE,
+    rule_minADE, n}`` for ``h`` in ``steps`` (default every step 1..F): the gains, and the mean
+    minADE_K (m) over the first ``h`` steps of the routed prediction, the deep expert and the
+    rule expert (the last candidate) that they come from. ``n`` counts the samples with a valid
+    step among the first ``h`` (values None where there is none; gains None where the deep
+    expert's error is 0)."""
     routed, deep_traj = _routed_and_deep(data, router, deep)
     F = data.gt.shape[1]
     steps = list(range(1, F + 1)) if steps is None else [int(h) for h in steps]
     r_ade, r_fde = min_ade_fde_at_horizons(routed, data.gt, data.gt_valid, steps)  # [N, H]
     d_ade, d_fde = min_ade_fde_at_horizons(deep_traj, data.gt, data.gt_valid, steps)
+    rule_ade, _ = min_ade_fde_at_horizons(data.trajectories[:, -1], data.gt, data.gt_valid, steps)
     ok = np.isfinite(r_ade) & np.isfinite(d_ade)  # same samples for FDE: a valid step <= h
     n = ok.sum(axis=0)
 
@@ -107,23 +112,29 @@ def horizon_curve(data: Collected, *, router: str, deep: str, steps: Optional[Se
         return np.where(n > 0, np.where(ok, v, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
 
     g_ade, g_fde = _gains(mean(r_ade), mean(d_ade)), _gains(mean(r_fde), mean(d_fde))
+    means = {"ape_minADE": mean(r_ade), "deep_minADE": mean(d_ade), "rule_minADE": mean(rule_ade)}
     as_row = lambda g: float(g) if np.isfinite(g) else None  # noqa: E731
     return [{"horizon_steps": h, "horizon_s": round(h * data.dt_s, 3), "gain_minADE": as_row(g_ade[j]),
-             "gain_minFDE": as_row(g_fde[j]), "n": int(n[j])} for j, h in enumerate(steps)]
+             "gain_minFDE": as_row(g_fde[j]), **{k: as_row(v[j]) for k, v in means.items()}, "n": int(n[j])}
+            for j, h in enumerate(steps)]
+
+
+#: Per-point values :func:`across_seeds` averages (the others are the point's coordinates).
+AVERAGED = ("gain_minADE", "gain_minFDE", "ape_minADE", "deep_minADE", "rule_minADE")
 
 
 def across_seeds(curves: Sequence[List[Dict[str, float]]], x: str) -> List[Dict[str, float]]:
-    """One curve from one per seed (same points, same order): ``gain_*`` the mean over seeds,
-    ``gain_*_std`` their standard deviation (population; 0 for one seed), ``n`` summed,
-    ``seeds`` the count. A single curve is returned as it is."""
+    """One curve from one per seed (same points, same order): each :data:`AVERAGED` value the
+    mean over seeds and ``<value>_std`` their standard deviation (population; 0 for one seed),
+    ``n`` summed, ``seeds`` the count. A single curve is returned as it is."""
     if len(curves) == 1:
         return list(curves[0])
     out = []
     for points in zip(*curves):
         if len({p[x] for p in points}) != 1:
             raise ValueError(f"across_seeds: the curves disagree on {x}: {[p[x] for p in points]}")
-        row = {k: v for k, v in points[0].items() if not k.startswith("gain_") and k != "n"}
-        for y in ("gain_minADE", "gain_minFDE"):
+        row = {k: v for k, v in points[0].items() if k not in AVERAGED and k != "n"}
+        for y in (k for k in AVERAGED if k in points[0]):
             vals = np.array([np.nan if p[y] is None else p[y] for p in points], np.float64)
             ok = np.isfinite(vals)
             row[y] = float(vals[ok].mean()) if ok.any() else None
