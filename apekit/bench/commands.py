@@ -27,7 +27,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
 def add_ablate_command(sub) -> None:
     p = sub.add_parser("ablate", help="the paper's ablations: Perf Gain vs OOD share of the test set, or vs horizon",
                        description="Train as `apekit bench` does (one direction: --train, OOD = first --test; "
-                                   "default synthetic urban → highway), then write the curve as CSV and PNG.")
+                                   "default synthetic urban → highway), then write the curve as CSV and PNG "
+                                   "(horizon: with the routed, deep and rule minADE at each horizon).")
     p.add_argument("kind", choices=("ood-mix", "horizon"))
     _add_run_args(p)
     p.add_argument("--router", help="routers to train: learned, bootstrap or both comma-separated (default both, "
