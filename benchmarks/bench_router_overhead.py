@@ -25,7 +25,8 @@ Configurations (both past 11 / future 80 steps, the paper's 8 s horizon):
 - ``small``: MTR small preset, 32 agents, 128 polylines x 20 points (``builder_config("small")``);
 - ``paper``: MTR paper preset, 64 agents, 768 polylines x 20 points (``builder_config("paper")``).
 
-Router: the learned router with the paper's width 256, on the encoder's centre embedding.
+Router: the learned router with the paper's width 256 (``--router-width`` to try another), on
+the encoder's centre embedding.
 
     python benchmarks/bench_router_overhead.py                      # both configs
     python benchmarks/bench_router_overhead.py --configs small --threads 1
@@ -47,6 +48,10 @@ CONFIGS = {
 PAST, FUTURE = 11, 80
 
 
+#: Width of the learned router's dense layers (``--router-width``; the paper's 256).
+ROUTER_WIDTH = {"width": 256}
+
+
 def build(variant: str, seed: int = 0):
     import apekit
     from apekit.routing.ensemble import APE
@@ -55,7 +60,7 @@ def build(variant: str, seed: int = 0):
     mtr = apekit.create_expert("mtr", variant=variant, future_len=FUTURE, num_input_attr_agent=18 + PAST)
     cv = apekit.create_expert("constvel", future_len=FUTURE)
     router = apekit.create_router("learned", embedding_dim=mtr.embedding_dim, future_len=FUTURE,
-                                  num_modes=mtr.num_modes, num_experts=2)
+                                  num_modes=mtr.num_modes, num_experts=2, width=ROUTER_WIDTH["width"])
     return mtr, APE([mtr, cv], router)
 
 
@@ -188,7 +193,9 @@ def main() -> None:
                     help="torch threads (default 1: on a shared machine more threads mostly measure contention)")
     ap.add_argument("--train-batch", type=int, default=16)
     ap.add_argument("--reps", type=float, default=1.0, help="scale every repetition count")
+    ap.add_argument("--router-width", type=int, default=256, help="the learned router's width (paper: 256)")
     args = ap.parse_args()
+    ROUTER_WIDTH["width"] = args.router_width
     torch.set_num_threads(args.threads)
     # (reps B=1, reps B=64, reps train, warm-up) per configuration
     plan = {"small": (30, 7, 5, 2), "paper": (10, 3, 3, 1)}

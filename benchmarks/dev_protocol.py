@@ -68,6 +68,8 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # minFDE_K (``TrainingConfig.rank_metric``; the paper ranks "by minADE / minFDE").
     "defaults": {},
     "defaults, ranked by (minADE+minFDE)/2": {"training": {"rank_metric": "min_ade+min_fde"}},
+    # a narrower router (the throughput issue's router overhead at batch 1; the paper's is 256)
+    "defaults, router width 64": {"router_config": {"width": 64}},
 }
 
 
