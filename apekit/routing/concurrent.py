@@ -1,10 +1,11 @@
 """Algorithm 1's training step, written once: every trainer (Lightning, ``apekit bench``,
 ``apekit.wrap``) calls these two classes.
 
-- :class:`RouterTrainer`: steps 3-4 for one router — rank the candidates by ``config.rank_metric`` (minADE_K by
-  default) against the ground truth, push them into the footprint buffer, then ``router_updates_per_step`` updates,
-  each on this batch's fresh footprints plus a minibatch replayed from the buffer (features
-  detached: the encoder is frozen for the router update).
+- :class:`RouterTrainer`: steps 3-4 for one router — rank the candidates by
+  ``config.rank_metric`` (minADE_K by default) against the ground truth, push them into the
+  footprint buffer, then ``router_updates_per_step`` updates, each on this batch's fresh
+  footprints plus a minibatch replayed from the buffer (features detached: the encoder is
+  frozen for the router update).
 - :class:`ConcurrentTrainer`: steps 1-2 (every expert's prediction, the deep update with each
   deep expert's own loss) followed by the :class:`RouterTrainer` step.
 - :class:`OptimizerStep`: ``zero_grad`` / ``step`` over an optimiser with optional gradient
