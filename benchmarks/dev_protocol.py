@@ -70,6 +70,7 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     "defaults, ranked by (minADE+minFDE)/2": {"training": {"rank_metric": "min_ade+min_fde"}},
     # a narrower router (the throughput issue's router overhead at batch 1; the paper's is 256)
     "defaults, router width 64": {"router_config": {"width": 64}},
+    "defaults, router width 128": {"router_config": {"width": 128}},
 }
 
 
