@@ -67,19 +67,25 @@ def segment_point_index(start: NDArrayInt, count: NDArrayInt, num_points: int) -
     A segment is the run ``start .. start + count - 1`` of a point table. A run of at most P
     points fills its first ``count`` slots; a longer one is thinned to P points exactly as
     UniTraj's ``segment[np.linspace(0, count - 1, P, dtype=int)]`` (float64 ``k * step``,
-    the last one ``count - 1``, floored). Invalid slots index 0 (a caller's guard).
+    the last one ``count - 1`` when P > 1, floored). Invalid slots index 0 (a caller's guard).
     """
-    start = np.asarray(start, np.int64)[..., None]
-    n = np.asarray(count, np.int64)[..., None]
+    start = np.asarray(start, np.int64)
+    count = np.asarray(count, np.int64)
+    # the offsets depend on the count alone: computed once per distinct count, then gathered
+    counts, which = np.unique(count.reshape(-1), return_inverse=True)
+    n = counts[:, None]  # [U, 1]
     k = np.arange(num_points, dtype=np.int64)
     with np.errstate(invalid="ignore", divide="ignore"):
         step = (n - 1).astype(np.float64) / max(num_points - 1, 1)
         thinned = np.floor(k.astype(np.float64) * step).astype(np.int64)
-    thinned[..., -1] = n[..., 0] - 1
+    if num_points > 1:  # np.linspace's endpoint; with one slot linspace gives the first point
+        thinned[..., -1] = n[..., 0] - 1
     thin = n > num_points
-    off = np.where(thin, thinned, k)
+    off = np.where(thin, thinned, k)  # [U, P]
     valid = k < np.minimum(n, num_points)
-    return np.where(valid, start + off, 0), valid
+    shape = count.shape + (num_points,)
+    off, valid = off[which].reshape(shape), valid[which].reshape(shape)
+    return np.where(valid, start[..., None] + off, 0), valid
 
 
 @dataclass(frozen=True)
