@@ -71,6 +71,8 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # a narrower router (the throughput issue's router overhead at batch 1; the paper's is 256)
     "defaults, router width 64": {"router_config": {"width": 64}},
     "defaults, router width 128": {"router_config": {"width": 128}},
+    "defaults, router width 128, 2 updates/step": {"router_config": {"width": 128},
+                                                   "training": {"router_updates_per_step": 2}},
 }
 
 
