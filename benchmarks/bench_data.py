@@ -60,7 +60,7 @@ def same_batch(a, b) -> bool:
         return False
     for k in x:
         u, v = x[k], y[k]
-        if isinstance(u, torch.Tensor) or isinstance(u, np.ndarray):
+        if isinstance(u, (torch.Tensor, np.ndarray)):
             u, v = np.asarray(u), np.asarray(v)
             if u.shape != v.shape or u.dtype != v.dtype or u.tobytes() != v.tobytes():
                 return False

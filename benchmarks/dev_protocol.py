@@ -171,13 +171,13 @@ def main() -> None:
             wins = sum(x <= 1e-9 for x in regret)
             print(f"  {r}: mean regret vs best single {np.mean(regret):+.3f} m; worst set×seed {worst:+.3f} m; "
                   f"≤ best single on {wins}/{len(regret)} sets")
-        for m in merged:
+        for i, m in enumerate(merged):
             if "endpoints" in m:
                 for metric, rows in m["endpoints"].items():
                     print(f"  in distribution ({m['test']}) {metric}: "
                           + ", ".join(f"{r} {v:.3f}" for r, v in rows.items())
                           + "; per seed " + ", ".join(f"{r} " + "/".join(
-                              f"{ps[merged.index(m)]['endpoints'][metric][r]:.3f}" for ps in per_seed)
+                              f"{ps[i]['endpoints'][metric][r]:.3f}" for ps in per_seed)
                               for r in rows))
     if args.out:
         with open(args.out, "w") as f:
