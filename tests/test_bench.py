@@ -120,6 +120,22 @@ def test_the_set_level_row_is_its_support_row_or_the_rule_everywhere(tiny_result
     assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set"
 
 
+def test_the_set_only_row_is_the_plain_learned_router_or_the_rule_everywhere(tiny_result):
+    """``learned+cons@set-only`` reads ``learned+cons``'s outside-the-support flags but keeps the
+    plain learned router's choices on a set that does not fall back."""
+    cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
+    assert "cons@set-only" in cfg.support
+    for d in tiny_result.directions:
+        for (deep, test), data in d.collected.items():
+            only, learned = data.choices["learned+cons@set-only"], data.choices["learned"]
+            if data.outside_support["learned+cons"].mean() > cfg.set_fallback_share:
+                assert (only == len(data.names) - 1).all()
+            else:
+                assert np.array_equal(only, learned)
+            methods = [r["method"] for r in d.rows if r["test"] == test]
+            assert f"APE ({deep}, learned+cons@set-only)" in methods
+
+
 def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_result):
     import copy
 

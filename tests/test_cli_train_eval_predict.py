@@ -207,20 +207,25 @@ def test_predict_with_the_set_level_router_falls_back_for_the_whole_set_or_not_a
     from apekit.commands.predict import read_predictions
 
     got = {}
-    for router in ("learned+cons", "learned+cons@set"):
+    for router in ("learned+cons", "learned+cons@set", "learned+cons@set-only", None):
         path = tmp_path / f"{router}.parquet"
         rc, out, err = _apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
-                               "--out", path, "--all-candidates", "--router", router, "--no-progress")
+                               "--out", path, "--all-candidates", "--no-progress",
+                               *(("--router", router) if router else ()))
         assert rc == 0, err
         got[router] = (read_predictions(path), out)
     base, (at_set, out) = got["learned+cons"][0], got["learned+cons@set"]
+    plain, (only, only_out) = got[None][0], got["learned+cons@set-only"]
     assert at_set["metadata"]["apekit.router"] == "learned+cons@set" and "outside the support:" in out
+    assert only["metadata"]["apekit.router"] == "learned+cons@set-only"
     share = float(out.split("outside the support: ")[1].split("%")[0]) / 100
+    assert only_out.split("outside the support: ")[1] == out.split("outside the support: ")[1]  # the same flags
     n = len(at_set["expert_index"])
     if share > 0.45 + 0.005:
-        assert (at_set["expert_index"] == 1).all()
+        assert (at_set["expert_index"] == 1).all() and (only["expert_index"] == 1).all()
     elif share < 0.45 - 0.005:
         assert np.array_equal(at_set["expert_index"], base["expert_index"])
+        assert np.array_equal(only["expert_index"], plain["expert_index"])  # the checkpoint's (learned) router
     chosen = at_set["candidate_modes"][np.arange(n), at_set["expert_index"]]
     assert np.array_equal(at_set["modes"], chosen)
 

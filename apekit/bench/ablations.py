@@ -48,15 +48,17 @@ def _routed_and_deep(data: Collected, router: str, deep: str):
 
 def _per_sample(data: Collected, router: str, deep: str) -> np.ndarray:
     """``[n, 4]`` (routed minADE, routed minFDE, deep minADE, deep minFDE) of the samples with
-    a valid ground-truth step; for a set-level router (``<router>@set``) ``[n, 7]``: the
-    per-sample router's two, the deep expert's two, the rule expert's two and the
-    outside-the-support flag (the set-level choice depends on the drawn set)."""
-    base, at_set = split_support(router)
-    routed, deep_traj = _routed_and_deep(data, base if at_set else router, deep)
+    a valid ground-truth step; for a set-level router (``<router>@set`` / ``@set-only``)
+    ``[n, 7]``: the per-sample router's two (``learned+<novelty>``, or ``learned`` for
+    ``@set-only``), the deep expert's two, the rule expert's two and the outside-the-support flag
+    (the set-level choice depends on the drawn set)."""
+    entry = split_support(router)
+    at_set = entry.at_set
+    routed, deep_traj = _routed_and_deep(data, entry.choice_row if at_set else router, deep)
     trajs = (routed, deep_traj) + ((data.trajectories[:, -1],) if at_set else ())
     cols = [f(t, data.gt, data.gt_valid) for t in trajs for f in (min_ade, min_fde)]
     if at_set:
-        cols.append(data.outside_support[base].astype(np.float64))
+        cols.append(data.outside_support[entry.support_row].astype(np.float64))
     m = np.stack(cols, axis=1)
     return m[np.isfinite(m).all(axis=1)]
 
@@ -65,8 +67,8 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
                   shares: Sequence[float] = tuple(np.linspace(0.0, 1.0, 11)), n: Optional[int] = None,
                   repeats: int = 5, seed: int = 0, max_share: float = DEFAULT_MAX_SHARE) -> List[Dict[str, float]]:
     """Rows ``{ood_share, gain_minADE, gain_minFDE, gain_minADE_std, gain_minFDE_std, n}``.
-    A set-level router (``<router>@set``) decides on each drawn test set: all of it to the
-    rule expert when more than ``max_share`` of it is outside the support."""
+    A set-level router (``<router>@set`` / ``@set-only``) decides on each drawn test set: all of
+    it to the rule expert when more than ``max_share`` of it is outside the support."""
     per = {"id": _per_sample(id_data, router, deep), "ood": _per_sample(ood_data, router, deep)}
     size = int(n or min(len(per["id"]), len(per["ood"])))
     if size < 1:

@@ -33,11 +33,12 @@ class BenchConfig:
             each is one ``APE (<deep>, learned+<name>)`` row. An entry ending in ``@set``
             (``cons@set``) is that row with the set-level fallback
             (:mod:`apekit.routing.set_fallback`): a test set more than ``set_fallback_share`` of
-            whose samples are outside the support goes to the rule expert as a whole.
-            ``learned+cons@set`` is the default APE (chosen on the development shifts of
+            whose samples are outside the support goes to the rule expert as a whole; one ending
+            in ``@set-only`` (``cons@set-only``) keeps the plain learned router's choices on the
+            other sets (no per-sample fallback). ``learned+cons@set`` is the default APE (chosen on the development shifts of
             ``benchmarks/dev_protocol.py``; README, "Development protocol").
         support_quantile: their threshold, a quantile of the score on the source's validation split.
-        set_fallback_share: the share of the ``@set`` rows.
+        set_fallback_share: the share of the ``@set`` and ``@set-only`` rows.
         train: training source (any path/spec the data layer reads); None = embedded default.
         test: test sources evaluated zero-shot.
         both_ways: also train on the (first) test source and test on the training source.
@@ -65,7 +66,7 @@ class BenchConfig:
 
     experts: Tuple[str, ...] = ("mtr", "constvel")
     routers: Tuple[str, ...] = ("learned", "bootstrap")
-    support: Tuple[str, ...] = ("knn", "kin", "net", "bs", "cons", "cons@set")
+    support: Tuple[str, ...] = ("knn", "kin", "net", "bs", "cons", "cons@set", "cons@set-only")
     support_quantile: float = 0.95
     set_fallback_share: float = DEFAULT_MAX_SHARE
     train: Optional[str] = None

@@ -30,7 +30,7 @@ from apekit.data.geometry import BatchGeometry
 from apekit.routing.ensemble import APE
 from apekit.routing.mixing import mix_candidates
 from apekit.routing.novelty import needs_bootstrap, support_aware
-from apekit.routing.set_fallback import SET_SUFFIX, set_fallback, split_support
+from apekit.routing.set_fallback import SupportEntry, set_fallback, split_support
 from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
@@ -235,30 +235,25 @@ def evaluate_tests(result: DirectionResult, ape: APE, deep_name: str, rule_names
     """Score ``ape`` and ``routers`` on every set of ``result.test_sets`` (one :func:`collect`
     pass each) and add the table rows and routing diagnostics to ``result``: what ``apekit
     bench`` and ``apekit eval`` print. ``rule_names``: the experts reported beside the deep one."""
-    set_rows = {row: base for row, base in set_fallback_rows(cfg).items() if base in routers}
-    names = []  # row order: each ``@set`` row after the row it falls back from
+    set_rows = {e.row: e for e in set_fallback_rows(cfg) if e.support_row in routers and e.choice_row in routers}
+    names = []  # row order: each set-level row after the support row whose flags it reads
     for r in routers:
         names.append(r)
-        names.extend(s for s, base in set_rows.items() if base == r)
+        names.extend(row for row, e in set_rows.items() if e.support_row == r)
     for name, dataset in result.test_sets.items():
         data = collect(ape, _batches(dataset, batch_size), routers=routers)
-        for row, base in set_rows.items():
-            data.choices[row] = set_fallback(data.choices[base], data.outside_support[base],
+        for row, e in set_rows.items():
+            data.choices[row] = set_fallback(data.choices[e.choice_row], data.outside_support[e.support_row],
                                              rule_index=len(data.names) - 1, max_share=cfg.set_fallback_share)
-            data.scores[row] = data.scores[base]
+            data.scores[row] = data.scores[e.choice_row]
         result.collected[(deep_name, name)] = data
         _add_rows(result, data, deep_name, rule_names, name, result.source, cfg, names, with_rules=with_rules)
 
 
-def set_fallback_rows(cfg: BenchConfig) -> Dict[str, str]:
-    """``{"learned+<spec>@set": "learned+<spec>"}`` for each ``@set`` support entry."""
-    rows = {}
-    for entry in cfg.support:
-        spec, at_set = split_support(entry)
-        if at_set:
-            base = f"learned+{spec}"
-            rows[base + SET_SUFFIX] = base
-    return rows
+def set_fallback_rows(cfg: BenchConfig) -> List[SupportEntry]:
+    """The set-level support entries of ``cfg.support`` (``cons@set``, ``cons@set-only``), parsed:
+    each names its row, the row whose choices it keeps and the row whose flags it reads."""
+    return [e for e in map(split_support, cfg.support) if e.at_set]
 
 
 def build_routers(ape: APE, source: Domain, cfg: BenchConfig, bootstrap) -> Dict[str, Any]:
@@ -270,7 +265,7 @@ def build_routers(ape: APE, source: Domain, cfg: BenchConfig, bootstrap) -> Dict
         routers["bootstrap"] = bootstrap
     if "learned" in cfg.routers:
         routers["learned"] = ape.router
-        for spec in dict.fromkeys(split_support(entry)[0] for entry in cfg.support):  # ``cons@set`` uses ``cons``'s
+        for spec in dict.fromkeys(split_support(entry).spec for entry in cfg.support):  # ``cons@set`` uses ``cons``'s
             guarded = support_aware(ape, spec, train_batches=lambda: _batches(source.train, 256),
                                     val_batches=lambda: _batches(source.val, 256), bootstrap_router=bootstrap,
                                     quantile=cfg.support_quantile)

@@ -50,7 +50,8 @@ def add_predict_command(sub) -> None:
                    help="all samples (default) or the held-out test split apekit train's seed and fractions make")
     p.add_argument("--router", help="router to route with: the checkpoint's (default) or a support-aware "
                                     "learned+<novelty> (calibrated as apekit eval does), or learned+<novelty>@set "
-                                    "(the set-level fallback over the whole --data set)")
+                                    "(the set-level fallback over the whole --data set) or learned+<novelty>@set-only "
+                                    "(the same, over the checkpoint's router's own choices)")
     p.add_argument("--all-candidates", action="store_true", help="also write every expert's modes and probabilities")
     p.set_defaults(func=run_predict_command)
 
@@ -217,15 +218,17 @@ def run_predict_command(args: argparse.Namespace) -> int:
     if args.router and args.router != ape.router.name:
         from apekit.routing.set_fallback import split_support
 
-        name, at_set = split_support(args.router)
-        wanted = name[len("learned+"):] if name.startswith("learned+") else name
-        routers = eval_routers(ape, run, progress=progress, support=[wanted])
+        entry = split_support(args.router)
+        name = entry.support_row if args.router.startswith("learned+") else entry.spec
+        routers = eval_routers(ape, run, progress=progress, support=[entry.spec])
         if name not in routers:
             raise ConfigError(f"--router {args.router!r}: not available for this checkpoint; available: "
                               f"{[r for r in routers if r != 'oracle'] + ['oracle']}")
         router = routers[name]
-        if at_set:
+        if entry.at_set:
             set_share = run.bench().set_fallback_share
+            if not entry.per_sample:
+                router = router.set_level_only()
     rows = predict_rows(ape, router, dataset, batch_size=run.eval_batch_size, all_candidates=args.all_candidates,
                         set_share=set_share)
     builder = run.builder()

@@ -271,11 +271,14 @@ class SupportAwareRouter(Router):
         quantile: :meth:`calibrate` sets each threshold to this quantile of its scores on the
             source's validation split (so about ``1 − quantile`` of in-distribution samples
             fall back per score).
+        per_sample: with False the rule expert is not lifted where a sample is outside: the
+            choices are ``inner``'s and only ``outside_support`` is reported, for the set-level
+            fallback to decide on (``learned+<novelty>@set-only``; :meth:`set_level_only`).
     """
 
     trainable = False
 
-    def __init__(self, inner: Router, novelty, *, quantile: float = 0.95) -> None:
+    def __init__(self, inner: Router, novelty, *, quantile: float = 0.95, per_sample: bool = True) -> None:
         super().__init__()
         if not 0.0 <= float(quantile) <= 1.0:
             raise ValueError(f"quantile must be in [0, 1], got {quantile!r}")
@@ -286,9 +289,17 @@ class SupportAwareRouter(Router):
         self.novelties: List[NoveltyScore] = scores
         self.quantile = float(quantile)
         self.thresholds: Optional[List[float]] = None
+        self.per_sample = bool(per_sample)
         joined = "+".join(n.name for n in scores)
-        self.name = f"{inner.name}+{joined}"
-        self.config = {"quantile": self.quantile, "novelty": joined}
+        self.name = f"{inner.name}+{joined}" + ("" if self.per_sample else "@set-only")
+        self.config = {"quantile": self.quantile, "novelty": joined, "per_sample": self.per_sample}
+
+    def set_level_only(self) -> "SupportAwareRouter":
+        """The same calibrated support (thresholds shared, nothing refitted) with
+        ``per_sample=False``: ``inner``'s choices, with the outside-the-support flags."""
+        other = SupportAwareRouter(self.inner, self.novelties, quantile=self.quantile, per_sample=False)
+        other.thresholds = None if self.thresholds is None else list(self.thresholds)
+        return other
 
     @property
     def novelty(self) -> NoveltyScore:
@@ -327,9 +338,12 @@ class SupportAwareRouter(Router):
     def score_and_novel(self, features: Optional[SceneFeatures], batch: Batch,
                         candidates: Candidates) -> Tuple[torch.Tensor, torch.Tensor]:
         """``([B, E] scores, [B] outside the support)``: the inner router's scores with the rule
-        expert's lifted above every other where the sample is outside."""
+        expert's lifted above every other where the sample is outside (unchanged with
+        ``per_sample=False``)."""
         scores = self.inner.score(features, batch, candidates).clone()
         novel = self.novel(features, batch, candidates).to(scores.device)
+        if not self.per_sample:
+            return scores, novel
         lifted = scores.max(dim=1).values + 1.0
         scores[:, -1] = torch.where(novel, lifted, scores[:, -1])
         return scores, novel

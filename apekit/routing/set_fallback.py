@@ -12,14 +12,21 @@ in-distribution samples are outside (on the development sources' test splits 2.5
 validation split being small); on the development shifts where the router should still decide
 it stayed at or below 34%, on those where the deep model fails everywhere at or above 56%.
 
+Two set-level forms of a support entry (``apekit bench --support``):
+
+- ``cons@set``: on a set at most ``max_share`` outside, the support-aware router's per-sample
+  choices (the rule expert outside the support, the learned router inside);
+- ``cons@set-only``: on such a set the learned router's own choices for every sample — the
+  support score only decides, per set, whether the learned router is trusted at all.
+
 :func:`set_fallback` applies the rule to one set (what ``apekit bench`` and ``apekit eval``
-report as ``learned+<novelty>@set``); :class:`SupportShareMonitor` is its streaming form for a
-deployment that sees its domain batch by batch.
+report as ``learned+<novelty>@set`` / ``@set-only``); :class:`SupportShareMonitor` is its
+streaming form for a deployment that sees its domain batch by batch.
 """
 
 from __future__ import annotations
 
-from typing import Tuple, Union
+from typing import NamedTuple, Union
 
 import numpy as np
 import torch
@@ -31,14 +38,60 @@ ArrayLike = Union[np.ndarray, torch.Tensor]
 DEFAULT_MAX_SHARE = 0.45
 
 
-#: Suffix of a support entry (``apekit bench --support``) with the set-level fallback.
+#: Suffix of a support entry (``apekit bench --support``) with the set-level fallback over the
+#: per-sample support-aware choices.
 SET_SUFFIX = "@set"
 
+#: Suffix of a support entry with the set-level fallback over the learned router's own choices
+#: (no per-sample fallback).
+SET_ONLY_SUFFIX = "@set-only"
 
-def split_support(entry: str) -> Tuple[str, bool]:
-    """``(novelty spec, set-level)`` of a support entry: ``"cons@set"`` → ``("cons", True)``."""
+
+class SupportEntry(NamedTuple):
+    """A parsed support entry: ``"cons@set-only"`` → ``SupportEntry("cons", True, False)``.
+
+    Attributes:
+        spec: the novelty families (``"cons"``, ``"knn+cons"``).
+        at_set: the set-level fallback applies (``@set`` or ``@set-only``).
+        per_sample: inside a set that does not fall back, samples outside the support go to the
+            rule expert (False only for ``@set-only``).
+    """
+
+    spec: str
+    at_set: bool
+    per_sample: bool
+
+    @property
+    def support_row(self) -> str:
+        """The per-sample support-aware router whose outside-the-support flags the entry reads
+        (``learned+<spec>``)."""
+        return f"learned+{self.spec}"
+
+    @property
+    def choice_row(self) -> str:
+        """The router whose per-sample choices the entry keeps where its set does not fall back:
+        ``learned+<spec>``, or ``learned`` for ``@set-only``."""
+        return self.support_row if self.per_sample else "learned"
+
+    @property
+    def row(self) -> str:
+        """The entry's own row name (``learned+cons@set-only``)."""
+        suffix = "" if not self.at_set else (SET_SUFFIX if self.per_sample else SET_ONLY_SUFFIX)
+        return self.support_row + suffix
+
+
+def split_support(entry: str) -> SupportEntry:
+    """The parts of a support entry: ``"cons@set"`` → ``("cons", True, True)``, ``"cons@set-only"``
+    → ``("cons", True, False)``, ``"knn+cons"`` → ``("knn+cons", False, True)``. A row name
+    (``"learned+cons@set"``) parses the same way, without its ``learned+``."""
     entry = str(entry)
-    return (entry[: -len(SET_SUFFIX)], True) if entry.endswith(SET_SUFFIX) else (entry, False)
+    if entry.startswith("learned+"):
+        entry = entry[len("learned+"):]
+    if entry.endswith(SET_ONLY_SUFFIX):
+        return SupportEntry(entry[: -len(SET_ONLY_SUFFIX)], True, False)
+    if entry.endswith(SET_SUFFIX):
+        return SupportEntry(entry[: -len(SET_SUFFIX)], True, True)
+    return SupportEntry(entry, False, True)
 
 
 def _check_share(max_share: float) -> float:

@@ -29,8 +29,14 @@ def test_a_set_falls_back_only_above_the_share():
 
 
 def test_support_entries_name_their_set_level_form():
-    assert split_support("cons@set") == ("cons", True)
-    assert split_support("knn+cons") == ("knn+cons", False)
+    assert split_support("cons@set") == ("cons", True, True)
+    assert split_support("knn+cons") == ("knn+cons", False, True)
+    only = split_support("cons@set-only")
+    assert only == ("cons", True, False)
+    assert (only.row, only.choice_row, only.support_row) == ("learned+cons@set-only", "learned", "learned+cons")
+    at_set = split_support("learned+cons@set")  # a row name parses as its entry
+    assert (at_set.row, at_set.choice_row, at_set.support_row) == ("learned+cons@set",) + ("learned+cons",) * 2
+    assert split_support("knn").row == "learned+knn"
     from apekit.routing.novelty import needs_bootstrap
 
     assert needs_bootstrap(["bs@set"]) and not needs_bootstrap(["cons@set"])

@@ -407,7 +407,7 @@ def test_calibrated_threshold_is_the_quantile_and_a_score_at_it_stays_inside():
     router = SupportAwareRouter(PreferDeep(), Value(), quantile=0.75)
     router.calibrate(lambda b: SceneFeatures(center=b), [torch.arange(0.0, 5.0)[:, None], torch.arange(5.0, 9.0)[:, None]])
     assert router.threshold == pytest.approx(6.0) and router.thresholds == [pytest.approx(6.0)]
-    assert router.novelty.name == "v" and router.config == {"quantile": 0.75, "novelty": "v"}
+    assert router.novelty.name == "v" and router.config == {"quantile": 0.75, "novelty": "v", "per_sample": True}
     feats = SceneFeatures(center=torch.tensor([[5.9], [6.0], [6.1]]))
     assert router.novel(feats, None).tolist() == [False, False, True]  # above, not at, the threshold
     scores = router.score(feats, None, _cands(3))
@@ -495,6 +495,34 @@ def test_support_router_keeps_every_inner_score_inside_and_lifts_only_the_rule_o
     scores = router.score(SceneFeatures(center=torch.tensor([[-1.0], [1.0]])), None, cands)
     assert torch.equal(scores[0], torch.tensor([3.0, 1.0, 2.0]))  # inside: the inner router's scores
     assert torch.equal(scores[1], torch.tensor([0.5, 4.0, 5.0]))  # outside: the rule lifted above the best
+
+
+def test_the_set_level_only_router_keeps_the_inner_choices_and_reports_the_same_flags():
+    class Value:
+        name = "v"
+
+        def score(self, features, batch):
+            return features.center[:, 0]
+
+    class Fixed(Router):
+        name = "fixed"
+
+        def score(self, features, batch, candidates):
+            return torch.tensor([[3.0, 1.0, 2.0], [0.5, 4.0, -1.0]])
+
+    per_sample = SupportAwareRouter(Fixed(), Value(), quantile=1.0)
+    with pytest.raises(RuntimeError, match="calibrate"):
+        per_sample.set_level_only().select(SceneFeatures(center=torch.zeros(2, 1)), None, None)
+    per_sample.thresholds = [0.0]
+    only = per_sample.set_level_only()
+    assert only.name == "fixed+v@set-only" and not only.per_sample and only.thresholds == [0.0]
+    assert only.thresholds is not per_sample.thresholds  # a copy: recalibrating one leaves the other
+    cands = Candidates(torch.zeros(2, 3, 1, 4, 2), torch.ones(2, 3, 1), ("mtr", "wayformer", "constvel"))
+    features = SceneFeatures(center=torch.tensor([[-1.0], [1.0]]))
+    a, b = per_sample.select(features, None, cands), only.select(features, None, cands)
+    assert a.choice.tolist() == [0, 2] and b.choice.tolist() == [0, 1]  # the inner router's argmax
+    assert torch.equal(b.scores, torch.tensor([[3.0, 1.0, 2.0], [0.5, 4.0, -1.0]]))
+    assert torch.equal(a.outside_support, b.outside_support) and b.outside_support.tolist() == [False, True]
 
 
 def test_mean_acceleration_is_the_mean_speed_change_over_dt():
