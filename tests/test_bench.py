@@ -96,7 +96,7 @@ def test_ablations_from_the_same_pass(tiny_result):
 
 
 def test_the_set_level_row_is_its_support_row_or_the_rule_everywhere(tiny_result):
-    """``learned+cons@set`` (the default APE) takes ``learned+cons``'s choices on a set at most
+    """``learned+cons@set`` takes ``learned+cons``'s choices on a set at most
     ``set_fallback_share`` of which is outside the support, the rule expert everywhere on the
     others; its table row is scored from those choices."""
     cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
@@ -115,14 +115,11 @@ def test_the_set_level_row_is_its_support_row_or_the_rule_everywhere(tiny_result
 
             again = _metrics_row("x", test, d.source, *data.routed("learned+cons@set"), data, cfg)
             assert row["minADE"] == pytest.approx(again["minADE"]) and row["router"] == "learned+cons@set"
-    from apekit.bench.commands import default_router
-
-    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set"
 
 
 def test_the_set_only_row_is_the_plain_learned_router_or_the_rule_everywhere(tiny_result):
-    """``learned+cons@set-only`` reads ``learned+cons``'s outside-the-support flags but keeps the
-    plain learned router's choices on a set that does not fall back."""
+    """``learned+cons@set-only`` (the default APE) reads ``learned+cons``'s outside-the-support
+    flags but keeps the plain learned router's choices on a set that does not fall back."""
     cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
     assert "cons@set-only" in cfg.support
     for d in tiny_result.directions:
@@ -134,6 +131,9 @@ def test_the_set_only_row_is_the_plain_learned_router_or_the_rule_everywhere(tin
                 assert np.array_equal(only, learned)
             methods = [r["method"] for r in d.rows if r["test"] == test]
             assert f"APE ({deep}, learned+cons@set-only)" in methods
+    from apekit.bench.commands import default_router
+
+    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set-only"
 
 
 def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_result):
@@ -153,6 +153,11 @@ def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_
     never = ood_mix_curve(*pools, router="learned+cons@set", deep="mtr", repeats=2, max_share=1.0)
     base = ood_mix_curve(*pools, router="learned+cons", deep="mtr", repeats=2)
     assert [r["gain_minADE"] for r in never] == pytest.approx([r["gain_minADE"] for r in base], nan_ok=True)
+    only = ood_mix_curve(*pools, router="learned+cons@set-only", deep="mtr", repeats=2, max_share=0.5)
+    assert [r["gain_minADE"] for r in only] == pytest.approx([r["gain_minADE"] for r in everywhere])
+    only_never = ood_mix_curve(*pools, router="learned+cons@set-only", deep="mtr", repeats=2, max_share=1.0)
+    plain = ood_mix_curve(*pools, router="learned", deep="mtr", repeats=2)
+    assert [r["gain_minADE"] for r in only_never] == pytest.approx([r["gain_minADE"] for r in plain], nan_ok=True)
 
 
 def test_across_seeds_is_the_mean_and_spread_of_each_point():

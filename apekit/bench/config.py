@@ -35,7 +35,8 @@ class BenchConfig:
             (:mod:`apekit.routing.set_fallback`): a test set more than ``set_fallback_share`` of
             whose samples are outside the support goes to the rule expert as a whole; one ending
             in ``@set-only`` (``cons@set-only``) keeps the plain learned router's choices on the
-            other sets (no per-sample fallback). ``learned+cons@set`` is the default APE (chosen on the development shifts of
+            other sets (no per-sample fallback). ``learned+cons@set-only`` is the default APE
+            (chosen on the development shifts of
             ``benchmarks/dev_protocol.py``; README, "Development protocol").
         support_quantile: their threshold, a quantile of the score on the source's validation split.
         set_fallback_share: the share of the ``@set`` and ``@set-only`` rows.

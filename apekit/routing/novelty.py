@@ -360,7 +360,8 @@ class SupportAwareRouter(Router):
 def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootstrap_router=None,
                   quantile: float = 0.95) -> SupportAwareRouter:
     """The calibrated support-aware router over ``ape.router`` (the default APE of ``apekit
-    bench`` is ``support_aware(ape, "cons", ...)``).
+    bench`` reads the outside-the-support flags of ``support_aware(ape, "cons", ...)`` and falls
+    back per set: :mod:`apekit.routing.set_fallback`).
 
     Args:
         ape: a trained :class:`~apekit.routing.ensemble.APE` (its primary deep expert encodes).

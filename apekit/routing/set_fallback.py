@@ -17,7 +17,8 @@ Two set-level forms of a support entry (``apekit bench --support``):
 - ``cons@set``: on a set at most ``max_share`` outside, the support-aware router's per-sample
   choices (the rule expert outside the support, the learned router inside);
 - ``cons@set-only``: on such a set the learned router's own choices for every sample — the
-  support score only decides, per set, whether the learned router is trusted at all.
+  support score only decides, per set, whether the learned router is trusted at all. The
+  default APE (README, "Development protocol", item 10).
 
 :func:`set_fallback` applies the rule to one set (what ``apekit bench`` and ``apekit eval``
 report as ``learned+<novelty>@set`` / ``@set-only``); :class:`SupportShareMonitor` is its
