@@ -476,20 +476,26 @@ def test_net_turn_rate_yaw_rate_and_a_single_valid_step_on_known_histories():
     assert torch.allclose(net_velocity(batch)[1], torch.zeros(2)) and net[1, 0] == 0.0
 
 
+class _FirstColumn:
+    """A novelty score: the first embedding column."""
+
+    name = "v"
+
+    def score(self, features, batch):
+        return features.center[:, 0]
+
+
+class _FixedScores(Router):
+    """Two samples' fixed scores over three candidates."""
+
+    name = "fixed"
+
+    def score(self, features, batch, candidates):
+        return torch.tensor([[3.0, 1.0, 2.0], [0.5, 4.0, -1.0]])
+
+
 def test_support_router_keeps_every_inner_score_inside_and_lifts_only_the_rule_outside():
-    class Value:
-        name = "v"
-
-        def score(self, features, batch):
-            return features.center[:, 0]
-
-    class Fixed(Router):
-        name = "fixed"
-
-        def score(self, features, batch, candidates):
-            return torch.tensor([[3.0, 1.0, 2.0], [0.5, 4.0, -1.0]])
-
-    router = SupportAwareRouter(Fixed(), Value(), quantile=1.0)
+    router = SupportAwareRouter(_FixedScores(), _FirstColumn(), quantile=1.0)
     router.thresholds = [0.0]
     cands = Candidates(torch.zeros(2, 3, 1, 4, 2), torch.ones(2, 3, 1), ("mtr", "wayformer", "constvel"))
     scores = router.score(SceneFeatures(center=torch.tensor([[-1.0], [1.0]])), None, cands)
@@ -498,19 +504,7 @@ def test_support_router_keeps_every_inner_score_inside_and_lifts_only_the_rule_o
 
 
 def test_the_set_level_only_router_keeps_the_inner_choices_and_reports_the_same_flags():
-    class Value:
-        name = "v"
-
-        def score(self, features, batch):
-            return features.center[:, 0]
-
-    class Fixed(Router):
-        name = "fixed"
-
-        def score(self, features, batch, candidates):
-            return torch.tensor([[3.0, 1.0, 2.0], [0.5, 4.0, -1.0]])
-
-    per_sample = SupportAwareRouter(Fixed(), Value(), quantile=1.0)
+    per_sample = SupportAwareRouter(_FixedScores(), _FirstColumn(), quantile=1.0)
     with pytest.raises(RuntimeError, match="calibrate"):
         per_sample.set_level_only().select(SceneFeatures(center=torch.zeros(2, 1)), None, None)
     per_sample.thresholds = [0.0]
