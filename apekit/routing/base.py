@@ -55,36 +55,38 @@ class Candidates:
         return Candidates(self.trajectories[idx], self.probabilities[idx], self.names)
 
 
-def _pad_modes(p: Prediction, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    traj, probs = p.trajectories, p.probabilities
-    if traj.shape[1] == k:
-        return traj, probs
-    if traj.shape[1] > k:
-        raise ValueError(f"{p.expert}: {traj.shape[1]} modes, more than the padding target {k}")
-    extra = k - traj.shape[1]
-    traj = torch.cat([traj, traj[:, -1:].expand(-1, extra, -1, -1)], dim=1)
-    probs = torch.cat([probs, probs.new_zeros(probs.shape[0], extra)], dim=1)
-    return traj, probs
-
-
 def stack_candidates(predictions: Sequence[Prediction], num_modes: Optional[int] = None) -> Candidates:
-    """Stack E predictions (same B and F) into :class:`Candidates`, padding modes to a common K;
-    the dtype is the widest of the experts' (at least float32)."""
+    """Stack E predictions (same B, F and device) into :class:`Candidates`, padding modes to a
+    common K by repeating an expert's last mode with probability 0; the dtype is the widest of
+    the experts' (at least float32). Written into one preallocated ``[B, E, K, F, 2]`` tensor
+    (and ``[B, E, K]``): no padded copies or stacks, which at batch 1 are a visible share of
+    routing's cost."""
     if len(predictions) < 2:
         raise ValueError("routing needs at least 2 candidate predictions")
     F = {p.future_len for p in predictions}
     if len(F) != 1:
         raise ValueError(f"candidates disagree on the horizon: {[(p.expert, p.future_len) for p in predictions]}")
     k = num_modes or max(p.num_modes for p in predictions)
-    padded = [_pad_modes(p, k) for p in predictions]
+    first = predictions[0].trajectories
+    B, tail, device = first.shape[0], tuple(first.shape[2:]), first.device
     dtype = torch.float32  # at least float32; float64 when any expert predicts in float64
     for p in predictions:
         dtype = torch.promote_types(dtype, p.trajectories.dtype)
-    return Candidates(
-        trajectories=torch.stack([t.to(dtype) for t, _ in padded], dim=1),
-        probabilities=torch.stack([q.to(dtype) for _, q in padded], dim=1),
-        names=tuple(p.expert for p in predictions),
-    )
+        t = p.trajectories
+        if t.shape[0] != B or tuple(t.shape[2:]) != tail or t.device != device:
+            raise ValueError(f"{p.expert}: trajectories {tuple(t.shape)} on {t.device}, the first candidate's "
+                             f"are {tuple(first.shape)} on {device}: candidates must share B, F and the device")
+        if p.num_modes > k:
+            raise ValueError(f"{p.expert}: {p.num_modes} modes, more than the padding target {k}")
+    trajectories = torch.empty((B, len(predictions), k) + tail, dtype=dtype, device=device)
+    probabilities = torch.zeros((B, len(predictions), k), dtype=dtype, device=device)
+    for e, p in enumerate(predictions):
+        n = p.num_modes
+        trajectories[:, e, :n] = p.trajectories
+        if n < k:
+            trajectories[:, e, n:] = p.trajectories[:, -1:]
+        probabilities[:, e, :n] = p.probabilities
+    return Candidates(trajectories, probabilities, tuple(p.expert for p in predictions))
 
 
 @dataclass

@@ -91,3 +91,27 @@ def test_share_routed_is_the_fraction_of_samples_per_expert():
 
 def test_share_routed_of_an_empty_batch_is_zero_for_every_expert():
     assert _output([]).share_routed() == {"a": 0.0, "b": 0.0}
+
+
+def test_stacked_candidates_pad_with_the_last_mode_at_probability_zero_in_the_widest_dtype():
+    g = torch.Generator().manual_seed(0)
+    deep = Prediction(torch.randn(3, 6, F, 2, generator=g), torch.softmax(torch.randn(3, 6, generator=g), -1),
+                      expert="deep")
+    rule = Prediction(torch.randn(3, 1, F, 2, generator=g, dtype=torch.float64), torch.ones(3, 1, dtype=torch.float64),
+                      expert="rule")
+    c = stack_candidates([deep, rule])
+    assert c.names == ("deep", "rule") and c.trajectories.dtype == torch.float64
+    assert c.trajectories.shape == (3, 2, 6, F, 2) and c.probabilities.shape == (3, 2, 6)
+    # the rule written out: the expert's own modes, then its last mode repeated with probability 0
+    assert torch.equal(c.trajectories[:, 0], deep.trajectories.double())
+    assert torch.equal(c.trajectories[:, 1], rule.trajectories.expand(-1, 6, -1, -1))
+    assert torch.equal(c.probabilities[:, 0], deep.probabilities.double())
+    assert torch.equal(c.probabilities[:, 1], torch.tensor([[1.0, 0, 0, 0, 0, 0]] * 3, dtype=torch.float64))
+    assert stack_candidates([deep, rule], num_modes=8).trajectories.shape == (3, 2, 8, F, 2)
+    with pytest.raises(ValueError, match="padding target"):
+        stack_candidates([deep, rule], num_modes=4)
+    short = Prediction(torch.zeros(2, 1, F, 2), torch.ones(2, 1), expert="short")
+    with pytest.raises(ValueError, match="short.*share B"):
+        stack_candidates([deep, short])
+    with pytest.raises(ValueError, match="horizon"):
+        stack_candidates([deep, Prediction(torch.zeros(3, 1, F + 1, 2), torch.ones(3, 1), expert="long")])
