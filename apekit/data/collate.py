@@ -194,7 +194,10 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
     flat = pidx.reshape(-1)
     planes = np.empty((B, 9, R, P), np.float32)  # position, direction, previous position
     flat_planes = planes.reshape(B, 9, RP)
-    rel = np.take(m["map_point_xyz"], flat, axis=0).T.reshape(3, B, RP) - origin.transpose(2, 0, 1)
+    # gathered point-major, made component-major by one contiguous transpose, then shifted in
+    # place (a broadcast subtract that reads the transposed view directly costs ~2x)
+    rel = np.ascontiguousarray(np.take(m["map_point_xyz"], flat, axis=0).T).reshape(3, B, RP)
+    rel -= origin.transpose(2, 0, 1)
     np.matmul(rot_t, rel.transpose(1, 0, 2), out=flat_planes[:, 0:3])
     valid = pmask[:, None].astype(np.float32)  # [B, 1, R, P]
     local, direction, prev = planes[:, 0:3], planes[:, 3:6], planes[:, 6:9]
