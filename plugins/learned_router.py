@@ -150,7 +150,9 @@ class LearnedRouter(Router):
         # the MLPs run on 2-D views (rows are independent): one addmm per Linear, no reshapes
         modes = _run(self.mode_enc, mode_in.view(B * E * K, mode_in.shape[-1]))
         modes = modes.view(B, E, K, modes.shape[-1])  # [B, E, K, W]
-        pooled_max = modes.amax(dim=2)  # the values of max(dim=2), without the indices
+        # max(dim=2), not amax: their values agree, but amax's backward splits the gradient
+        # among tied modes (a rule expert's padded copies), which changes training's numbers
+        pooled_max = modes.max(dim=2).values
         pooled_avg = (modes * probabilities[..., None]).sum(dim=2)
         scene = _run(self.scene_proj, center.detach())[:, None].expand(B, E, -1)
         parts = [scene, pooled_max, pooled_avg]
