@@ -96,7 +96,7 @@ def test_ablations_from_the_same_pass(tiny_result):
 
 
 def test_the_set_level_row_is_its_support_row_or_the_rule_everywhere(tiny_result):
-    """``learned+cons@set`` takes ``learned+cons``'s choices on a set at most
+    """``learned+cons@set`` (the default APE) takes ``learned+cons``'s choices on a set at most
     ``set_fallback_share`` of which is outside the support, the rule expert everywhere on the
     others; its table row is scored from those choices."""
     cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
@@ -118,7 +118,7 @@ def test_the_set_level_row_is_its_support_row_or_the_rule_everywhere(tiny_result
 
 
 def test_the_set_only_row_is_the_plain_learned_router_or_the_rule_everywhere(tiny_result):
-    """``learned+cons@set-only`` (the default APE) reads ``learned+cons``'s outside-the-support
+    """``learned+cons@set-only`` reads ``learned+cons``'s outside-the-support
     flags but keeps the plain learned router's choices on a set that does not fall back."""
     cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
     assert "cons@set-only" in cfg.support
@@ -133,7 +133,7 @@ def test_the_set_only_row_is_the_plain_learned_router_or_the_rule_everywhere(tin
             assert f"APE ({deep}, learned+cons@set-only)" in methods
     from apekit.bench.commands import default_router
 
-    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set-only"
+    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set"
 
 
 def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_result):

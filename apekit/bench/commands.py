@@ -32,7 +32,7 @@ def add_ablate_command(sub) -> None:
     p.add_argument("kind", choices=("ood-mix", "horizon"))
     _add_run_args(p)
     p.add_argument("--router", help="routers to train: learned, bootstrap or both comma-separated (default both, "
-                                    "or the --config file's); the curve is the default APE's (learned+cons@set-only)")
+                                    "or the --config file's); the curve is the default APE's (learned+cons@set)")
     p.set_defaults(func=run_ablate_command, both_ways=False)
 
 
@@ -120,7 +120,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 #: The default APE's router, in order of preference (``benchmarks/dev_protocol.py`` chose it).
-DEFAULT_ROUTERS = ("learned+cons@set-only", "learned+cons@set", "learned+cons", "learned+bs", "learned")
+DEFAULT_ROUTERS = ("learned+cons@set", "learned+cons@set-only", "learned+cons", "learned+bs", "learned")
 
 
 def default_router(data) -> str:

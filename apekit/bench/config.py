@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
 from apekit.routing.config import TrainingConfig
+from apekit.routing.novelty import DEFAULT_SUPPORT_QUANTILE
 from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
 
 @dataclass
@@ -35,8 +36,8 @@ class BenchConfig:
             (:mod:`apekit.routing.set_fallback`): a test set more than ``set_fallback_share`` of
             whose samples are outside the support goes to the rule expert as a whole; one ending
             in ``@set-only`` (``cons@set-only``) keeps the plain learned router's choices on the
-            other sets (no per-sample fallback). ``learned+cons@set-only`` is the default APE
-            (chosen on the development shifts of
+            other sets (no per-sample fallback). ``learned+cons@set`` (with ``support_quantile``
+            0.99) is the default APE (chosen on the development shifts of
             ``benchmarks/dev_protocol.py``; README, "Development protocol").
         support_quantile: their threshold, a quantile of the score on the source's validation split.
         set_fallback_share: the share of the ``@set`` and ``@set-only`` rows.
@@ -68,7 +69,7 @@ class BenchConfig:
     experts: Tuple[str, ...] = ("mtr", "constvel")
     routers: Tuple[str, ...] = ("learned", "bootstrap")
     support: Tuple[str, ...] = ("knn", "kin", "net", "bs", "cons", "cons@set", "cons@set-only")
-    support_quantile: float = 0.95
+    support_quantile: float = DEFAULT_SUPPORT_QUANTILE
     set_fallback_share: float = DEFAULT_MAX_SHARE
     train: Optional[str] = None
     test: Tuple[str, ...] = ()

@@ -33,6 +33,11 @@ from apekit.routing.base import Candidates, Router, RoutingDecision
 from apekit.typing import Batch
 
 
+#: The calibration quantile of every support threshold (README, "Development protocol", item 11:
+#: 0.99 with the set-level fallback, chosen on the development shifts; 0.95 before it).
+DEFAULT_SUPPORT_QUANTILE = 0.99
+
+
 class NoveltyScore(abc.ABC):
     """``score(features, batch, candidates=None) -> [B]``, higher = further outside the training
     data. ``candidates`` (the stacked predictions routing already made, when there are) lets a
@@ -278,7 +283,8 @@ class SupportAwareRouter(Router):
 
     trainable = False
 
-    def __init__(self, inner: Router, novelty, *, quantile: float = 0.95, per_sample: bool = True) -> None:
+    def __init__(self, inner: Router, novelty, *, quantile: float = DEFAULT_SUPPORT_QUANTILE,
+                 per_sample: bool = True) -> None:
         super().__init__()
         if not 0.0 <= float(quantile) <= 1.0:
             raise ValueError(f"quantile must be in [0, 1], got {quantile!r}")
@@ -358,7 +364,7 @@ class SupportAwareRouter(Router):
 
 
 def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootstrap_router=None,
-                  quantile: float = 0.95) -> SupportAwareRouter:
+                  quantile: float = DEFAULT_SUPPORT_QUANTILE) -> SupportAwareRouter:
     """The calibrated support-aware router over ``ape.router`` (the default APE of ``apekit
     bench`` reads the outside-the-support flags of ``support_aware(ape, "cons", ...)`` and falls
     back per set: :mod:`apekit.routing.set_fallback`).

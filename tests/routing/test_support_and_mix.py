@@ -585,10 +585,14 @@ def test_support_aware_calibrates_on_batch_lists_or_factories_and_needs_a_deep_e
     train = [random_batch(12, past_len=11, future_len=8, seed=s) for s in (1, 2)]
     val = [random_batch(12, past_len=11, future_len=8, seed=s) for s in (3, 4)]
     ape = APE([_stand_in_deep(8), apekit.create_expert("constvel", future_len=8)], PreferDeep())
-    from_lists = support_aware(ape, "knn+kin", train_batches=train, val_batches=val)
-    from_factories = support_aware(ape, "knn+kin", train_batches=lambda: iter(train), val_batches=lambda: iter(val))
+    from_lists = support_aware(ape, "knn+kin", train_batches=train, val_batches=val, quantile=0.95)
+    from_factories = support_aware(ape, "knn+kin", train_batches=lambda: iter(train), val_batches=lambda: iter(val),
+                                   quantile=0.95)
     assert from_lists.thresholds == from_factories.thresholds
-    assert from_lists.thresholds[0] > 0.0 == from_lists.thresholds[1]  # kNN distances; kin in range
+    assert from_lists.thresholds[0] > 0.0 == from_lists.thresholds[1]  # kNN distances; kin in range at 0.95
+    from apekit.routing.novelty import DEFAULT_SUPPORT_QUANTILE
+
+    assert support_aware(ape, "kin", train_batches=train, val_batches=val).quantile == DEFAULT_SUPPORT_QUANTILE == 0.99
     assert from_lists.threshold == from_lists.thresholds[0]  # the first score's
     rules = APE([apekit.create_expert("constvel", future_len=8), apekit.create_expert("constacc", future_len=8)],
                 PreferDeep())
