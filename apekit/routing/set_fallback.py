@@ -8,8 +8,8 @@ where the deep model is wrong everywhere, the samples it scores as inside the su
 the ones where the deep model is right; they are the ones where its error is unremarkable
 (README, "Development protocol", item 7). The share of samples outside the support tells the
 two kinds of shift apart: calibrated at the source's validation quantile q, about 1 − q of
-in-distribution samples are outside (on the development sources' test splits 2.5–27%, the
-validation split being small); on the development shifts where the router should still decide
+in-distribution samples are outside (at q = 0.95, where the share was chosen: on the
+development sources' test splits 2.5–27%, the validation split being small); on the development shifts where the router should still decide
 it stayed at or below 34%, on those where the deep model fails everywhere at or above 56%.
 
 Two set-level forms of a support entry (``apekit bench --support``):
@@ -17,8 +17,10 @@ Two set-level forms of a support entry (``apekit bench --support``):
 - ``cons@set``: on a set at most ``max_share`` outside, the support-aware router's per-sample
   choices (the rule expert outside the support, the learned router inside);
 - ``cons@set-only``: on such a set the learned router's own choices for every sample — the
-  support score only decides, per set, whether the learned router is trusted at all. The
-  default APE (README, "Development protocol", item 10).
+  support score only decides, per set, whether the learned router is trusted at all.
+
+The default APE is ``cons@set`` calibrated at q = 0.99 (README, "Development protocol", items
+10–11).
 
 :func:`set_fallback` applies the rule to one set (what ``apekit bench`` and ``apekit eval``
 report as ``learned+<novelty>@set`` / ``@set-only``); :class:`SupportShareMonitor` is its
