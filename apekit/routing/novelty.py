@@ -30,6 +30,7 @@ import torch
 
 from apekit.interfaces import SceneFeatures
 from apekit.routing.base import Candidates, Router, RoutingDecision
+from apekit.routing.set_fallback import SET_ONLY_SUFFIX
 from apekit.typing import Batch
 
 
@@ -297,7 +298,7 @@ class SupportAwareRouter(Router):
         self.thresholds: Optional[List[float]] = None
         self.per_sample = bool(per_sample)
         joined = "+".join(n.name for n in scores)
-        self.name = f"{inner.name}+{joined}" + ("" if self.per_sample else "@set-only")
+        self.name = f"{inner.name}+{joined}" + ("" if self.per_sample else SET_ONLY_SUFFIX)
         self.config = {"quantile": self.quantile, "novelty": joined, "per_sample": self.per_sample}
 
     def set_level_only(self) -> "SupportAwareRouter":
