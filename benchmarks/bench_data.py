@@ -15,7 +15,12 @@ the baseline's ``assemble_batch`` (A) and this tree's (B) on the same batches, a
 A,B / B,A, with the median batch time of each, their ratio, and whether every key of the two
 batches is bit-identical.
 
-Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1] [--baseline FILE]
+With ``--map-encodings`` each preset is also assembled with ``map_encoding="type_index"``
+(:mod:`apekit.data.map_encoding`) against the default ``"onehot"`` on the same batches,
+alternating, with the time of expanding it back (``with_dense_map``, what a model pays) and a
+bit-identity check of the expanded batch.
+
+Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1] [--baseline FILE] [--map-encodings]
 """
 
 from __future__ import annotations
@@ -87,6 +92,35 @@ def ab_load(store, order, cfg, batch: int, baseline) -> dict:
             "batches": len(times["A"])}
 
 
+def ab_encoding(store, order, cfg, batch: int) -> dict:
+    """The ``onehot`` map encoding (A) against ``type_index`` (B) on the same batches,
+    alternating; B's batches expanded by :func:`~apekit.data.map_encoding.with_dense_map` (timed
+    apart: where a model pays it) and compared with A's, key by key."""
+    from apekit.data.map_encoding import with_dense_map
+
+    compact = cfg.replace(map_encoding="type_index")
+    times = {"A": [], "B": [], "expand": []}
+    nbytes = {}
+    identical = True
+    for i, start in enumerate(range(0, len(order) - batch + 1, batch)):
+        ids = order[start:start + batch]
+        out = {}
+        for k in (("A", "B") if i % 2 == 0 else ("B", "A")):
+            t0 = time.perf_counter()
+            out[k] = assemble_batch(store, ids, cfg if k == "A" else compact)
+            times[k].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        dense = with_dense_map(out["B"])
+        times["expand"].append(time.perf_counter() - t0)
+        identical &= same_batch(out["A"], dense)
+        for k in ("A", "B"):
+            nbytes[k] = sum(v.numel() * v.element_size() for v in out[k]["input_dict"].values()
+                            if isinstance(v, torch.Tensor))
+        del out, dense
+    return {**{k: float(np.median(v)) for k, v in times.items()}, "identical": identical,
+            "batches": len(times["A"]), "bytes": nbytes}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -94,6 +128,8 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=1, help="sliding-window stride (1: every step)")
     ap.add_argument("--presets", default="unitraj-mtr,unitraj-wayformer,small")
     ap.add_argument("--baseline", help="another collate.py to time batch assembly against (A/B, see above)")
+    ap.add_argument("--map-encodings", action="store_true",
+                    help="also time BuilderConfig.map_encoding='type_index' against 'onehot' (A/B, see ab_encoding)")
     args = ap.parse_args()
     baseline = load_baseline(args.baseline) if args.baseline else None
     torch.set_num_threads(1)
@@ -122,6 +158,7 @@ def main() -> None:
                 done += args.batch
             load_s = time.perf_counter() - t0
             ab = ab_load(cached, order, cfg, args.batch, baseline) if baseline is not None else None
+            enc = ab_encoding(cached, order, cfg, args.batch) if args.map_encodings else None
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         b_rate, l_rate, per = n / build_s, done / load_s, nbytes / n
@@ -133,6 +170,13 @@ def main() -> None:
                   f"{1e3 * ab['A']:.1f} ms ({args.batch / ab['A']:.0f} samples/s), this tree {1e3 * ab['B']:.1f} ms "
                   f"({args.batch / ab['B']:.0f} samples/s): {ab['B'] / ab['A']:.2f}x the baseline's time; "
                   f"batches bit-identical: {ab['identical']}")
+        if enc is not None:
+            print(f"  map_encoding A/B ({enc['batches']} batches of {args.batch}, alternating): onehot "
+                  f"{1e3 * enc['A']:.1f} ms ({args.batch / enc['A']:.0f} samples/s, {enc['bytes']['A'] / 1e6:.1f} MB), "
+                  f"type_index {1e3 * enc['B']:.1f} ms ({args.batch / enc['B']:.0f} samples/s, "
+                  f"{enc['bytes']['B'] / 1e6:.1f} MB): {enc['B'] / enc['A']:.2f}x the time; with_dense_map "
+                  f"{1e3 * enc['expand']:.1f} ms (torch, where the model expands it); expanded batches "
+                  f"bit-identical to onehot: {enc['identical']}")
     print("targets: build >= 1000 samples/s per core, load >= 5000 samples/s, <= 300 kB per sample")
 
 

@@ -38,3 +38,14 @@ def test_ab_load_times_both_and_compares_every_bit():
     same = bench.ab_load(store, order, cfg, 8, bench.load_baseline(str(Path(collate.__file__))))
     assert same["identical"] and same["batches"] == len(store) // 8 and same["A"] > 0 and same["B"] > 0
     assert not bench.ab_load(store, order, cfg, 8, _OffByOneUlp)["identical"]
+
+
+def test_ab_encoding_times_both_encodings_and_checks_the_expansion():
+    bench = _bench()
+    cfg = builder_config("small")
+    store = build_store("synthetic:urban?n=4&seed=0", cfg, workers=1, progress=False)
+    out = bench.ab_encoding(store, np.arange(len(store)), cfg, 8)
+    assert out["identical"] and out["batches"] == len(store) // 8
+    assert out["A"] > 0 and out["B"] > 0 and out["expand"] > 0
+    # the compact batch is smaller: the 20 one-hot columns are gone from every map point
+    assert out["bytes"]["B"] < out["bytes"]["A"]

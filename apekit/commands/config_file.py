@@ -59,6 +59,8 @@ KEYS: Dict[str, Key] = {
     "num_points_each_polyline": Key("builder", "num_points_per_polyline", "int", True, "points per map polyline"),
     "map_range": Key("builder", "map_range_m", "float", True, "map range around the centre agent (m)"),
     "object_type": Key("builder", "object_types", "strs", True, "centre-agent types where a source designates none"),
+    "map_encoding": Key("builder", "map_encoding", "str", True,
+                        "map polylines in the batch: onehot (UniTraj's 29 columns) or type_index (9 + int8 codes)"),
     "val_fraction": Key("bench", "val_fraction", "float", False, "validation share of train_data_path's scenarios"),
     "test_fraction": Key("bench", "test_fraction", "float", False, "held-out test share of its scenarios"),
     "build_workers": Key("bench", "workers", "int?", False, "processes building the sample cache (null: all cores)"),

@@ -23,6 +23,7 @@ import torch
 
 from apekit.data.config import BuilderConfig
 from apekit.data.geometry import BATCH_SPEC, BatchGeometry
+from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY, is_compact
 from apekit.errors import InvalidValueError
 
 __all__ = ["BATCH_SPEC", "validate_batch", "check_batch_finite", "batch_checks_enabled", "CHECK_BATCHES_ENV"]
@@ -68,17 +69,27 @@ def check_batch_finite(input_dict: Mapping[str, Any]) -> None:
 
 def validate_batch(batch: dict, cfg: Union[BuilderConfig, BatchGeometry]) -> None:
     """Check every key, dtype and shape against :data:`BATCH_SPEC` (shapes from the geometry of
-    ``cfg``, a :class:`BuilderConfig` or a :class:`BatchGeometry`), and that no float is
+    ``cfg``, a :class:`BuilderConfig` or a :class:`BatchGeometry`; a ``type_index`` map, one
+    holding ``map_polylines_type``, as :mod:`apekit.data.map_encoding` says), and that no float is
     NaN/inf. ``center_objects_type`` may also be a numpy int64 array (:data:`NUMPY_OK`). Raises
     :class:`~apekit.errors.InvalidValueError` naming the key."""
     d = batch["input_dict"]
     B = int(batch["batch_size"])
     geometry = BatchGeometry.coerce(cfg)
-    for key, (dtype, _) in BATCH_SPEC.items():
+    spec = dict(BATCH_SPEC)
+    compact = is_compact(d)
+    if compact:  # BuilderConfig.map_encoding == "type_index"
+        spec[MAP_TYPE_KEY] = (torch.int8, None)
+    for key, (dtype, _) in spec.items():
         if key not in d:
             raise InvalidValueError(f"batch lacks key {key!r}", field=key)
         v = d[key]
-        want = geometry.shape(key, B)
+        if key == MAP_TYPE_KEY:
+            want = geometry.shape("map_polylines_mask", B)
+        elif key == "map_polylines" and compact:
+            want = geometry.shape("map_polylines_mask", B) + (COMPACT_MAP_DIM,)
+        else:
+            want = geometry.shape(key, B)
         if dtype == "list":
             if not isinstance(v, list) or len(v) != B:
                 raise InvalidValueError(f"{key} must be a list of {B} strings", field=key)

@@ -166,14 +166,21 @@ def _item_fingerprint(item: str) -> list:
     return [item]
 
 
+#: :class:`BuilderConfig` fields that change only how batches are assembled, not the cached
+#: samples: configs differing only in them share one cache.
+BATCH_TIME_FIELDS = ("map_encoding",)
+
+
 def cache_key(path: Union[str, Sequence[str]], cfg: BuilderConfig, on_error: str = "raise") -> str:
-    """Hash of (format version, builder config, source items with sizes and mtimes)."""
+    """Hash of (format version, builder config without :data:`BATCH_TIME_FIELDS`, source items
+    with sizes and mtimes)."""
     paths = [path] if isinstance(path, (str, os.PathLike)) else list(path)
     items = []
     for p in paths:
         src = resolve_source(str(p))
         items.append([src.name, [_item_fingerprint(i) for i in src.list_items(str(p))]])
-    blob = json.dumps([FORMAT_VERSION, cfg.to_dict(), items, on_error], sort_keys=True)
+    built = {k: v for k, v in cfg.to_dict().items() if k not in BATCH_TIME_FIELDS}
+    blob = json.dumps([FORMAT_VERSION, built, items, on_error], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 

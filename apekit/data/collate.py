@@ -15,6 +15,10 @@ The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (l
 - ``dt_s`` ``[B]`` float32 is an apekit addition: the step length of the sample.
 - ``center_objects_type`` is a numpy int64 array, as in UniTraj's batches, when
   ``BuilderConfig.center_objects_type_numpy`` (the ``unitraj-*`` presets), else a torch tensor.
+- With ``BuilderConfig.map_encoding = "type_index"`` (opt-in) ``map_polylines`` is ``[B, R, P, 9]``
+  and ``map_polylines_type`` ``[B, R, P]`` int8 holds each point's type code
+  (:mod:`apekit.data.map_encoding`; :func:`~apekit.data.map_encoding.with_dense_map` gives the
+  29-column layout back, bit-identical).
 
 Map polylines: each segment is a run of the scene's map-point table (:func:`segment_point_index`
 thins a run longer than P as UniTraj does). ``map_selection="pieces"`` takes the previous point
@@ -40,6 +44,7 @@ import torch
 from apekit.data.batch import batch_checks_enabled, check_batch_finite
 from apekit.data.config import BuilderConfig
 from apekit.data.layout import FUTURE, MAP, WORLD, agent_columns
+from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY
 from apekit.data.memory import reuse_freed_memory
 from apekit.data.preprocess import segment_point_index
 from apekit.data.schema import ObjectType
@@ -130,8 +135,8 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     src[~valid[:, 0]] = 0.0
 
     # ---- map [B, R, P, 29]
-    mp, pmask, mcenter = _map_polylines(a, scn, np.asarray(a["sample_road_rows"][ids], dtype=np.int64),
-                                        center_world, cfg)
+    mp, pmask, mcenter, mtype = _map_polylines(a, scn, np.asarray(a["sample_road_rows"][ids], dtype=np.int64),
+                                               center_world, cfg)
 
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]
@@ -154,6 +159,7 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
         "map_polylines": mp,
         "map_polylines_mask": pmask,
         "map_polylines_center": mcenter.astype(np.float32),
+        **({} if mtype is None else {MAP_TYPE_KEY: mtype}),
         "scenario_id": [store.scenario_ids[s] for s in scn.tolist()],
         "dataset_name": [store.dataset_names[s] for s in scn.tolist()],
         "kalman_difficulty": np.asarray(a["sample_kalman_difficulty"][ids], np.float32),
@@ -168,8 +174,10 @@ assert (MAP.position, MAP.direction, MAP.prev_position) == (slice(0, 3), slice(3
 
 def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, center_world: np.ndarray,
                    cfg: BuilderConfig):
-    """``(map_polylines [B, R, P, 29], map_polylines_mask [B, R, P], map_polylines_center [B, R, 3])``
-    of the samples whose scenes are ``scn`` ``[B]`` and road rows ``road`` ``[B, R]`` (−1: none).
+    """``(map_polylines [B, R, P, 29], map_polylines_mask [B, R, P], map_polylines_center [B, R, 3],
+    None)`` of the samples whose scenes are ``scn`` ``[B]`` and road rows ``road`` ``[B, R]`` (−1:
+    none); with ``cfg.map_encoding == "type_index"`` ``map_polylines`` is ``[B, R, P, 9]`` and the
+    last item the ``[B, R, P]`` int8 type codes (−1: no point), :mod:`apekit.data.map_encoding`.
 
     The runs of the point table become ``[B, R, P]`` point indices; the points are gathered and
     rotated component-major (``[B, 9, R·P]``: position, direction, previous position, each a
@@ -226,14 +234,19 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
         local[:, 2] = 0.0
         if cfg.map_z == "zero":
             prev[:, 2] = 0.0
+    # Mean of the (kept) points = the stored world-frame segment centre, rotated.
+    mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    if cfg.map_encoding == "type_index":  # every element written: no zero-fill, no one-hot
+        mp = np.empty((B, R, P, COMPACT_MAP_DIM), np.float32)
+        mp[...] = planes.transpose(0, 2, 3, 1)
+        codes = np.take(m["map_point_type"], flat).reshape(B, R, P)
+        return mp, pmask, mcenter, np.where(pmask, codes, -1).astype(np.int8)
     mp = np.zeros((B, R, P, MAP.dim), np.float32)
     mp[..., MAP.position.start:MAP.prev_position.stop] = planes.transpose(0, 2, 3, 1)
     ptype = np.asarray(m["map_point_type"][flat]).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
     mp.reshape(-1)[flat_valid * MAP.dim + MAP.type_offset + ptype[flat_valid]] = 1.0
-    # Mean of the (kept) points = the stored world-frame segment centre, rotated.
-    mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
-    return mp, pmask, mcenter
+    return mp, pmask, mcenter, None
 
 
 _SEGMENT_ARRAYS = ("segment_start", "segment_count", "segment_prev", "segment_center")

@@ -30,8 +30,12 @@ from typing import Any, Dict, Tuple
 from apekit.data.schema import ObjectType
 
 
+#: The values of ``BuilderConfig.map_encoding`` (:mod:`apekit.data.map_encoding`).
+MAP_ENCODINGS: Tuple[str, ...] = ("onehot", "type_index")
+
 #: Allowed values of the string fields of :class:`BuilderConfig`.
 _CHOICES: Dict[str, Tuple[str, ...]] = {
+    "map_encoding": MAP_ENCODINGS,
     "map_selection": ("pieces", "unitraj_box", "unitraj_split"),
     "map_z": ("keep", "zero", "unitraj"),
     "kalman_difficulty": ("apekit", "unitraj"),
@@ -87,6 +91,11 @@ class BuilderConfig:
             history, :func:`apekit.data.difficulty.kalman_difficulty`) or ``"unitraj"``
             (UniTraj's ``estimate_kalman_filter`` over the trailing valid history,
             :func:`apekit.data.difficulty.kalman_difficulty_unitraj`).
+        map_encoding: ``"onehot"`` (UniTraj's ``map_polylines`` ``[B, R, P, 29]``) or
+            ``"type_index"`` (``map_polylines`` ``[B, R, P, 9]`` and ``map_polylines_type``
+            ``[B, R, P]`` int8: a third of the bytes, faster to assemble; the built-in experts
+            read either, :func:`apekit.data.map_encoding.with_dense_map` turns it into the
+            one-hot layout). A batch-time choice: both share one cache.
         trajectory_type_rules: ``"current"`` or ``"legacy"`` (Waymo's thresholds on the track's
             heading, :mod:`apekit.data.trajectory_type`) or ``"unitraj"`` (the legacy thresholds
             on the heading of the last future step's displacement, as UniTraj's
@@ -115,6 +124,7 @@ class BuilderConfig:
     center_objects_type_numpy: bool = False
     kalman_difficulty: str = "apekit"
     trajectory_type_rules: str = "current"
+    map_encoding: str = "onehot"
 
     def __post_init__(self) -> None:
         for name in ("past_len", "future_len", "max_num_agents", "max_num_roads",

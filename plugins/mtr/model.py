@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from apekit.data.layout import DEFAULT_DT_S
+from apekit.data.map_encoding import dense_input_dict
 from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
@@ -354,6 +355,7 @@ class MTRExpert(DeepExpert):
         for key in self._REQUIRED:
             if key not in d:
                 raise MissingFieldError("MTR needs this batch key", field=f"input_dict.{key}")
+        d = dense_input_dict(d)  # a type_index map in the 29-column layout (apekit.data.map_encoding)
         obj, roads = d["obj_trajs"], d["map_polylines"]
         if obj.dim() != 4 or obj.shape[-1] != self.config["num_input_attr_agent"]:
             raise InvalidValueError(

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from apekit.data.geometry import BatchGeometry, apply_geometry
+from apekit.data.map_encoding import with_dense_map
 from apekit.data.layout import (
     AGENT_STATIC_DIM,
     FUTURE,
@@ -336,6 +337,7 @@ class WayformerExpert(DeepExpert):
     # ------------------------------------------------------------------ expert API
     def encode(self, batch: Batch) -> SceneFeatures:
         """Scene encoder → ``SceneFeatures`` (``center`` ``[B, D]`` = mean of the latents)."""
+        batch = with_dense_map(batch)  # a type_index map in the 29-column layout (apekit.data.map_encoding)
         self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"))
         agents, agent_mask, center = self._agent_tokens(batch)
         for block in self.factorized:

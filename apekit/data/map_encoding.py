@@ -1,0 +1,90 @@
+"""Two encodings of the map polylines in a batch (``BuilderConfig.map_encoding``).
+
+- ``"onehot"`` (default, UniTraj's layout): ``map_polylines`` ``[B, R, P, 29]`` float32, the
+  feature type as a 20-column one-hot (columns 9:29, :data:`apekit.data.layout.MAP`).
+- ``"type_index"`` (opt-in, for throughput): ``map_polylines`` ``[B, R, P, 9]`` float32 (position,
+  direction, previous position: the first 9 columns of the one-hot layout, the same values) and
+  ``map_polylines_type`` ``[B, R, P]`` int8, the :class:`~apekit.data.schema.MapFeatureType` code
+  of each point, −1 where ``map_polylines_mask`` is false. 69% of the one-hot layout's bytes are
+  the one-hot; the compact batch is a third of the size and is assembled without writing it.
+
+:func:`with_dense_map` turns a ``type_index`` batch into the one-hot layout (bit-identical to the
+batch the ``onehot`` encoding assembles; a ``onehot`` batch is returned as it is). The built-in
+experts call it on their input, so either encoding trains and predicts the same numbers; a
+model of one's own that reads ``map_polylines`` calls it first (on the device, where the
+one-hot costs least).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping
+
+import torch
+
+from apekit.data.config import MAP_ENCODINGS
+from apekit.data.layout import MAP
+from apekit.data.schema import NUM_MAP_FEATURE_TYPES
+from apekit.errors import InvalidValueError
+
+#: Key of the per-point type codes in a ``type_index`` batch.
+MAP_TYPE_KEY = "map_polylines_type"
+
+#: Columns of ``map_polylines`` in a ``type_index`` batch: position, direction, previous position.
+COMPACT_MAP_DIM = MAP.prev_position.stop
+
+
+def is_compact(input_dict: Mapping[str, Any]) -> bool:
+    """The batch's map is ``type_index``-encoded (it holds :data:`MAP_TYPE_KEY`)."""
+    return MAP_TYPE_KEY in input_dict
+
+
+def expand_map_polylines(compact: torch.Tensor, types: torch.Tensor) -> torch.Tensor:
+    """The one-hot layout ``[..., 29]`` of ``compact`` ``[..., 9]`` and ``types`` ``[...]``
+    (int, −1 for no point): the 9 columns copied, 1.0 in column ``9 + code`` of every point
+    with a code, zeros elsewhere.
+
+    Raises:
+        InvalidValueError: shapes that do not match, or a code outside −1 … 19 (names
+            ``map_polylines`` / ``map_polylines_type``).
+    """
+    if compact.shape[-1:] != (COMPACT_MAP_DIM,) or tuple(types.shape) != tuple(compact.shape[:-1]):
+        raise InvalidValueError(
+            f"a type_index map needs map_polylines [..., {COMPACT_MAP_DIM}] and {MAP_TYPE_KEY} of its leading "
+            f"shape, got {list(compact.shape)} and {list(types.shape)}", field=MAP_TYPE_KEY)
+    codes = types.to(device=compact.device, dtype=torch.long)
+    if codes.numel():
+        lo, hi = (int(v) for v in torch.aminmax(codes))
+        if lo < -1 or hi >= NUM_MAP_FEATURE_TYPES:
+            raise InvalidValueError(
+                f"{MAP_TYPE_KEY} holds codes in [{lo}, {hi}]; valid are -1 (no point) and 0..{NUM_MAP_FEATURE_TYPES - 1}",
+                field=MAP_TYPE_KEY)
+    dense = compact.new_zeros(tuple(compact.shape[:-1]) + (MAP.dim,))
+    dense[..., :COMPACT_MAP_DIM] = compact
+    has_type = codes >= 0
+    # a point without a code writes 0.0 over the (zero) first type column: one scatter, no compaction
+    column = (codes.clamp(min=0) + MAP.type_offset).unsqueeze(-1)
+    dense.scatter_(-1, column, has_type.unsqueeze(-1).to(dense.dtype))
+    return dense
+
+
+def dense_input_dict(input_dict: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``input_dict`` itself for a one-hot map; for a ``type_index`` one, a shallow copy with
+    ``map_polylines`` ``[B, R, P, 29]`` and without :data:`MAP_TYPE_KEY`."""
+    if not is_compact(input_dict):
+        return input_dict
+    out: Dict[str, Any] = {k: v for k, v in input_dict.items() if k != MAP_TYPE_KEY}
+    if "map_polylines" not in input_dict:
+        raise InvalidValueError(f"batch has {MAP_TYPE_KEY} but no map_polylines", field="map_polylines")
+    out["map_polylines"] = expand_map_polylines(input_dict["map_polylines"], input_dict[MAP_TYPE_KEY])
+    return out
+
+
+def with_dense_map(batch: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A collated batch (``{"batch_size", "input_dict"}``) or its ``input_dict`` with the map in
+    the one-hot layout (:func:`dense_input_dict`); returned as it is when it already is."""
+    if isinstance(batch, Mapping) and "input_dict" in batch:
+        d = batch["input_dict"]
+        if not isinstance(d, Mapping) or not is_compact(d):
+            return batch
+        return {**batch, "input_dict": dense_input_dict(d)}
+    return dense_input_dict(batch)
