@@ -75,7 +75,8 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     rows_cl = np.where(agent_ok, rows, 0)
     flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
             + t_cl[:, None, :])
-    win = np.asarray(a["track_states"][flat.reshape(-1)]).reshape(B, N, T + F, WORLD.dim)
+    # np.take, not fancy indexing: the same rows, faster on the (memory-mapped) table
+    win = np.take(a["track_states"], flat.reshape(-1), axis=0).reshape(B, N, T + F, WORLD.dim)
     valid = (win[..., WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
 
     center_world = win[:, 0, T - 1].copy()  # [B, 10] the centre agent at the current step

@@ -20,10 +20,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from apekit.data.geometry import BatchGeometry, apply_geometry
-from apekit.data.map_encoding import with_dense_map
+from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY, expand_map_polylines, is_compact
 from apekit.data.layout import (
     AGENT_STATIC_DIM,
     FUTURE,
+    MAP,
     agent_columns_of,
     agent_feature_dim,
     centre_state,
@@ -270,15 +271,22 @@ class WayformerExpert(DeepExpert):
         return BatchGeometry.coerce(self.config.get("geometry"))
 
     # ------------------------------------------------------------------ inputs
-    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor) -> None:
+    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor, *, compact: bool = False) -> None:
+        """Shapes against the config; ``compact``: a ``type_index`` map (9 columns, expanded to
+        the model's 29)."""
         cfg = self.config
         if trajs.dim() != 4 or trajs.shape[-1] != agent_feature_dim(trajs.shape[2]):
             raise InvalidValueError(
                 f"expected [B, N, T, 18+T], got {tuple(trajs.shape)}", field="obj_trajs"
             )
-        if roads.dim() != 4 or roads.shape[-1] != cfg["num_map_feature"]:
+        if compact and cfg["num_map_feature"] != MAP.dim:
             raise InvalidValueError(
-                f"expected [B, R, P, num_map_feature={cfg['num_map_feature']}], got "
+                f"a type_index map expands to {MAP.dim} columns; the model was built with "
+                f"num_map_feature={cfg['num_map_feature']}", field="map_polylines")
+        width = COMPACT_MAP_DIM if compact else cfg["num_map_feature"]
+        if roads.dim() != 4 or roads.shape[-1] != width:
+            raise InvalidValueError(
+                f"expected [B, R, P, {width}] ({'type_index map' if compact else 'num_map_feature'}), got "
                 f"{tuple(roads.shape)}",
                 field="map_polylines",
             )
@@ -330,6 +338,11 @@ class WayformerExpert(DeepExpert):
         # a float buffer (no index broadcast to [B, L, C], no int64 one-hot and its conversion)
         rows = (index + torch.arange(b, device=index.device)[:, None] * (r * p)).reshape(-1)
         pts = roads.reshape(b * r * p, c).index_select(0, rows)
+        if is_compact(batch["input_dict"]):
+            # a type_index map: the 29 columns built for the real points only (the same values
+            # as gathering them from the one-hot layout)
+            codes = _field(batch, MAP_TYPE_KEY).to(device=ref.device).reshape(b * r * p).index_select(0, rows)
+            pts = expand_map_polylines(pts, codes)
         point_onehot = pts.new_zeros(b * length, self.config["max_points_per_lane"])
         point_onehot.scatter_(1, (index % p).reshape(-1, 1), 1.0)
         return torch.cat([pts, point_onehot], dim=1).view(b, length, -1), valid
@@ -337,8 +350,8 @@ class WayformerExpert(DeepExpert):
     # ------------------------------------------------------------------ expert API
     def encode(self, batch: Batch) -> SceneFeatures:
         """Scene encoder → ``SceneFeatures`` (``center`` ``[B, D]`` = mean of the latents)."""
-        batch = with_dense_map(batch)  # a type_index map in the 29-column layout (apekit.data.map_encoding)
-        self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"))
+        self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"),
+                          compact=is_compact(batch["input_dict"]))
         agents, agent_mask, center = self._agent_tokens(batch)
         for block in self.factorized:
             agents = block(agents, agent_mask)
