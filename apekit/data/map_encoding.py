@@ -9,9 +9,9 @@
   the one-hot; the compact batch is a third of the size and is assembled without writing it.
 
 :func:`with_dense_map` turns a ``type_index`` batch into the one-hot layout (bit-identical to the
-batch the ``onehot`` encoding assembles; a ``onehot`` batch is returned as it is). MTR calls it
-on its input; the Wayformer, which gathers the real map points first, expands only those
-(:func:`expand_map_polylines` on the gathered rows). Either encoding trains and predicts the same
+batch the ``onehot`` encoding assembles; a ``onehot`` batch is returned as it is). The built-in
+experts expand only what they gather (MTR its non-empty polylines, the Wayformer its real
+points: :func:`expand_map_polylines` on the gathered rows). Either encoding trains and predicts the same
 numbers (tested); a model of one's own that reads ``map_polylines`` calls :func:`with_dense_map`
 first (on the device, where the one-hot costs least).
 """

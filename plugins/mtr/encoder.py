@@ -15,6 +15,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from apekit.data.layout import XY, agent_columns, agent_feature_dim, dt_s
+from apekit.data.map_encoding import MAP_TYPE_KEY
 
 from .layers import (
     LocalAttentionPattern,
@@ -207,7 +208,8 @@ class MTREncoder(nn.Module):
 
         agent_in = torch.cat([obj, obj_mask[..., None].to(obj.dtype)], dim=-1)
         agent_tok, agent_valid = self.agent_encoder(agent_in, obj_mask)
-        map_tok, map_valid = self.map_encoder(roads, road_mask)
+        # a type_index map (apekit.data.map_encoding) is expanded for its non-empty polylines only
+        map_tok, map_valid = self.map_encoder(roads, road_mask, types=d.get(MAP_TYPE_KEY))
         # Positions of padding slots may be anything (even NaN): pin them to the origin.
         agent_pos = torch.where(agent_valid[..., None], d["obj_trajs_last_pos"][..., XY].to(obj.dtype), 0.0)
         map_pos = torch.where(map_valid[..., None], d["map_polylines_center"][..., XY].to(obj.dtype), 0.0)

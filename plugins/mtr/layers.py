@@ -19,6 +19,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from apekit.data.map_encoding import expand_map_polylines
+
 __all__ = [
     "build_mlp",
     "PolylineEncoder",
@@ -114,17 +116,23 @@ class PolylineEncoder(nn.Module):
         h = self.post[1:](h)
         return self._max_pool(h, mask, valid)
 
-    def forward(self, points: torch.Tensor, mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, points: torch.Tensor, mask: torch.Tensor,
+                types: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
         """Encode ``points`` [B, R, P, C] with ``mask`` [B, R, P] (bool, True = valid) into
         tokens [B, R, D] and their validity [B, R] (True where any point is valid).
 
         Only polylines with a valid point are computed (padding slots, often most of MTR's 768
-        map slots and 64 agent slots on real data, are gathered out and get the zero token)."""
+        map slots and 64 agent slots on real data, are gathered out and get the zero token).
+        ``types`` [B, R, P]: ``points`` is a ``type_index`` map ([B, R, P, 9],
+        :mod:`apekit.data.map_encoding`), expanded to the one-hot layout for the gathered
+        polylines only (the same values as gathering from the one-hot batch)."""
         B, R, P, C = points.shape
         valid = mask.any(dim=-1)
         ids = valid.reshape(-1).nonzero().squeeze(1)  # [M] flat ids of non-empty polylines
         m = mask.reshape(B * R, P).index_select(0, ids)[None]  # [1, M, P]
         pts = points.reshape(B * R, P, C).index_select(0, ids)[None]  # [1, M, P, C]
+        if types is not None:
+            pts = expand_map_polylines(pts, types.to(pts.device).reshape(B * R, P).index_select(0, ids)[None])
         pts = torch.where(m[..., None], pts, torch.zeros_like(pts))  # padding may be non-finite
         ones = torch.ones(m.shape[:2], dtype=torch.bool, device=m.device)
         if self.activation_checkpointing and torch.is_grad_enabled():

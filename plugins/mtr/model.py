@@ -20,8 +20,8 @@ from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
 import numpy as np
 import torch
 
-from apekit.data.layout import DEFAULT_DT_S
-from apekit.data.map_encoding import dense_input_dict
+from apekit.data.layout import DEFAULT_DT_S, MAP_FEATURE_DIM
+from apekit.data.map_encoding import COMPACT_MAP_DIM, is_compact
 from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
@@ -355,7 +355,6 @@ class MTRExpert(DeepExpert):
         for key in self._REQUIRED:
             if key not in d:
                 raise MissingFieldError("MTR needs this batch key", field=f"input_dict.{key}")
-        d = dense_input_dict(d)  # a type_index map in the 29-column layout (apekit.data.map_encoding)
         obj, roads = d["obj_trajs"], d["map_polylines"]
         if obj.dim() != 4 or obj.shape[-1] != self.config["num_input_attr_agent"]:
             raise InvalidValueError(
@@ -364,10 +363,17 @@ class MTRExpert(DeepExpert):
                 f"or num_input_attr_agent = 18 + past_len)",
                 field="input_dict.obj_trajs",
             )
-        if roads.dim() != 4 or roads.shape[-1] != self.config["num_input_attr_map"]:
+        # a type_index map (apekit.data.map_encoding): 9 columns, expanded to the model's 29
+        compact = is_compact(d)
+        if compact and self.config["num_input_attr_map"] != MAP_FEATURE_DIM:
             raise InvalidValueError(
-                f"map_polylines has shape {list(roads.shape)}; the model expects [B, R, P, "
-                f"{self.config['num_input_attr_map']}]",
+                f"a type_index map expands to {MAP_FEATURE_DIM} columns; the model was built with "
+                f"num_input_attr_map={self.config['num_input_attr_map']}", field="input_dict.map_polylines")
+        width = COMPACT_MAP_DIM if compact else self.config["num_input_attr_map"]
+        if roads.dim() != 4 or roads.shape[-1] != width:
+            raise InvalidValueError(
+                f"map_polylines has shape {list(roads.shape)}; the model expects [B, R, P, {width}]"
+                + (" (a type_index map)" if compact else ""),
                 field="input_dict.map_polylines",
             )
         if obj.shape[1] < 1 or roads.shape[1] < 1:

@@ -124,3 +124,17 @@ def test_experts_predict_the_same_from_either_encoding(expert):
     lb = model.loss(compact, model.decode(model.encode(compact), compact))
     total = lambda losses: sum(v for v in losses.values() if isinstance(v, torch.Tensor) and v.dim() == 0)  # noqa: E731
     assert torch.equal(total(la), total(lb))
+
+
+@pytest.mark.parametrize("expert", ["mtr", "wayformer"])
+def test_experts_name_the_map_when_a_type_index_batch_has_the_wrong_width(expert):
+    import apekit
+    from apekit.data.geometry import BatchGeometry
+
+    dense_cfg, _, dense, compact = _batches("small", "synthetic:urban?n=3&seed=0", n=2)
+    model = apekit.create_expert(expert, variant="small", geometry=BatchGeometry.from_builder(dense_cfg)).eval()
+    # the codes of a compact batch beside the one-hot map: neither layout
+    bad = {**dense, "input_dict": {**dense["input_dict"], MAP_TYPE_KEY: compact["input_dict"][MAP_TYPE_KEY]}}
+    with pytest.raises(InvalidValueError) as err, torch.no_grad():
+        model.predict(bad)
+    assert "map_polylines" in str(err.value.field)
