@@ -73,6 +73,11 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     "defaults, router width 128": {"router_config": {"width": 128}},
     "defaults, router width 128, 2 updates/step": {"router_config": {"width": 128},
                                                    "training": {"router_updates_per_step": 2}},
+    # a multimodal rule expert: constant velocity's six speed / yaw-rate hypotheses
+    # (plugins/constvel.py SPEED_YAW_HYPOTHESES) instead of one mode, so that where the rule is
+    # chosen its endpoints are hedged by its own modes (the in-distribution minFDE / miss rate)
+    "defaults, rule with 6 speed/yaw hypotheses": {"expert_config": {"constvel": {"hypotheses": "speed_yaw",
+                                                                                  "num_modes": 6}}},
 }
 
 
