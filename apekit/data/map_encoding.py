@@ -39,6 +39,23 @@ def is_compact(input_dict: Mapping[str, Any]) -> bool:
     return MAP_TYPE_KEY in input_dict
 
 
+def map_input_width(input_dict: Mapping[str, Any], model_width: int, *, field: str = "map_polylines") -> int:
+    """The last dimension ``map_polylines`` must have for a model built for ``model_width``
+    columns: ``model_width`` for a one-hot map, :data:`COMPACT_MAP_DIM` for a ``type_index``
+    one (which expands to the 29 columns only).
+
+    Raises:
+        InvalidValueError: a ``type_index`` map for a model not built for 29 columns (names
+            ``field``).
+    """
+    if not is_compact(input_dict):
+        return int(model_width)
+    if int(model_width) != MAP.dim:
+        raise InvalidValueError(f"a type_index map expands to {MAP.dim} columns; the model was built for "
+                                f"{model_width}", field=field)
+    return COMPACT_MAP_DIM
+
+
 def expand_map_polylines(compact: torch.Tensor, types: torch.Tensor) -> torch.Tensor:
     """The one-hot layout ``[..., 29]`` of ``compact`` ``[..., 9]`` and ``types`` ``[...]``
     (int, −1 for no point): the 9 columns copied, 1.0 in column ``9 + code`` of every point

@@ -20,8 +20,8 @@ from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
 import numpy as np
 import torch
 
-from apekit.data.layout import DEFAULT_DT_S, MAP_FEATURE_DIM
-from apekit.data.map_encoding import COMPACT_MAP_DIM, is_compact
+from apekit.data.layout import DEFAULT_DT_S
+from apekit.data.map_encoding import is_compact, map_input_width
 from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
@@ -363,17 +363,12 @@ class MTRExpert(DeepExpert):
                 f"or num_input_attr_agent = 18 + past_len)",
                 field="input_dict.obj_trajs",
             )
-        # a type_index map (apekit.data.map_encoding): 9 columns, expanded to the model's 29
-        compact = is_compact(d)
-        if compact and self.config["num_input_attr_map"] != MAP_FEATURE_DIM:
-            raise InvalidValueError(
-                f"a type_index map expands to {MAP_FEATURE_DIM} columns; the model was built with "
-                f"num_input_attr_map={self.config['num_input_attr_map']}", field="input_dict.map_polylines")
-        width = COMPACT_MAP_DIM if compact else self.config["num_input_attr_map"]
+        # 9 columns for a type_index map (apekit.data.map_encoding), expanded to the model's 29
+        width = map_input_width(d, self.config["num_input_attr_map"], field="input_dict.map_polylines")
         if roads.dim() != 4 or roads.shape[-1] != width:
             raise InvalidValueError(
                 f"map_polylines has shape {list(roads.shape)}; the model expects [B, R, P, {width}]"
-                + (" (a type_index map)" if compact else ""),
+                + (" (a type_index map)" if is_compact(d) else ""),
                 field="input_dict.map_polylines",
             )
         if obj.shape[1] < 1 or roads.shape[1] < 1:

@@ -20,11 +20,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from apekit.data.geometry import BatchGeometry, apply_geometry
-from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY, expand_map_polylines, is_compact
+from apekit.data.map_encoding import MAP_TYPE_KEY, expand_map_polylines, is_compact, map_input_width
 from apekit.data.layout import (
     AGENT_STATIC_DIM,
     FUTURE,
-    MAP,
     agent_columns_of,
     agent_feature_dim,
     centre_state,
@@ -271,19 +270,17 @@ class WayformerExpert(DeepExpert):
         return BatchGeometry.coerce(self.config.get("geometry"))
 
     # ------------------------------------------------------------------ inputs
-    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor, *, compact: bool = False) -> None:
-        """Shapes against the config; ``compact``: a ``type_index`` map (9 columns, expanded to
-        the model's 29)."""
+    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor,
+                     input_dict: Optional[Mapping[str, Any]] = None) -> None:
+        """Shapes against the config (a ``type_index`` map in ``input_dict``: 9 columns, expanded
+        to the model's 29, :mod:`apekit.data.map_encoding`)."""
+        compact = input_dict is not None and is_compact(input_dict)
         cfg = self.config
         if trajs.dim() != 4 or trajs.shape[-1] != agent_feature_dim(trajs.shape[2]):
             raise InvalidValueError(
                 f"expected [B, N, T, 18+T], got {tuple(trajs.shape)}", field="obj_trajs"
             )
-        if compact and cfg["num_map_feature"] != MAP.dim:
-            raise InvalidValueError(
-                f"a type_index map expands to {MAP.dim} columns; the model was built with "
-                f"num_map_feature={cfg['num_map_feature']}", field="map_polylines")
-        width = COMPACT_MAP_DIM if compact else cfg["num_map_feature"]
+        width = map_input_width(input_dict if input_dict is not None else {}, cfg["num_map_feature"])
         if roads.dim() != 4 or roads.shape[-1] != width:
             raise InvalidValueError(
                 f"expected [B, R, P, {width}] ({'type_index map' if compact else 'num_map_feature'}), got "
@@ -350,8 +347,7 @@ class WayformerExpert(DeepExpert):
     # ------------------------------------------------------------------ expert API
     def encode(self, batch: Batch) -> SceneFeatures:
         """Scene encoder → ``SceneFeatures`` (``center`` ``[B, D]`` = mean of the latents)."""
-        self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"),
-                          compact=is_compact(batch["input_dict"]))
+        self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"), batch["input_dict"])
         agents, agent_mask, center = self._agent_tokens(batch)
         for block in self.factorized:
             agents = block(agents, agent_mask)

@@ -138,3 +138,13 @@ def test_experts_name_the_map_when_a_type_index_batch_has_the_wrong_width(expert
     with pytest.raises(InvalidValueError) as err, torch.no_grad():
         model.predict(bad)
     assert "map_polylines" in str(err.value.field)
+
+
+def test_map_input_width_is_the_compact_width_only_for_a_29_column_model():
+    from apekit.data.map_encoding import map_input_width
+
+    assert map_input_width({}, 29) == 29 and map_input_width({}, 12) == 12
+    assert map_input_width({MAP_TYPE_KEY: None}, 29) == COMPACT_MAP_DIM
+    with pytest.raises(InvalidValueError) as err:
+        map_input_width({MAP_TYPE_KEY: None}, 12, field="input_dict.map_polylines")
+    assert err.value.field == "input_dict.map_polylines"
