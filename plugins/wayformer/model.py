@@ -270,17 +270,16 @@ class WayformerExpert(DeepExpert):
         return BatchGeometry.coerce(self.config.get("geometry"))
 
     # ------------------------------------------------------------------ inputs
-    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor,
-                     input_dict: Optional[Mapping[str, Any]] = None) -> None:
+    def _check_sizes(self, trajs: torch.Tensor, roads: torch.Tensor, input_dict: Mapping[str, Any]) -> None:
         """Shapes against the config (a ``type_index`` map in ``input_dict``: 9 columns, expanded
         to the model's 29, :mod:`apekit.data.map_encoding`)."""
-        compact = input_dict is not None and is_compact(input_dict)
+        compact = is_compact(input_dict)
         cfg = self.config
         if trajs.dim() != 4 or trajs.shape[-1] != agent_feature_dim(trajs.shape[2]):
             raise InvalidValueError(
                 f"expected [B, N, T, 18+T], got {tuple(trajs.shape)}", field="obj_trajs"
             )
-        width = map_input_width(input_dict if input_dict is not None else {}, cfg["num_map_feature"])
+        width = map_input_width(input_dict, cfg["num_map_feature"])
         if roads.dim() != 4 or roads.shape[-1] != width:
             raise InvalidValueError(
                 f"expected [B, R, P, {width}] ({'type_index map' if compact else 'num_map_feature'}), got "
