@@ -82,4 +82,13 @@ def test_an_empty_child_slot_is_skipped():
     m.child.train()
     with evaluation_mode(m):
         assert not m.child.training
-    assert not m.training and not m.child.training  # restored to the top module's mode, as eval()/train() do
+    assert not m.training and m.child.training  # each module back in its own mode
+
+
+def test_a_frozen_submodule_under_a_training_parent_stays_frozen():
+    m = CountingTrain().train()
+    m.inner[1].eval()  # e.g. a frozen dropout / batch norm while the rest trains
+    with evaluation_mode(m):
+        assert not any(x.training for x in m.modules())
+    assert m.training and m.inner.training and m.inner[0].training
+    assert not m.inner[1].training, "a submodule kept in eval before the block must stay in eval"
