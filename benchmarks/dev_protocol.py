@@ -78,6 +78,10 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # chosen its endpoints are hedged by its own modes (the in-distribution minFDE / miss rate)
     "defaults, rule with 6 speed/yaw hypotheses": {"expert_config": {"constvel": {"hypotheses": "speed_yaw",
                                                                                   "num_modes": 6}}},
+    # a deep expert trained twice as long (the bench's 6 epochs are a compute budget, not the
+    # paper's 30): a stronger in-distribution MTR should win its own domain's samples, and with
+    # them the endpoints, while the support score still catches what it has not seen
+    "defaults, 12 epochs": {"epochs": 12},
 }
 
 
