@@ -82,7 +82,14 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # paper's 30): a stronger in-distribution MTR should win its own domain's samples, and with
     # them the endpoints, while the support score still catches what it has not seen
     "defaults, 12 epochs": {"epochs": 12},
+    # twice the source's scenarios (train, validation and test splits alike): the deep expert
+    # at the bench's sizes may be short of data rather than of epochs
+    "defaults, source x2 scenarios": {"source_scale": 2},
 }
+
+#: Variant keys this script reads itself (not BenchConfig fields): ``source_scale`` multiplies
+#: the source domain's scenario count.
+SCRIPT_KEYS = ("source_scale",)
 
 
 def endpoint_metrics(data, cfg) -> Dict[str, Dict[str, float]]:
@@ -150,10 +157,12 @@ def main() -> None:
             tests = [f"synthetic:{t}?n={args.scenarios}&seed={seed}" for t in DEV_TARGETS
                      if t != args.train and t not in EXCLUDED_TARGETS.get(args.train, ())]
             support = [s for s in args.support.split(",") if s]
+            variant = {k: v for k, v in VARIANTS[name].items() if k not in SCRIPT_KEYS}
             n_train = base.synthetic_scenarios if args.sizes == "quick" else SOURCE_SCENARIOS.get(args.train, base.synthetic_scenarios)
+            n_train = int(round(n_train * VARIANTS[name].get("source_scale", 1)))
             cfg = base.replace(train=f"synthetic:{args.train}?n={n_train}&seed={seed}", test=tests,
                                routers=["learned"] + (["bootstrap"] if needs_bootstrap(support) else []), support=support,
-                               seed=seed, **VARIANTS[name])
+                               seed=seed, **variant)
             if args.quantile is not None:
                 cfg = cfg.replace(support_quantile=args.quantile)
             per_seed.append(summarise(run_bench(cfg, progress=False), cfg))
