@@ -85,6 +85,11 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # twice the source's scenarios (train, validation and test splits alike): the deep expert
     # at the bench's sizes may be short of data rather than of epochs
     "defaults, source x2 scenarios": {"source_scale": 2},
+    # against the router collapsing onto the majority expert when the deep expert is strong
+    # (item 14 of the README's development protocol): the regret-weighted pairs, and
+    # more router updates per deep step, both at twice the source scenarios
+    "defaults, source x2 scenarios, regret pairs": {"source_scale": 2, "router_config": {"pair_weighting": "regret"}},
+    "defaults, source x2 scenarios, 4 updates/step": {"source_scale": 2, "training": {"router_updates_per_step": 4}},
 }
 
 #: Variant keys this script reads itself (not BenchConfig fields): ``source_scale`` multiplies
