@@ -93,6 +93,8 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # the same two at the bench's own sizes
     "defaults, regret pairs": {"router_config": {"pair_weighting": "regret"}},
     "defaults, 4 updates/step": {"training": {"router_updates_per_step": 4}},
+    "defaults, 2 updates/step": {"training": {"router_updates_per_step": 2}},
+    "defaults, source x2 scenarios, 2 updates/step": {"source_scale": 2, "training": {"router_updates_per_step": 2}},
 }
 
 #: Variant keys this script reads itself (not BenchConfig fields): ``source_scale`` multiplies
