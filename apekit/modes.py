@@ -41,7 +41,7 @@ def evaluation_mode(module: torch.nn.Module) -> Iterator[torch.nn.Module]:
     try:
         yield module
     finally:
-        module.train(modes[0][1])
-        for m, training in modes:  # parents first: a parent's train() resets its children
+        # parents first (the module itself is modes[0]): a parent's train() resets its children
+        for m, training in modes:
             if m.training != training:
                 m.train(training)
