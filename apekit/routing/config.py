@@ -3,8 +3,8 @@
 Every way of training an APE reads it — :func:`apekit.training.fit_ape` (Lightning), ``apekit
 bench`` (which trains through ``fit_ape``) and :meth:`apekit.wrapping.WrappedAPE.update_router`
 — so a setting means the same thing everywhere. Defaults are the paper's (AdamW, lr 1e-4 halved
-every 2 epochs), except ``router_selection`` (beyond the paper, chosen by
-``benchmarks/dev_protocol.py``); ``apekit bench`` states its own compute-budget overrides in
+every 2 epochs), except ``router_selection`` and ``router_updates_per_step`` (beyond the paper,
+chosen by ``benchmarks/dev_protocol.py``); ``apekit bench`` states its own compute-budget overrides in
 :class:`apekit.bench.config.BenchConfig`.
 """
 
@@ -34,7 +34,9 @@ class TrainingConfig:
         lr_step_epochs: ``StepLR`` step size in epochs (paper: halve every 2 epochs).
         lr_gamma: ``StepLR`` factor (paper: 0.5).
         router_batch_size: replayed samples per router update (None: the training batch size).
-        router_updates_per_step: router updates after each deep update.
+        router_updates_per_step: router updates after each deep update (default 4, beyond the
+            paper's one: the development protocol's two-scale grid, README "Development
+            protocol" item 16 — with one, a router beside a strong deep expert collapsed onto it).
         buffer_capacity: footprint buffer size (samples).
         buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
         grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
@@ -55,7 +57,7 @@ class TrainingConfig:
     lr_step_epochs: int = 2
     lr_gamma: float = 0.5
     router_batch_size: Optional[int] = None
-    router_updates_per_step: int = 1
+    router_updates_per_step: int = 4
     buffer_capacity: int = 10000
     buffer_policy: str = "reservoir"
     grad_clip: Optional[float] = None

@@ -163,8 +163,10 @@ def test_training_fills_buffer_from_first_step_and_router_learns(trained):
     assert all(math.isfinite(h["deep_loss"]) and math.isfinite(h["router_loss"]) for h in hist)
     assert hist[-1]["deep_loss"] < hist[0]["deep_loss"]
     # easy signal (constant velocity exact for fast agents, wrong for stopping ones): the
-    # (regret-weighted) Bradley-Terry loss falls well below its chance level log 2 ≈ 0.693
-    assert hist[0]["router_loss"] > 0.6 and hist[-1]["router_loss"] < 0.85 * hist[0]["router_loss"]
+    # Bradley-Terry loss starts at its chance level log 2 ≈ 0.693 and falls well below it
+    first_loss = first["logs"]["router/loss"]
+    assert first_loss > 0.6 and hist[-1]["router_loss"] < 0.5 * first_loss
+    assert hist[-1]["router_loss"] < hist[0]["router_loss"]
     # observable router training: its predicted share and the buffer's win share per epoch
     for h in hist:
         assert h["predicted_mtr"] + h["predicted_constvel"] == pytest.approx(1.0)
