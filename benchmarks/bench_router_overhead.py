@@ -7,8 +7,10 @@ Target: router overhead <= 5 %.
 
 Training: a plain deep-expert step (forward + MTR loss + backward + AdamW) against Algorithm 1's
 full step (:meth:`apekit.routing.concurrent.ConcurrentTrainer.step`: the same deep update, constant
-velocity, ranking by minADE_K, footprint-buffer push, and one Bradley–Terry router update on a
-replayed minibatch of the same size with its own AdamW). Target: <= 15 %.
+velocity, ranking by minADE_K, footprint-buffer push, and ``TrainingConfig``'s default
+``router_updates_per_step`` (4) Bradley–Terry router updates, each on the fresh batch plus a
+replayed minibatch, with the router's own AdamW; ``--router-updates`` to try another count).
+Target: <= 15 %.
 
 How: random UniTraj batches (:func:`apekit.testing.random_batch`) of the configuration's data
 sizes; each (A, B) pair is timed back to back, alternating which goes first, after warm-up, and
@@ -50,6 +52,8 @@ PAST, FUTURE = 11, 80
 
 #: Width of the learned router's dense layers (``--router-width``; the paper's 256).
 ROUTER_WIDTH = {"width": 256}
+#: ``TrainingConfig`` override of the training benchmark (``--router-updates``; empty: the default).
+ROUTER_UPDATES: Dict[str, int] = {}
 
 
 def build(variant: str, seed: int = 0):
@@ -160,7 +164,7 @@ def bench_training(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, fl
     plain_opt = torch.optim.AdamW(plain_mtr.parameters(), lr=1e-4, weight_decay=0.01)
     deep_opt = torch.optim.AdamW(mtr.parameters(), lr=1e-4, weight_decay=0.01)
     router_opt = torch.optim.AdamW(ape.router.parameters(), lr=1e-4, weight_decay=0.01)
-    core = ConcurrentTrainer(ape, TrainingConfig(), deep_optimizer=deep_opt, router_optimizer=router_opt,
+    core = ConcurrentTrainer(ape, TrainingConfig(**ROUTER_UPDATES), deep_optimizer=deep_opt, router_optimizer=router_opt,
                              buffer=FootprintBuffer(10000))
     plain_mtr.train()
     ape.train()
@@ -194,8 +198,12 @@ def main() -> None:
     ap.add_argument("--train-batch", type=int, default=16)
     ap.add_argument("--reps", type=float, default=1.0, help="scale every repetition count")
     ap.add_argument("--router-width", type=int, default=256, help="the learned router's width (paper: 256)")
+    ap.add_argument("--router-updates", type=int, default=None,
+                    help="router updates per deep step in the training benchmark (default: TrainingConfig's)")
     args = ap.parse_args()
     ROUTER_WIDTH["width"] = args.router_width
+    if args.router_updates is not None:
+        ROUTER_UPDATES["router_updates_per_step"] = args.router_updates
     torch.set_num_threads(args.threads)
     # (reps B=1, reps B=64, reps train, warm-up) per configuration
     plan = {"small": (30, 7, 5, 2), "paper": (10, 3, 3, 1)}
