@@ -96,6 +96,9 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     "defaults, 4 updates/step": {"training": {"router_updates_per_step": 4}},
     "defaults, 2 updates/step": {"training": {"router_updates_per_step": 2}},
     "defaults, source x2 scenarios, 2 updates/step": {"source_scale": 2, "training": {"router_updates_per_step": 2}},
+    # with four updates per step (the defaults since item 16), the narrower router again: the
+    # throughput issue's router overhead at batch 1 and the training step's with four updates
+    "defaults, source x2 scenarios, router width 128": {"source_scale": 2, "router_config": {"width": 128}},
 }
 
 #: Variant keys this script reads itself (not BenchConfig fields): ``source_scale`` multiplies
