@@ -120,7 +120,8 @@ def endpoint_metrics(data, cfg) -> Dict[str, Dict[str, float]]:
 
 def summarise(result, cfg) -> List[Dict[str, Any]]:
     """Per test domain and router: mean per-sample minADE_K of deep, rule, APE, oracle (all seeds);
-    on the source's own test split also minFDE_K and miss rate (:func:`endpoint_metrics`)."""
+    on the source's own test split also minFDE_K and miss rate (:func:`endpoint_metrics`, and the
+    ``mix`` row's from the bench's table)."""
     out = []
     for direction in [result.directions[-1]]:
         for (deep, test), data in direction.collected.items():
@@ -143,6 +144,9 @@ def summarise(result, cfg) -> List[Dict[str, Any]]:
                 entry["mix"] = float(mixed[0]["minADE"])
             if test == direction.source:
                 entry["endpoints"] = endpoint_metrics(data, cfg)
+                if mixed:  # the composed modes' endpoints, as the bench's table row scores them
+                    entry["endpoints"]["minFDE"]["mix"] = float(mixed[0]["minFDE"])
+                    entry["endpoints"]["miss_rate"]["mix"] = float(mixed[0]["miss_rate"])
             out.append(entry)
     return out
 
