@@ -5,7 +5,8 @@ against the APE (``APE.predict``: the same encoder run once and shared, decoder,
 velocity, candidate stacking, the learned router's scores and the argmax), at batch 1 and 64.
 Target: router overhead <= 5 %.
 
-Training: a plain deep-expert step (forward + MTR loss + backward + AdamW) against Algorithm 1's
+Training: a plain deep-expert step (forward + MTR loss + backward + AdamW, ``apekit.optim.adamw``
+for every optimiser here, as ``fit_ape`` trains) against Algorithm 1's
 full step (:meth:`apekit.routing.concurrent.ConcurrentTrainer.step`: the same deep update, constant
 velocity, ranking by minADE_K, footprint-buffer push, and ``TrainingConfig``'s default
 ``router_updates_per_step`` (4) Bradley–Terry router updates, each on the fresh batch plus a
@@ -153,6 +154,7 @@ def bench_inference(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, f
 
 
 def bench_training(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, float]:
+    from apekit.optim import adamw
     from apekit.routing.concurrent import ConcurrentTrainer
     from apekit.routing.config import TrainingConfig
     from apekit.routing.base import stack_candidates
@@ -161,9 +163,11 @@ def bench_training(cfg: Dict, size: int, reps: int, warmup: int) -> Dict[str, fl
     mtr, ape = build(cfg["variant"])
     plain_mtr, _ = build(cfg["variant"])  # a twin with its own optimiser for the baseline
     batch = batch_of(cfg, size)
-    plain_opt = torch.optim.AdamW(plain_mtr.parameters(), lr=1e-4, weight_decay=0.01)
-    deep_opt = torch.optim.AdamW(mtr.parameters(), lr=1e-4, weight_decay=0.01)
-    router_opt = torch.optim.AdamW(ape.router.parameters(), lr=1e-4, weight_decay=0.01)
+    # apekit's AdamW for all three (apekit.optim.adamw, what fit_ape trains with), so that the
+    # baseline's deep update and Algorithm 1's are the same update
+    plain_opt = adamw(plain_mtr.parameters(), lr=1e-4, weight_decay=0.01)
+    deep_opt = adamw(mtr.parameters(), lr=1e-4, weight_decay=0.01)
+    router_opt = adamw(ape.router.parameters(), lr=1e-4, weight_decay=0.01)
     core = ConcurrentTrainer(ape, TrainingConfig(**ROUTER_UPDATES), deep_optimizer=deep_opt, router_optimizer=router_opt,
                              buffer=FootprintBuffer(10000))
     plain_mtr.train()

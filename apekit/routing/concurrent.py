@@ -19,6 +19,7 @@ from typing import Callable, Dict, Optional, Sequence
 import torch
 
 from apekit.interfaces import SceneFeatures
+from apekit.optim import adamw
 from apekit.routing.base import Candidates, Router
 from apekit.routing.buffer import FootprintBuffer
 from apekit.routing.config import TrainingConfig
@@ -55,8 +56,8 @@ class OptimizerStep:
 
 
 def router_optimizer(router: Router, config: TrainingConfig) -> torch.optim.Optimizer:
-    """The router's AdamW (``config.effective_router_lr``, ``config.weight_decay``)."""
-    return torch.optim.AdamW(router.parameters(), lr=config.effective_router_lr, weight_decay=config.weight_decay)
+    """The router's AdamW (``config.effective_router_lr``, ``config.weight_decay``; :func:`apekit.optim.adamw`)."""
+    return adamw(router.parameters(), lr=config.effective_router_lr, weight_decay=config.weight_decay)
 
 
 class RouterTrainer:

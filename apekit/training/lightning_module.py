@@ -28,6 +28,7 @@ from apekit.routing.persistence import TRAINING_FORMAT as CHECKPOINT_FORMAT
 from apekit.routing.persistence import ape_from_spec, ape_spec, plain
 from apekit.routing.ranking import candidate_min_ade, candidate_min_fde, ground_truth, oracle_choice
 from apekit.modes import evaluation_mode
+from apekit.optim import adamw
 from apekit.seeding import SEED_STEP, mix_seed
 from apekit.training.router_selection import RouterSnapshots
 from apekit.typing import Batch
@@ -187,10 +188,10 @@ class APELightningModule(pl.LightningModule):
         out, self._roles = [], []
         deep = [p for p in self.ape.deep_experts.parameters() if p.requires_grad]
         if deep:
-            out.append(("deep", torch.optim.AdamW(deep, lr=cfg.lr, weight_decay=cfg.weight_decay)))
+            out.append(("deep", adamw(deep, lr=cfg.lr, weight_decay=cfg.weight_decay)))
         router = [p for p in self.ape.router.parameters() if p.requires_grad]
         if self.ape.router.trainable and router:
-            out.append(("router", torch.optim.AdamW(router, lr=cfg.effective_router_lr, weight_decay=cfg.weight_decay)))
+            out.append(("router", adamw(router, lr=cfg.effective_router_lr, weight_decay=cfg.weight_decay)))
         if not out:
             raise ValueError("nothing to train: the ensemble has no deep expert and no trainable router")
         self._roles = [r for r, _ in out]
