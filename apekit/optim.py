@@ -10,10 +10,10 @@ order, so its updates are bit-identical (``tests/test_optim.py``), with one Pyth
 operation for all tensors instead of one per tensor — but it holds model-sized temporaries. So
 :func:`adamw` asks for it where the parameters are small (at most :data:`FOREACH_MAX_ELEMENTS`
 elements in all), where dispatch is the cost, and leaves PyTorch's default above that (on CUDA
-that default is the multi-tensor implementation anyway). ``python benchmarks/bench_optim.py``,
-one CPU thread: 0.62x the for-loop's step time on the small MTR (212 tensors, 0.52 M
-parameters), 0.84x on the learned router (21 tensors, 0.55 M), 1.13x on the paper MTR (516
-tensors, 48.6 M: above the threshold, so it keeps the default) — README, "Throughput".
+that default is the multi-tensor implementation anyway). ``python benchmarks/bench_optim.py
+--forced-foreach``, one CPU thread: 0.647x the for-loop's step time on the small MTR (212
+tensors, 0.52 M parameters), 0.871x on the learned router (21 tensors, 0.55 M); forced on the
+paper MTR (516 tensors, 48.6 M, above the threshold) 1.170x — README, "Throughput".
 """
 
 from __future__ import annotations

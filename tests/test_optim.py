@@ -40,7 +40,7 @@ def test_updates_are_bit_identical_to_the_default_adamw(weight_decay):
     ours, theirs = copy.deepcopy(model), copy.deepcopy(model)
     opt_ours = adamw(ours.parameters(), lr=1e-2, weight_decay=weight_decay)
     opt_theirs = torch.optim.AdamW(theirs.parameters(), lr=1e-2, weight_decay=weight_decay)  # foreach=None
-    assert opt_theirs.param_groups[0]["foreach"] is None
+    assert opt_ours.param_groups[0]["foreach"] is True and opt_theirs.param_groups[0]["foreach"] is None
     g = torch.Generator().manual_seed(1)
     for _ in range(6):
         for a, b in zip(ours.parameters(), theirs.parameters()):
