@@ -18,6 +18,7 @@ from torch import nn
 from apekit.interfaces import DeepExpert, Expert, Prediction, SceneFeatures
 from apekit.modes import evaluation_mode
 from apekit.routing.base import Candidates, Router, stack_candidates
+from apekit.routing.mixing import mix_candidates
 from apekit.typing import Batch
 
 
@@ -40,6 +41,14 @@ class APEOutput:
     candidates: Candidates
     features: Optional[SceneFeatures]
     deep_prediction: Optional[Prediction]
+
+    def mixed(self, k: Optional[int] = None, *, temperature: float = 1.0) -> Prediction:
+        """Beyond argmax: the K output modes composed from every candidate's modes under these
+        router scores (:func:`apekit.routing.mixing.mix_candidates`) — what ``apekit bench``'s
+        ``APE (<deep>, mix)`` row scores. ``k``: modes to output (None: the candidates' K).
+        Returns ``trajectories`` ``[B, k, F, 2]`` (metres), ``probabilities`` ``[B, k]``."""
+        k = self.candidates.probabilities.shape[2] if k is None else int(k)
+        return mix_candidates(self.candidates, self.scores.detach(), k, temperature=temperature)
 
     def share_routed(self) -> Dict[str, float]:
         """Share of samples routed to each expert."""

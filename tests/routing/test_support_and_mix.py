@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+import apekit
 from apekit.bench.seeds import aggregate_rows, paired_interval
 from apekit.interfaces import SceneFeatures
 from apekit.routing.base import Candidates, Router
+from apekit.routing.ensemble import APE
 from apekit.routing.mixing import mix_candidates
 from apekit.routing.novelty import EmbeddingKNN, KinematicRange, SupportAwareRouter, history_kinematics
 from apekit.testing import random_batch
@@ -610,3 +612,26 @@ def test_a_support_aware_decision_reports_which_samples_were_outside():
     assert torch.equal(dec.scores, router.score(None, None, cands))
     assert torch.equal(dec.prediction.trajectories, cands.trajectories[torch.arange(4), dec.choice])
     assert PreferDeep().select(None, None, cands).outside_support is None
+
+
+def test_a_predictions_mixed_modes_are_the_benchs_mix_of_its_candidates_and_scores():
+    """``APEOutput.mixed()`` (what a user gets from ``APE.predict``) is ``mix_candidates`` of the
+    output's own candidates and router scores — the function the bench's ``APE (<deep>, mix)`` row
+    scores — with k defaulting to the candidates' K; the rule expert's one real mode enters the
+    six output modes when the router prefers it."""
+    torch.manual_seed(0)
+    F = 12
+    mtr = apekit.create_expert("mtr", variant="small", future_len=F, num_input_attr_agent=18 + 11)
+    cv = apekit.create_expert("constvel", future_len=F)
+    router = apekit.create_router("learned", embedding_dim=mtr.embedding_dim, future_len=F, num_modes=6, width=16)
+    out = APE([mtr, cv], router).predict(random_batch(5, past_len=11, future_len=F, seed=3))
+    mixed = out.mixed()
+    ref = mix_candidates(out.candidates, out.scores, 6)
+    assert mixed.trajectories.shape == (5, 6, F, 2) and mixed.probabilities.shape == (5, 6)
+    assert torch.equal(mixed.trajectories, ref.trajectories) and torch.equal(mixed.probabilities, ref.probabilities)
+    assert torch.allclose(mixed.probabilities.sum(1), torch.ones(5))
+    assert out.mixed(3, temperature=0.5).trajectories.shape == (5, 3, F, 2)
+    # the router strongly prefers the rule expert: its mode (probability 1) is the first output mode
+    prefer_rule = type(out)(out.prediction, out.choice, torch.tensor([[-5.0, 5.0]]).expand(5, 2), out.candidates,
+                            out.features, out.deep_prediction).mixed()
+    assert torch.equal(prefer_rule.trajectories[:, 0], out.candidates.trajectories[:, 1, 0])
