@@ -90,13 +90,13 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # more router updates per deep step, both at twice the source scenarios
     "defaults, source x2 scenarios, regret pairs": {"source_scale": 2, "router_config": {"pair_weighting": "regret"}},
     "defaults, source x2 scenarios, 4 updates/step": {"source_scale": 2, "training": {"router_updates_per_step": 4}},
-    # the same two at the bench's own sizes (since item 16's adoption the defaults themselves
+    # the same two at the bench's own sizes (since item 17 the defaults themselves
     # take 4 updates per step, so "defaults, 4 updates/step" now repeats "defaults")
     "defaults, regret pairs": {"router_config": {"pair_weighting": "regret"}},
     "defaults, 4 updates/step": {"training": {"router_updates_per_step": 4}},
     "defaults, 2 updates/step": {"training": {"router_updates_per_step": 2}},
     "defaults, source x2 scenarios, 2 updates/step": {"source_scale": 2, "training": {"router_updates_per_step": 2}},
-    # with four updates per step (the defaults since item 16), the narrower router again: the
+    # with four updates per step (the defaults since item 17), the narrower router again: the
     # throughput issue's router overhead at batch 1 and the training step's with four updates
     "defaults, source x2 scenarios, router width 128": {"source_scale": 2, "router_config": {"width": 128}},
 }

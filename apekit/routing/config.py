@@ -36,7 +36,7 @@ class TrainingConfig:
         router_batch_size: replayed samples per router update (None: the training batch size).
         router_updates_per_step: router updates after each deep update (default 4, beyond the
             paper's one: the development protocol's two-scale grid, README "Development
-            protocol" item 16 — with one, a router beside a strong deep expert collapsed onto it).
+            protocol" items 16–17 — with one, a router beside a strong deep expert collapsed onto it).
         buffer_capacity: footprint buffer size (samples).
         buffer_policy: ``"reservoir"`` (uniform over all footprints) or ``"fifo"``.
         grad_clip: clip each optimiser's gradient norm to this (None: no clipping).
