@@ -121,7 +121,7 @@ def endpoint_metrics(data, cfg) -> Dict[str, Dict[str, float]]:
 def summarise(result, cfg) -> List[Dict[str, Any]]:
     """Per test domain and router: mean per-sample minADE_K of deep, rule, APE, oracle (all seeds);
     on the source's own test split also minFDE_K and miss rate (:func:`endpoint_metrics`, and the
-    ``mix`` row's from the bench's table)."""
+    ``mix`` rows' from the bench's table)."""
     out = []
     for direction in [result.directions[-1]]:
         for (deep, test), data in direction.collected.items():
@@ -133,20 +133,21 @@ def summarise(result, cfg) -> List[Dict[str, Any]]:
             for router, choice in data.choices.items():
                 if router != "oracle":
                     entry[router] = float(ade[rows, choice[ok]].mean())
-            # the composed-modes row (`APE (<deep>, mix)`: the table's row, scored by the bench
-            # over the samples with a valid ground truth, the same ones as above)
-            mixed = [r for r in direction.rows if r.get("router") == "mix" and r["test"] == test
-                     and r["method"] == f"APE ({deep}, mix)"]
-            if mixed:
-                if mixed[0]["num_samples"] != entry["n"]:
-                    raise RuntimeError(f"mix row of {test!r} scored {mixed[0]['num_samples']} samples, "
+            # the composed-modes rows (`APE (<deep>, mix)` and `APE (<deep>, mix, <entry>)`, the
+            # latter the rule expert where a set-level support entry falls back): the table's
+            # rows, scored by the bench over the samples with a valid ground truth, as above
+            mixed = [r for r in direction.rows if str(r.get("router", "")).startswith("mix") and r["test"] == test
+                     and r["method"].startswith(f"APE ({deep}, mix")]
+            for r in mixed:
+                if r["num_samples"] != entry["n"]:
+                    raise RuntimeError(f"{r['method']} row of {test!r} scored {r['num_samples']} samples, "
                                        f"the per-sample table {entry['n']}")
-                entry["mix"] = float(mixed[0]["minADE"])
+                entry[r["router"]] = float(r["minADE"])
             if test == direction.source:
                 entry["endpoints"] = endpoint_metrics(data, cfg)
-                if mixed:  # the composed modes' endpoints, as the bench's table row scores them
-                    entry["endpoints"]["minFDE"]["mix"] = float(mixed[0]["minFDE"])
-                    entry["endpoints"]["miss_rate"]["mix"] = float(mixed[0]["miss_rate"])
+                for r in mixed:  # the composed modes' endpoints, as the bench's table rows score them
+                    entry["endpoints"]["minFDE"][r["router"]] = float(r["minFDE"])
+                    entry["endpoints"]["miss_rate"][r["router"]] = float(r["miss_rate"])
             out.append(entry)
     return out
 

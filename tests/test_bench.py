@@ -292,3 +292,30 @@ def test_config_file_routers_and_experts_hold_unless_the_command_line_names_them
         assert plain.routers == ("learned", "bootstrap") and plain.experts == ("mtr", "constvel")
     with pytest.raises(ValueError, match="--router accepts"):
         _config_from_args(parser.parse_args(["bench", "--router", "oracle"]))
+
+
+def test_mix_under_a_set_level_entry_is_the_rule_where_it_falls_back_and_the_mix_elsewhere(tiny_result):
+    """``APE (mtr, mix, cons@set[-only])``: a set that falls back as a whole scores as the rule
+    expert's row; under ``@set-only`` a set that stays scores as the plain ``mix`` row; under
+    ``@set`` a set that stays and has no sample outside the support, too."""
+    from apekit.routing.set_fallback import set_falls_back
+
+    metrics = ("minADE", "minFDE", "miss_rate", "mAP")
+    compared = 0
+    for d in tiny_result.directions:
+        rows = {(r["method"], r["test"]): r for r in d.rows}
+        for (deep, test), data in d.collected.items():
+            outside = data.outside_support["learned+cons"]
+            falls = set_falls_back(outside, max_share=tiny_result.config["set_fallback_share"])
+            for entry, per_sample in (("cons@set", True), ("cons@set-only", False)):
+                hybrid = rows[(f"APE ({deep}, mix, {entry})", test)]
+                assert hybrid["router"] == f"mix+{entry}" and hybrid["num_samples"] == rows[("constvel", test)]["num_samples"]
+                if falls:
+                    expected = rows[("constvel", test)]
+                elif not per_sample or not outside.any():
+                    expected = rows[(f"APE ({deep}, mix)", test)]
+                else:
+                    continue
+                assert all(hybrid[m] == expected[m] for m in metrics), (entry, test, falls)
+                compared += 1
+    assert compared >= 2

@@ -30,7 +30,7 @@ from apekit.data.geometry import BatchGeometry
 from apekit.routing.ensemble import APE
 from apekit.routing.mixing import mix_candidates
 from apekit.routing.novelty import needs_bootstrap, support_aware
-from apekit.routing.set_fallback import SupportEntry, set_fallback, split_support
+from apekit.routing.set_fallback import SupportEntry, fallback_mask, set_fallback, split_support
 from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
@@ -282,6 +282,28 @@ def _label(router: str, deep: str) -> str:
     return f"APE ({deep}, {router})"
 
 
+def _mix_under_support_rows(data: Collected, deep_name: str, test: str, train: str, cfg: BenchConfig,
+                            mixed_traj: np.ndarray, mixed_probs: np.ndarray) -> List[Dict[str, Any]]:
+    """One ``APE (<deep>, mix, <entry>)`` row per set-level support entry (``cons@set``,
+    ``cons@set-only``): the rule expert (the last candidate) where the entry falls back
+    (:func:`~apekit.routing.set_fallback.fallback_mask`), the composed modes everywhere else.
+    ``mixed_traj`` ``[N, K, F, 2]`` / ``mixed_probs`` ``[N, K]``: the ``mix`` row's prediction."""
+    rows = []
+    rule_traj, rule_probs = data.candidate(data.names[-1])
+    for e in set_fallback_rows(cfg):
+        if e.support_row not in data.outside_support:
+            continue
+        mask = fallback_mask(data.outside_support[e.support_row], per_sample=e.per_sample,
+                             max_share=cfg.set_fallback_share)
+        traj, probs = mixed_traj.copy(), mixed_probs.copy()
+        traj[mask], probs[mask] = rule_traj[mask], rule_probs[mask]
+        entry = e.row[len("learned+"):]
+        row = _metrics_row(f"APE ({deep_name}, mix, {entry})", test, train, traj, probs, data, cfg)
+        row["router"] = f"mix+{entry}"
+        rows.append(row)
+    return rows
+
+
 def _add_rows(result: DirectionResult, data: Collected, deep_name: str, rule_names: Sequence[str], test: str,
               train: str, cfg: BenchConfig, router_names: Sequence[str], *, with_rules: bool) -> None:
     in_d = test == train
@@ -299,10 +321,11 @@ def _add_rows(result: DirectionResult, data: Collected, deep_name: str, rule_nam
         result.diagnostics.append(diag)
     if "learned" in router_names:
         mixed = mix_candidates(data.candidates_tensor(), torch.from_numpy(data.scores["learned"]), cfg.k)
-        row = _metrics_row(f"APE ({deep_name}, mix)", test, train, mixed.trajectories.numpy(),
-                           mixed.probabilities.numpy(), data, cfg)
+        mixed_traj, mixed_probs = mixed.trajectories.numpy(), mixed.probabilities.numpy()
+        row = _metrics_row(f"APE ({deep_name}, mix)", test, train, mixed_traj, mixed_probs, data, cfg)
         row["router"] = "mix"
         rows.append(row)
+        rows.extend(_mix_under_support_rows(data, deep_name, test, train, cfg, mixed_traj, mixed_probs))
     rows.append(_metrics_row(f"Oracle ({deep_name})", test, train, *data.routed("oracle"), data, cfg))
 
 

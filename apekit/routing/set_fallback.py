@@ -112,11 +112,31 @@ def set_fallback(choice: ArrayLike, outside: ArrayLike, *, rule_index: int,
     share = _check_share(max_share)
     if tuple(choice.shape) != tuple(outside.shape) or len(choice.shape) != 1:
         raise ValueError(f"choice and outside must both be [N], got {tuple(choice.shape)} and {tuple(outside.shape)}")
-    n = int(choice.shape[0])
-    if n == 0:
+    if int(choice.shape[0]) == 0:
         return choice
-    frac = float(outside.sum()) / n
-    return choice if frac <= share else _all(choice, rule_index)
+    return _all(choice, rule_index) if set_falls_back(outside, max_share=share) else choice
+
+
+def set_falls_back(outside: ArrayLike, *, max_share: float = DEFAULT_MAX_SHARE) -> bool:
+    """True when more than ``max_share`` of ``outside`` ``[N]`` (bool: the sample is outside the
+    support) is true: the set goes to the rule expert as a whole. False for an empty set."""
+    share = _check_share(max_share)
+    n = int(outside.shape[0])
+    return n > 0 and float(outside.sum()) / n > share
+
+
+def fallback_mask(outside: np.ndarray, *, per_sample: bool, max_share: float = DEFAULT_MAX_SHARE) -> np.ndarray:
+    """``[N]`` bool: the samples a set-level entry sends to the rule expert whatever the router
+    chose — every sample of a set that falls back (:func:`set_falls_back`); on a set that stays,
+    the samples outside the support for ``@set`` (``per_sample``) and none for ``@set-only``.
+    What the ``APE (<deep>, mix, <entry>)`` rows of ``apekit bench`` keep the rule expert for
+    (the composed modes elsewhere)."""
+    outside = np.asarray(outside, dtype=bool)
+    if outside.ndim != 1:
+        raise ValueError(f"outside must be [N], got {outside.shape}")
+    if set_falls_back(outside, max_share=max_share):
+        return np.ones_like(outside)
+    return outside.copy() if per_sample else np.zeros_like(outside)
 
 
 def _all(choice: ArrayLike, rule_index: int) -> ArrayLike:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from apekit.routing.set_fallback import (DEFAULT_MAX_SHARE, SupportShareMonitor, set_fallback,
-                                         split_support)
+from apekit.routing.set_fallback import (DEFAULT_MAX_SHARE, SupportShareMonitor, fallback_mask, set_fallback,
+                                         set_falls_back, split_support)
 
 
 def test_a_set_falls_back_only_above_the_share():
@@ -26,6 +26,23 @@ def test_a_set_falls_back_only_above_the_share():
     with pytest.raises(ValueError, match="max_share"):
         set_fallback(choice, two, rule_index=1, max_share=1.5)
     assert 0.0 < DEFAULT_MAX_SHARE < 1.0
+
+
+def test_the_fallback_mask_is_the_whole_set_the_outside_samples_or_none():
+    two = np.array([True, True, False, False, False])  # 40% outside
+    assert set_falls_back(two, max_share=0.39) and not set_falls_back(two, max_share=0.4)
+    assert not set_falls_back(np.zeros(0, bool)) and set_falls_back(torch.tensor(two), max_share=0.2)
+    # the set falls back: every sample, for both set-level forms
+    for per_sample in (True, False):
+        assert fallback_mask(two, per_sample=per_sample, max_share=0.39).tolist() == [True] * 5
+    # it stays: `@set` keeps the per-sample fallback, `@set-only` none
+    assert fallback_mask(two, per_sample=True, max_share=0.4).tolist() == two.tolist()
+    assert fallback_mask(two, per_sample=False, max_share=0.4).tolist() == [False] * 5
+    assert fallback_mask(np.zeros(0, bool), per_sample=True).shape == (0,)
+    with pytest.raises(ValueError, match=r"\[N\]"):
+        fallback_mask(np.zeros((2, 2), bool), per_sample=True)
+    with pytest.raises(ValueError, match="max_share"):
+        fallback_mask(two, per_sample=True, max_share=-0.1)
 
 
 def test_support_entries_name_their_set_level_form():
