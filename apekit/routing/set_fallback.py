@@ -23,7 +23,9 @@ The default APE is ``cons@set`` calibrated at q = 0.99 (README, "Development pro
 10–11).
 
 :func:`set_fallback` applies the rule to one set (what ``apekit bench`` and ``apekit eval``
-report as ``learned+<novelty>@set`` / ``@set-only``); :class:`SupportShareMonitor` is its
+report as ``learned+<novelty>@set`` / ``@set-only``); :func:`fallback_mask` gives the samples an
+entry sends to the rule expert whatever the router chose (the bench's ``APE (<deep>, mix,
+<entry>)`` rows keep the composed modes for the others); :class:`SupportShareMonitor` is the
 streaming form for a deployment that sees its domain batch by batch.
 """
 
