@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import statistics
-import time
-from typing import Callable, Dict, List, Tuple
+import sys
+from typing import Callable, Dict
 
 import torch
 
@@ -31,7 +32,12 @@ import apekit
 from apekit.optim import adamw
 from apekit.testing import random_batch
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_router_overhead import paired  # noqa: E402  (the same alternating A/B timing)
+
 PAST, FUTURE = 11, 80
+#: Untimed pairs before the timed ones (their steps count for the bit-identity check).
+WARMUP = 3
 
 
 def models() -> Dict[str, torch.nn.Module]:
@@ -41,19 +47,6 @@ def models() -> Dict[str, torch.nn.Module]:
     router = apekit.create_router("learned", embedding_dim=small.embedding_dim, future_len=FUTURE,
                                   num_modes=small.num_modes, num_experts=2, width=256)
     return {"learned router (w 256)": router, "MTR small": small, "MTR paper": paper}
-
-
-def alternate(a: Callable[[], None], b: Callable[[], None], reps: int, warmup: int = 3) -> Tuple[List[float], List[float]]:
-    for _ in range(warmup):
-        a()
-        b()
-    ta, tb = [], []
-    for i in range(reps):
-        for fn, out in ([(a, ta), (b, tb)] if i % 2 == 0 else [(b, tb), (a, ta)]):
-            t0 = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - t0)
-    return ta, tb
 
 
 def same(x: torch.nn.Module, y: torch.nn.Module) -> bool:
@@ -84,20 +77,13 @@ def bench_step(name: str, model: torch.nn.Module, reps: int, make=adamw, label: 
         state["identical"] &= same(ours, theirs)
 
     a, b = step(list(ours.parameters()), opt_ours), step(list(theirs.parameters()), opt_theirs)
-    ta, tb = [], []
-    for i in range(reps + 3):
-        order = [(a, ta), (b, tb)] if i % 2 == 0 else [(b, tb), (a, ta)]
-        for fn, out in order:
-            t0 = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - t0)
-        pair_done()
-    ma, mb = statistics.median(ta[3:]), statistics.median(tb[3:])
+    ta, tb = paired(a, b, reps, WARMUP, after_pair=pair_done)
+    ma, mb = statistics.median(ta), statistics.median(tb)
     n = sum(1 for _ in model.parameters())
     foreach = opt_ours.param_groups[0]["foreach"]
     print(f"  {name:<24} {n:4d} tensors, {sum(p.numel() for p in model.parameters()) / 1e6:6.2f} M params | "
           f"{label} (foreach={foreach}) {ma * 1e3:8.3f} ms | torch default {mb * 1e3:8.3f} ms | ratio {ma / mb:.3f} | "
-          f"bit-identical after {reps + 3} steps: {state['identical']}")
+          f"bit-identical after {reps + WARMUP} steps: {state['identical']}")
 
 
 def bench_training_step(reps: int, batch_size: int = 16) -> None:
@@ -122,10 +108,10 @@ def bench_training_step(reps: int, batch_size: int = 16) -> None:
             opt.step()
         return run
 
-    ta, tb = alternate(step(ours, opt_ours), step(theirs, opt_theirs), reps)
+    ta, tb = paired(step(ours, opt_ours), step(theirs, opt_theirs), reps, WARMUP)
     ma, mb = statistics.median(ta), statistics.median(tb)
     print(f"  MTR small training step B={batch_size}: apekit {ma * 1e3:8.2f} ms | torch default {mb * 1e3:8.2f} ms | "
-          f"ratio {ma / mb:.3f} | weights bit-identical after {reps + 3} steps each: {same(ours, theirs)}")
+          f"ratio {ma / mb:.3f} | weights bit-identical after {reps + WARMUP} steps each: {same(ours, theirs)}")
 
 
 def main() -> None:

@@ -40,7 +40,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from typing import Callable, Dict, List, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import torch
 
@@ -76,11 +76,15 @@ def batch_of(cfg: Dict, size: int, seed: int = 0):
                         num_points=cfg["points"], seed=seed)
 
 
-def paired(a: Callable[[], None], b: Callable[[], None], reps: int, warmup: int) -> Tuple[List[float], List[float]]:
-    """Time a and b ``reps`` times each, back to back, alternating the order."""
+def paired(a: Callable[[], None], b: Callable[[], None], reps: int, warmup: int,
+           after_pair: Optional[Callable[[], None]] = None) -> Tuple[List[float], List[float]]:
+    """Time a and b ``reps`` times each, back to back, alternating the order, after ``warmup``
+    untimed pairs; ``after_pair`` (untimed) runs after every pair, warm-up ones included."""
     for _ in range(warmup):
         a()
         b()
+        if after_pair is not None:
+            after_pair()
     ta, tb = [], []
     for i in range(reps):
         order = [(a, ta), (b, tb)] if i % 2 == 0 else [(b, tb), (a, ta)]
@@ -88,6 +92,8 @@ def paired(a: Callable[[], None], b: Callable[[], None], reps: int, warmup: int)
             t0 = time.perf_counter()
             fn()
             out.append(time.perf_counter() - t0)
+        if after_pair is not None:
+            after_pair()
     return ta, tb
 
 
