@@ -21,11 +21,14 @@ import numpy as np
 import torch
 
 from apekit.devices import module_device, move_batch
+from apekit.metrics import torch_displacement as tdisp
 from apekit.metrics.inputs import to_numpy
 from apekit.metrics.suite import MetricResult, evaluate
 from apekit.routing.ensemble import APE
 from apekit.routing.base import Candidates, Router
 from apekit.routing.ranking import candidate_min_ade, ground_truth
+from apekit.routing.output_mode import MIX_SCORES, compose_output, fallback_for, parse_output
+from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
 from apekit.typing import Batch
 
 
@@ -67,6 +70,45 @@ class Collected:
         c = self.choices[router]
         ar = np.arange(len(self))
         return self.trajectories[ar, c], self.probabilities[ar, c]
+
+    def output(self, name: str, *, k: Optional[int] = None,
+               max_share: float = DEFAULT_MAX_SHARE) -> Tuple[np.ndarray, np.ndarray]:
+        """``(trajectories [N, k, F, 2], probabilities [N, k])`` of an output name
+        (:mod:`apekit.routing.output_mode`): a router's routed prediction (:meth:`routed`) for
+        ``learned``, ``learned+cons@set``, ...; for ``mix`` / ``mix+<entry>`` the composed modes
+        under the learned router's scores, the rule expert where the entry falls back over this
+        set (``max_share``: the set-level share; ``k``: output modes, None = the candidates')."""
+        spec = parse_output(name)
+        if spec.compose != "mix":
+            return self.routed(name)
+        if MIX_SCORES not in self.scores:
+            raise KeyError(f"output {name!r} mixes under the {MIX_SCORES!r} router's scores, not collected here")
+        entry = spec.support
+        outside = None if entry is None else self.outside_support.get(entry.support_row)
+        if entry is not None and outside is None:
+            raise KeyError(f"output {name!r} needs the outside-the-support flags of {entry.support_row!r}, "
+                           f"collected: {sorted(self.outside_support)}")
+        mask = fallback_for(entry, outside, max_share=max_share)
+        out = compose_output(self.candidates_tensor(), torch.from_numpy(self.scores[MIX_SCORES]), k,
+                             fallback=None if mask is None else torch.from_numpy(mask))
+        return out.trajectories.numpy(), out.probabilities.numpy()
+
+    def per_sample_min_ade(self, name: str, *, k: Optional[int] = None,
+                           max_share: float = DEFAULT_MAX_SHARE) -> np.ndarray:
+        """``[N]`` minADE_K (metres, NaN without a valid step) of :meth:`output` ``name``: the
+        chosen candidate's entry of :attr:`min_ade` for a router, the composed modes' own
+        (same convention and precision) for ``mix`` / ``mix+<entry>``."""
+        if parse_output(name).compose != "mix":
+            return self.min_ade[np.arange(len(self)), self.choices[name]]
+        traj = torch.from_numpy(self.output(name, k=k, max_share=max_share)[0])
+        return to_numpy(tdisp.min_ade(traj, torch.from_numpy(self.gt).to(traj.dtype), torch.from_numpy(self.gt_valid)))
+
+    def has_output(self, name: str) -> bool:
+        """Whether :meth:`output` can give ``name`` from what was collected."""
+        spec = parse_output(name)
+        if spec.compose != "mix":
+            return name in self.choices
+        return MIX_SCORES in self.scores and (spec.support is None or spec.support.support_row in self.outside_support)
 
     def subset(self, mask: np.ndarray) -> "Collected":
         idx = np.flatnonzero(mask)

@@ -33,6 +33,7 @@ from apekit.routing.base import Candidates, RoutingDecision, stack_candidates
 from apekit.routing.buffer import FootprintBuffer
 from apekit.routing.concurrent import RouterTrainer
 from apekit.routing.config import TrainingConfig
+from apekit.routing.output_mode import compose_output
 from apekit.typing import Batch
 
 __all__ = ["WrapOutput", "WrappedAPE", "wrap", "default_feature_fn", "encoder_candidates",
@@ -127,6 +128,14 @@ class WrapOutput:
     features: SceneFeatures
     model_prediction: Prediction
     routed_output: Any = None
+
+    def mixed(self, k: Optional[int] = None, *, fallback: Optional[torch.Tensor] = None,
+              temperature: float = 1.0) -> Prediction:
+        """The composed output (:func:`apekit.routing.output_mode.compose_output`, as
+        :meth:`apekit.routing.ensemble.APEOutput.mixed`): every candidate's modes under these
+        router scores, the rule expert's (the last candidate's) prediction where ``fallback``
+        ``[B]`` is true. Returns ``[B, k, F, 2]`` metres / ``[B, k]``."""
+        return compose_output(self.candidates, self.scores, k, fallback=fallback, temperature=temperature)
 
 
 def _config_diff(mine: dict, theirs: dict) -> List[str]:

@@ -133,7 +133,7 @@ def test_the_set_only_row_is_the_plain_learned_router_or_the_rule_everywhere(tin
             assert f"APE ({deep}, learned+cons@set-only)" in methods
     from apekit.bench.commands import default_router
 
-    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "learned+cons@set"
+    assert default_router(tiny_result.directions[0].collected[("mtr", "urban")]) == "mix+cons@set-only"
 
 
 def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_result):
@@ -158,6 +158,12 @@ def test_the_ood_mix_curve_of_a_set_level_router_decides_on_each_drawn_set(tiny_
     only_never = ood_mix_curve(*pools, router="learned+cons@set-only", deep="mtr", repeats=2, max_share=1.0)
     plain = ood_mix_curve(*pools, router="learned", deep="mtr", repeats=2)
     assert [r["gain_minADE"] for r in only_never] == pytest.approx([r["gain_minADE"] for r in plain], nan_ok=True)
+    # the default APE's composed output decides the same way: the rule on a set that falls back, the mix else
+    mix_only = ood_mix_curve(*pools, router="mix+cons@set-only", deep="mtr", repeats=2, max_share=0.5)
+    assert [r["gain_minADE"] for r in mix_only] == pytest.approx([r["gain_minADE"] for r in everywhere])
+    mix_never = ood_mix_curve(*pools, router="mix+cons@set-only", deep="mtr", repeats=2, max_share=1.0)
+    mix = ood_mix_curve(*pools, router="mix", deep="mtr", repeats=2)
+    assert [r["gain_minADE"] for r in mix_never] == pytest.approx([r["gain_minADE"] for r in mix], nan_ok=True)
 
 
 def test_across_seeds_is_the_mean_and_spread_of_each_point():
@@ -187,12 +193,17 @@ def test_ablate_with_several_seeds_reports_every_seeds_curve(tiny_result, tmp_pa
     from apekit.bench.commands import default_router
     from apekit.cli import main
 
-    first = tiny_result.directions[0]
-    router = default_router(first.collected[("mtr", "urban")])
-    second = copy.copy(first)
-    ood = copy.copy(first.collected[("mtr", "highway")])
-    ood.choices = {**ood.choices, router: 1 - ood.choices[router]}  # every choice flipped (mtr <-> constvel)
-    second.collected = {**first.collected, ("mtr", "highway"): ood}
+    trained = tiny_result.directions[0]
+    router = default_router(trained.collected[("mtr", "urban")])
+    assert router == "mix+cons@set-only"
+    first, second = copy.copy(trained), copy.copy(trained)
+    for run, prefer in ((first, 0), (second, 1)):  # the first seed's router prefers mtr, the second's constvel
+        ood = copy.copy(trained.collected[("mtr", "highway")])
+        scores = np.full((len(ood), 2), -10.0, np.float32)
+        scores[:, prefer] = 10.0
+        ood.scores = {**ood.scores, "learned": scores}
+        ood.outside_support = {**ood.outside_support, "learned+cons": np.zeros(len(ood), bool)}  # never falls back
+        run.collected = {**trained.collected, ("mtr", "highway"): ood}
     fake = copy.copy(tiny_result)
     fake.seed_directions = [[first], [second]]
     monkeypatch.setattr(runner, "run_bench", lambda cfg, progress=True: fake)
@@ -319,3 +330,37 @@ def test_mix_under_a_set_level_entry_is_the_rule_where_it_falls_back_and_the_mix
                 assert all(hybrid[m] == expected[m] for m in metrics), (entry, test, falls)
                 compared += 1
     assert compared >= 2
+
+
+def test_the_composed_rows_intervals_and_gap_closed_come_from_the_one_output_function(tiny_result):
+    """Every ``APE (<deep>, mix[, <entry>])`` row scores :meth:`Collected.output` (the function
+    ``apekit predict`` and the ablations call), reports its gap closed from its own per-sample
+    minADE, and the default APE's row has a paired interval; for an argmax router the per-sample
+    minADE and gap closed are the routing diagnostics' own."""
+    from apekit.bench.runner import composed_outputs
+    from apekit.bench.seeds import per_sample_difference
+    from apekit.evaluation import score
+    from apekit.metrics import min_ade
+    from apekit.routing.diagnostics import prediction_gap_closed, routing_diagnostics
+
+    cfg = BenchConfig(**{k: v for k, v in tiny_result.config.items() if k != "training"})
+    d = tiny_result.directions[0]
+    rows = {(r["method"], r["test"]): r for r in d.rows}
+    for (deep, test), data in d.collected.items():
+        names = composed_outputs(cfg, data)
+        assert names == ["mix", "mix+cons@set", "mix+cons@set-only"]
+        for name in names:
+            traj, probs = data.output(name, k=cfg.k, max_share=cfg.set_fallback_share)
+            row = rows[(f"APE ({deep}, {name.replace('+', ', ', 1)})", test)]
+            assert row["minADE"] == score(traj, probs, data, k=cfg.k).minADE
+            ade = data.per_sample_min_ade(name, k=cfg.k, max_share=cfg.set_fallback_share)
+            assert np.allclose(ade, min_ade(traj, data.gt, data.gt_valid), equal_nan=True, atol=1e-5)
+            assert row["gap_closed_minADE"] == prediction_gap_closed(data.min_ade, ade)
+        ok = np.isfinite(data.min_ade).all(axis=1)
+        diag = routing_diagnostics(data.min_ade[ok], data.choices["learned"][ok], data.scores["learned"][ok])
+        assert prediction_gap_closed(data.min_ade, data.per_sample_min_ade("learned")) == diag.overall.gap_closed
+        diff = per_sample_difference(data, "mix+cons@set-only", k=cfg.k, max_share=cfg.set_fallback_share)
+        assert diff.shape == (int(ok.sum()),)
+    iv = [i for i in tiny_result.meta["intervals"] if i["router"] == "mix+cons@set-only"]
+    assert len(iv) == sum(len(dr.collected) for dr in tiny_result.directions)
+    assert all(np.isfinite(i["ape_minus_best_minADE"]) for i in iv)

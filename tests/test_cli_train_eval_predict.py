@@ -179,7 +179,7 @@ def test_predict_writes_one_documented_row_per_sample(run, capsys, tmp_path):
 
     path = tmp_path / "preds.parquet"
     rc, out, err = _apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
-                           "--out", path, "--all-candidates", "--no-progress")
+                           "--out", path, "--all-candidates", "--no-progress", "--router", "learned")
     assert rc == 0, err
     table = pq.read_table(path)
     experts = ["mtr", "constvel"]
@@ -207,7 +207,7 @@ def test_predict_with_the_set_level_router_falls_back_for_the_whole_set_or_not_a
     from apekit.commands.predict import read_predictions
 
     got = {}
-    for router in ("learned+cons", "learned+cons@set", "learned+cons@set-only", None):
+    for router in ("learned+cons", "learned+cons@set", "learned+cons@set-only", "learned"):
         path = tmp_path / f"{router}.parquet"
         rc, out, err = _apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
                                "--out", path, "--all-candidates", "--no-progress",
@@ -215,7 +215,7 @@ def test_predict_with_the_set_level_router_falls_back_for_the_whole_set_or_not_a
         assert rc == 0, err
         got[router] = (read_predictions(path), out)
     base, (at_set, out) = got["learned+cons"][0], got["learned+cons@set"]
-    plain, (only, only_out) = got[None][0], got["learned+cons@set-only"]
+    plain, (only, only_out) = got["learned"][0], got["learned+cons@set-only"]
     assert at_set["metadata"]["apekit.router"] == "learned+cons@set" and "outside the support:" in out
     assert only["metadata"]["apekit.router"] == "learned+cons@set-only"
     share = float(out.split("outside the support: ")[1].split("%")[0]) / 100
@@ -228,6 +228,46 @@ def test_predict_with_the_set_level_router_falls_back_for_the_whole_set_or_not_a
         assert np.array_equal(only["expert_index"], plain["expert_index"])  # the checkpoint's (learned) router
     chosen = at_set["candidate_modes"][np.arange(n), at_set["expert_index"]]
     assert np.array_equal(at_set["modes"], chosen)
+
+
+def test_predict_outputs_the_default_ape_composed_modes_or_the_rule_for_the_whole_set(run, capsys, tmp_path):
+    """With no --router, a learned checkpoint's predictions are the default APE's
+    (``mix+cons@set-only``): the modes composed from every candidate under the learned router's
+    scores, or — when more than the set-level share of the set is outside the ``cons`` support —
+    the rule expert's own prediction for every sample; ``--router mix`` never falls back."""
+    import torch
+
+    from apekit.commands.predict import read_predictions
+    from apekit.routing.base import Candidates
+    from apekit.routing.mixing import mix_candidates
+
+    got = {}
+    for router in (None, "mix", "mix+cons@set-only"):
+        path = tmp_path / f"{router}.parquet"
+        rc, out, err = _apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
+                               "--out", path, "--all-candidates", "--no-progress",
+                               *(("--router", router) if router else ()))
+        assert rc == 0, err
+        got[router] = (read_predictions(path), out)
+    default, out = got[None]
+    assert default["metadata"]["apekit.router"] == "mix+cons@set-only" and "outside the support:" in out
+    assert np.array_equal(default["modes"], got["mix+cons@set-only"][0]["modes"])
+    mix = got["mix"][0]
+    assert mix["metadata"]["apekit.router"] == "mix"
+    cands = Candidates(torch.from_numpy(mix["candidate_modes"]), torch.from_numpy(mix["candidate_probabilities"]),
+                       tuple(mix["experts"]))
+    want = mix_candidates(cands, torch.from_numpy(mix["scores"]), 6)
+    assert np.array_equal(mix["modes"], want.trajectories.numpy())
+    assert np.allclose(mix["probabilities"], want.probabilities.numpy())
+    assert np.array_equal(mix["expert_index"], np.argmax(mix["scores"], axis=1))  # the expert the mix leans on
+    share = float(out.split("outside the support: ")[1].split("%")[0]) / 100
+    n = len(default["expert_index"])
+    if share > 0.45 + 0.005:
+        assert (default["expert_index"] == 1).all()
+        assert np.array_equal(default["modes"], default["candidate_modes"][:, 1])
+    elif share < 0.45 - 0.005:
+        assert np.array_equal(default["modes"], mix["modes"])
+    assert default["modes"].shape == (n, 6, 80, 2)
 
 
 # --------------------------------------------------------------------------- errors

@@ -47,6 +47,14 @@ def test_router_update_never_moves_the_model():
     assert out.candidates.names == ("tinyforecaster", "constvel")
     assert out.prediction.trajectories.shape == (8, 6, 30, 2)
     assert len(ape.buffer) == 8
+    # the composed output of a wrap is the same function's as the bench's and APE.predict's
+    from apekit.routing.mixing import mix_candidates
+
+    pred = ape.predict(b)
+    mixed = pred.mixed(fallback=torch.tensor([True] * 2 + [False] * 6))
+    ref = mix_candidates(pred.candidates, pred.scores, 6)
+    assert torch.equal(mixed.trajectories[2:], ref.trajectories[2:])
+    assert torch.equal(mixed.trajectories[:2], pred.candidates.trajectories[:2, -1])
 
 
 def test_unitraj_conventions():

@@ -27,7 +27,8 @@ import numpy as np
 
 from apekit.evaluation import Collected
 from apekit.metrics import min_ade, min_ade_fde_at_horizons, min_fde, perf_gain
-from apekit.routing.set_fallback import DEFAULT_MAX_SHARE, split_support
+from apekit.routing.output_mode import parse_output
+from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
 
 
 def _gains(proposed: np.ndarray, baseline: np.ndarray) -> np.ndarray:
@@ -40,21 +41,23 @@ def _gains(proposed: np.ndarray, baseline: np.ndarray) -> np.ndarray:
     return out
 
 
-def _routed_and_deep(data: Collected, router: str, deep: str):
-    routed, _ = data.routed(router)
+def _routed_and_deep(data: Collected, router: str, deep: str, max_share: float = DEFAULT_MAX_SHARE):
+    routed, _ = data.output(router, max_share=max_share)
     deep_traj, _ = data.candidate(deep)
     return routed, deep_traj
 
 
 def _per_sample(data: Collected, router: str, deep: str) -> np.ndarray:
     """``[n, 4]`` (routed minADE, routed minFDE, deep minADE, deep minFDE) of the samples with
-    a valid ground-truth step; for a set-level router (``<router>@set`` / ``@set-only``)
-    ``[n, 7]``: the per-sample router's two (``learned+<novelty>``, or ``learned`` for
-    ``@set-only``), the deep expert's two, the rule expert's two and the outside-the-support flag
-    (the set-level choice depends on the drawn set)."""
-    entry = split_support(router)
-    at_set = entry.at_set
-    routed, deep_traj = _routed_and_deep(data, entry.choice_row if at_set else router, deep)
+    a valid ground-truth step; for a set-level output (``learned+<novelty>@set`` / ``@set-only``,
+    ``mix+<novelty>@set`` / ``@set-only``: :mod:`apekit.routing.output_mode`) ``[n, 7]``: the
+    two of what it outputs on a set that does not fall back (``learned+<novelty>`` or
+    ``learned``; ``mix+<novelty>`` or ``mix``), the deep expert's two, the rule expert's two and
+    the outside-the-support flag (the set-level choice depends on the drawn set)."""
+    spec = parse_output(router)
+    entry = spec.support
+    at_set = entry is not None and entry.at_set
+    routed, deep_traj = _routed_and_deep(data, spec.inside.name if at_set else router, deep)
     trajs = (routed, deep_traj) + ((data.trajectories[:, -1],) if at_set else ())
     cols = [f(t, data.gt, data.gt_valid) for t in trajs for f in (min_ade, min_fde)]
     if at_set:
@@ -94,14 +97,16 @@ def ood_mix_curve(id_data: Collected, ood_data: Collected, *, router: str, deep:
     return rows
 
 
-def horizon_curve(data: Collected, *, router: str, deep: str, steps: Optional[Sequence[int]] = None) -> List[Dict[str, float]]:
+def horizon_curve(data: Collected, *, router: str, deep: str, steps: Optional[Sequence[int]] = None,
+                  max_share: float = DEFAULT_MAX_SHARE) -> List[Dict[str, float]]:
     """Rows ``{horizon_steps, horizon_s, gain_minADE, gain_minFDE, ape_minADE, deep_minADE,
     rule_minADE, n}`` for ``h`` in ``steps`` (default every step 1..F): the gains, and the mean
     minADE_K (m) over the first ``h`` steps of the routed prediction, the deep expert and the
     rule expert (the last candidate) that they come from. ``n`` counts the samples with a valid
     step among the first ``h`` (values None where there is none; gains None where the deep
-    expert's error is 0)."""
-    routed, deep_traj = _routed_and_deep(data, router, deep)
+    expert's error is 0). ``router``: any output name (:meth:`~apekit.evaluation.Collected.output`;
+    a set-level one decides on the whole of ``data`` with ``max_share``)."""
+    routed, deep_traj = _routed_and_deep(data, router, deep, max_share)
     F = data.gt.shape[1]
     steps = list(range(1, F + 1)) if steps is None else [int(h) for h in steps]
     r_ade, r_fde = min_ade_fde_at_horizons(routed, data.gt, data.gt_valid, steps)  # [N, H]

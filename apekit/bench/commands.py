@@ -32,7 +32,7 @@ def add_ablate_command(sub) -> None:
     p.add_argument("kind", choices=("ood-mix", "horizon"))
     _add_run_args(p)
     p.add_argument("--router", help="routers to train: learned, bootstrap or both comma-separated (default both, "
-                                    "or the --config file's); the curve is the default APE's (learned+cons@set)")
+                                    "or the --config file's); the curve is the default APE's (mix+cons@set-only)")
     p.set_defaults(func=run_ablate_command, both_ways=False)
 
 
@@ -119,13 +119,18 @@ def run_bench_command(args: argparse.Namespace) -> int:
     return 0
 
 
-#: The default APE's router, in order of preference (``benchmarks/dev_protocol.py`` chose it).
-DEFAULT_ROUTERS = ("learned+cons@set", "learned+cons@set-only", "learned+cons", "learned+bs", "learned")
+#: What stands in for the default APE's output (:data:`apekit.routing.output_mode.DEFAULT_OUTPUT`)
+#: where it was not collected, in order of preference.
+STAND_INS = ("learned+cons@set", "learned+cons@set-only", "learned+cons", "learned+bs", "learned")
 
 
 def default_router(data) -> str:
-    """The first of :data:`DEFAULT_ROUTERS` that ``data`` (a Collected) holds choices of."""
-    return next(r for r in DEFAULT_ROUTERS if r in data.choices)
+    """The default APE's output (``mix+cons@set-only``; ``benchmarks/dev_protocol.py`` chose it:
+    README, "Development protocol") or the first of :data:`STAND_INS` that ``data`` (a Collected)
+    can output (:meth:`~apekit.evaluation.Collected.has_output`)."""
+    from apekit.routing.output_mode import DEFAULT_OUTPUT
+
+    return next(r for r in (DEFAULT_OUTPUT,) + STAND_INS if data.has_output(r))
 
 
 def run_ablate_command(args: argparse.Namespace) -> int:
@@ -155,7 +160,8 @@ def run_ablate_command(args: argparse.Namespace) -> int:
                 curves.append(ood_mix_curve(data[(deep, source)], data[(deep, target)], router=router, deep=deep,
                                             seed=seed, max_share=cfg.set_fallback_share))
             else:
-                curves.append(horizon_curve(data[(deep, target)], router=router, deep=deep))
+                curves.append(horizon_curve(data[(deep, target)], router=router, deep=deep,
+                                            max_share=cfg.set_fallback_share))
         if args.kind == "ood-mix":
             x, xlabel = "ood_share", f"share of OOD ({target}) samples in the test set"
         else:

@@ -36,9 +36,11 @@ class BenchConfig:
             (:mod:`apekit.routing.set_fallback`): a test set more than ``set_fallback_share`` of
             whose samples are outside the support goes to the rule expert as a whole; one ending
             in ``@set-only`` (``cons@set-only``) keeps the plain learned router's choices on the
-            other sets (no per-sample fallback). ``learned+cons@set`` (with ``support_quantile``
-            0.99) is the default APE (chosen on the development shifts of
-            ``benchmarks/dev_protocol.py``; README, "Development protocol").
+            other sets (no per-sample fallback). Each set-level entry also adds the composed
+            row ``APE (<deep>, mix, <entry>)`` (:mod:`apekit.routing.output_mode`);
+            ``mix+cons@set-only`` (with ``support_quantile`` 0.99) is the default APE (chosen on
+            the development shifts of ``benchmarks/dev_protocol.py``; README, "Development
+            protocol", item 21).
         support_quantile: their threshold, a quantile of the score on the source's validation split.
         set_fallback_share: the share of the ``@set`` and ``@set-only`` rows.
         train: training source (any path/spec the data layer reads); None = embedded default.

@@ -28,13 +28,13 @@ from apekit.data.config import BuilderConfig, builder_config
 from apekit.data.dataset import SampleDataset
 from apekit.data.geometry import BatchGeometry
 from apekit.routing.ensemble import APE
-from apekit.routing.mixing import mix_candidates
 from apekit.routing.novelty import needs_bootstrap, support_aware
-from apekit.routing.set_fallback import SupportEntry, fallback_mask, set_fallback, split_support
+from apekit.routing.output_mode import MIX
+from apekit.routing.set_fallback import SupportEntry, set_fallback, split_support
 from apekit.evaluation import Collected, collect, score
 from apekit.interfaces import DeepExpert
 from apekit.registry import create_expert, create_router
-from apekit.routing.diagnostics import routing_diagnostics
+from apekit.routing.diagnostics import prediction_gap_closed, routing_diagnostics
 
 
 @dataclass
@@ -282,26 +282,17 @@ def _label(router: str, deep: str) -> str:
     return f"APE ({deep}, {router})"
 
 
-def _mix_under_support_rows(data: Collected, deep_name: str, test: str, train: str, cfg: BenchConfig,
-                            mixed_traj: np.ndarray, mixed_probs: np.ndarray) -> List[Dict[str, Any]]:
-    """One ``APE (<deep>, mix, <entry>)`` row per set-level support entry (``cons@set``,
-    ``cons@set-only``): the rule expert (the last candidate) where the entry falls back
-    (:func:`~apekit.routing.set_fallback.fallback_mask`), the composed modes everywhere else.
-    ``mixed_traj`` ``[N, K, F, 2]`` / ``mixed_probs`` ``[N, K]``: the ``mix`` row's prediction."""
-    rows = []
-    rule_traj, rule_probs = data.candidate(data.names[-1])
-    for e in set_fallback_rows(cfg):
-        if e.support_row not in data.outside_support:
-            continue
-        mask = fallback_mask(data.outside_support[e.support_row], per_sample=e.per_sample,
-                             max_share=cfg.set_fallback_share)
-        traj, probs = mixed_traj.copy(), mixed_probs.copy()
-        traj[mask], probs[mask] = rule_traj[mask], rule_probs[mask]
-        entry = e.row[len("learned+"):]
-        row = _metrics_row(f"APE ({deep_name}, mix, {entry})", test, train, traj, probs, data, cfg)
-        row["router"] = f"mix+{entry}"
-        rows.append(row)
-    return rows
+def composed_outputs(cfg: BenchConfig, data: Collected) -> List[str]:
+    """The composed outputs (:mod:`apekit.routing.output_mode`) the table reports for a set, in
+    row order: ``mix``, then ``mix+<entry>`` for each set-level support entry of ``cfg.support``
+    whose flags were collected (``mix+cons@set``, ``mix+cons@set-only``: the default APE)."""
+    names = [MIX] + [f"{MIX}+{e.row[len('learned+'):]}" for e in set_fallback_rows(cfg)]
+    return [n for n in names if data.has_output(n)]
+
+
+def _composed_label(name: str, deep: str) -> str:
+    """``APE (mtr, mix)``, ``APE (mtr, mix, cons@set-only)``."""
+    return f"APE ({deep}, {name.replace('+', ', ', 1)})"
 
 
 def _add_rows(result: DirectionResult, data: Collected, deep_name: str, rule_names: Sequence[str], test: str,
@@ -320,12 +311,13 @@ def _add_rows(result: DirectionResult, data: Collected, deep_name: str, rule_nam
         rows.append(row)
         result.diagnostics.append(diag)
     if "learned" in router_names:
-        mixed = mix_candidates(data.candidates_tensor(), torch.from_numpy(data.scores["learned"]), cfg.k)
-        mixed_traj, mixed_probs = mixed.trajectories.numpy(), mixed.probabilities.numpy()
-        row = _metrics_row(f"APE ({deep_name}, mix)", test, train, mixed_traj, mixed_probs, data, cfg)
-        row["router"] = "mix"
-        rows.append(row)
-        rows.extend(_mix_under_support_rows(data, deep_name, test, train, cfg, mixed_traj, mixed_probs))
+        for name in composed_outputs(cfg, data):
+            row = _metrics_row(_composed_label(name, deep_name), test, train,
+                               *data.output(name, k=cfg.k, max_share=cfg.set_fallback_share), data, cfg)
+            row["gap_closed_minADE"] = prediction_gap_closed(
+                data.min_ade, data.per_sample_min_ade(name, k=cfg.k, max_share=cfg.set_fallback_share))
+            row["router"] = name
+            rows.append(row)
     rows.append(_metrics_row(f"Oracle ({deep_name})", test, train, *data.routed("oracle"), data, cfg))
 
 
@@ -396,22 +388,27 @@ def run_bench(cfg: BenchConfig, *, progress: bool = True, out_dir: Optional[str]
             write_outputs(runs[-1], str(sub))
     rows = aggregate_rows([r.rows for r in runs]) if len(runs) > 1 else runs[0].rows
     meta = dict(runs[0].meta, seconds=round(time.perf_counter() - t0, 1), seeds=seeds,
-                intervals=_intervals(runs))
+                intervals=_intervals(runs, cfg))
     return BenchResult(rows=rows, config=cfg.to_dict(), meta=meta,
                        diagnostics=[g for r in runs for g in r.diagnostics], directions=runs[-1].directions,
                        per_seed=[r.rows for r in runs], seed_directions=[r.directions for r in runs])
 
 
-def _intervals(runs: Sequence[BenchResult]) -> List[Dict[str, Any]]:
-    """Per APE row (router, deep expert, test, train): the paired interval over all seeds."""
+def _intervals(runs: Sequence[BenchResult], cfg: BenchConfig) -> List[Dict[str, Any]]:
+    """Per APE row (router or composed output, deep expert, test, train): the paired interval
+    over all seeds."""
     out = []
     for run_dirs in zip(*[r.directions for r in runs]):
         source = run_dirs[0].source
         for key in run_dirs[0].collected:
             deep, test = key
-            routers = [n for n in run_dirs[0].collected[key].choices if n != "oracle"]
+            first = run_dirs[0].collected[key]
+            routers = [n for n in first.choices if n != "oracle"]
+            if "learned" in first.choices:
+                routers += composed_outputs(cfg, first)
             for router in routers:
-                diffs = [per_sample_difference(d.collected[key], router) for d in run_dirs]
+                diffs = [per_sample_difference(d.collected[key], router, k=cfg.k, max_share=cfg.set_fallback_share)
+                         for d in run_dirs]
                 mean, low, high = paired_interval(diffs)
                 out.append({"router": router, "deep_expert": deep, "test": test, "train": source,
                             "ape_minus_best_minADE": mean, "ci95_low": low, "ci95_high": high})

@@ -10,23 +10,27 @@ not distinguishable from the best single expert at this sample size.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from apekit.evaluation import Collected
+from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
 
 METRICS = ("mAP", "minADE", "minFDE", "miss_rate", "brier_minFDE", "gap_closed_minADE")
 
 
-def per_sample_difference(data: Collected, router: str) -> np.ndarray:
-    """``[N]`` routed minus best-single-expert per-sample minADE_K (metres), valid samples only."""
+def per_sample_difference(data: Collected, router: str, *, k: Optional[int] = None,
+                          max_share: float = DEFAULT_MAX_SHARE) -> np.ndarray:
+    """``[N]`` per-sample minADE_K (metres) of output ``router`` (a router's routed prediction,
+    or a composed ``mix`` / ``mix+<entry>``: :meth:`~apekit.evaluation.Collected.output`) minus
+    the best single expert's, valid samples only."""
     ade = data.min_ade
-    ok = np.isfinite(ade).all(axis=1)
+    routed = data.per_sample_min_ade(router, k=k, max_share=max_share)
+    ok = np.isfinite(ade).all(axis=1) & np.isfinite(routed)
     ade = ade[ok]
     best = int(np.argmin(ade.mean(axis=0)))
-    routed = ade[np.arange(ade.shape[0]), data.choices[router][ok]]
-    return routed - ade[:, best]
+    return routed[ok] - ade[:, best]
 
 
 def paired_interval(diffs: Sequence[np.ndarray], *, n_boot: int = 2000, seed: int = 0) -> Tuple[float, float, float]:

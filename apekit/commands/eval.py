@@ -3,8 +3,9 @@
 Scores a trained APE the way ``apekit bench`` does, through the bench's own code
 (:func:`apekit.bench.runner.evaluate_tests`, :mod:`apekit.bench.report`): the same table (every
 expert, ``APE (<deep>)`` with the checkpoint's router, the support-aware ``APE (<deep>,
-learned+<novelty>)`` rows calibrated on the training source's validation split, the mixed
-prediction, the oracle) and the same ``results.json`` / ``.csv`` / ``.md`` in ``--out``. Each
+learned+<novelty>)`` rows calibrated on the training source's validation split, the composed
+``mix`` rows — ``APE (<deep>, mix, cons@set-only)`` is the default APE —, the oracle) and the
+same ``results.json`` / ``.csv`` / ``.md`` in ``--out``. Each
 source is built with the checkpoint's builder configuration (``config.yaml`` beside it); the
 training source itself (the same source string or path as ``train_data_path``) is scored on its
 held-out test split (the split ``apekit train`` made, same seed and fractions), every other

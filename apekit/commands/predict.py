@@ -6,11 +6,12 @@ at the origin facing +x at the current step; world = R(origin_heading) · mode +
 
 - ``sample`` int64: position of the sample in the predicted data set;
 - ``scenario_id``, ``track_id`` (the predicted centre agent), ``dataset``: string;
-- ``expert`` string: the expert the router chose; ``expert_index`` int32: its index in the
-  ``apekit.experts`` metadata list;
+- ``expert`` string: the expert the router chose (for a composed ``mix`` output, the one its
+  modes lean on: the router's highest score, or the rule expert where the output falls back);
+  ``expert_index`` int32: its index in the ``apekit.experts`` metadata list;
 - ``score_<expert>`` float32, one column per expert: the router's score of each candidate;
 - ``modes``: fixed-size list (K) of fixed-size list (F) of fixed-size list (2) of float32, the
-  routed prediction ``[K, F, 2]``; ``probabilities``: fixed-size list (K) of float32;
+  routed (or composed) prediction ``[K, F, 2]``; ``probabilities``: fixed-size list (K) of float32;
 - ``origin_x``, ``origin_y``, ``origin_heading`` float64: the centre agent's world pose at the
   current step (m, m, rad);
 - with ``--all-candidates``: ``candidate_modes`` ``[E, K, F, 2]`` and
@@ -48,10 +49,14 @@ def add_predict_command(sub) -> None:
     p.add_argument("--out", required=True, help="the Parquet file to write (e.g. preds.parquet)")
     p.add_argument("--split", choices=("all", "test"), default="all",
                    help="all samples (default) or the held-out test split apekit train's seed and fractions make")
-    p.add_argument("--router", help="router to route with: the checkpoint's (default) or a support-aware "
-                                    "learned+<novelty> (calibrated as apekit eval does), or learned+<novelty>@set "
-                                    "(the set-level fallback over the whole --data set) or learned+<novelty>@set-only "
-                                    "(the same, over the checkpoint's router's own choices)")
+    p.add_argument("--router", help="what to output (default: the default APE, mix+cons@set-only, where the "
+                                    "checkpoint's router is learned and its training source can calibrate the "
+                                    "support; else the checkpoint's router): the checkpoint's router by name "
+                                    "(learned), a support-aware learned+<novelty> (calibrated as apekit eval does), "
+                                    "learned+<novelty>@set (the set-level fallback over the whole --data set), "
+                                    "learned+<novelty>@set-only (the same, over the checkpoint's router's own "
+                                    "choices), or a composed output: mix (every expert's modes under the router's "
+                                    "scores) or mix+<entry> (the rule expert where the entry falls back)")
     p.add_argument("--all-candidates", action="store_true", help="also write every expert's modes and probabilities")
     p.set_defaults(func=run_predict_command)
 
@@ -67,14 +72,26 @@ def _nested(values: np.ndarray):
 
 
 def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
-                 set_share: Optional[float] = None) -> Dict[str, Any]:
+                 set_share: Optional[float] = None, output: Optional[str] = None) -> Dict[str, Any]:
     """Per-sample arrays of ``ape`` routed by ``router`` over ``dataset`` (CPU, in order).
 
     ``set_share`` (with a support-aware ``router``): the set-level fallback over the whole
     ``dataset`` — every sample to the rule expert (the last candidate) when more than this
     share of them is outside the support (:func:`apekit.routing.set_fallback.set_fallback`).
+    ``output``: a composed output name (``mix``, ``mix+cons@set-only``:
+    :mod:`apekit.routing.output_mode`) — the modes are composed under ``router``'s scores (give
+    the learned router, or its support-aware form with ``per_sample=False`` for an entry) over
+    the whole ``dataset`` with :func:`~apekit.routing.output_mode.compose_output`, as ``apekit
+    bench`` scores its ``APE (<deep>, mix[, <entry>])`` rows (``set_share``: the entry's share).
     """
     import torch
+
+    from apekit.routing.output_mode import parse_output
+
+    spec = None if output is None else parse_output(output)
+    if spec is not None and spec.compose != "mix":
+        raise ValueError(f"output {output!r} is not a composed output (mix, mix+<entry>)")
+    needs_flags = set_share is not None or (spec is not None and spec.support is not None)
 
     from apekit.data.layout import WORLD
     from apekit.devices import module_device, move_batch
@@ -103,12 +120,12 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
             parts["probabilities"].append(to_numpy(dec.prediction.probabilities.float()).astype(np.float32))
             world = to_numpy(d["center_objects_world"]).astype(np.float64)
             parts["origin"].append(world[:, [WORLD.x, WORLD.y, WORLD.heading]])
-            if all_candidates:
+            if all_candidates or spec is not None:
                 parts["cand_modes"].append(to_numpy(cands.trajectories[..., :2].float()).astype(np.float32))
                 parts["cand_probs"].append(to_numpy(cands.probabilities.float()).astype(np.float32))
-            if set_share is not None:
+            if needs_flags:
                 if dec.outside_support is None:
-                    raise ValueError(f"the set-level fallback needs a support-aware router, got {router.name!r}")
+                    raise ValueError(f"the support fallback needs a support-aware router, got {router.name!r}")
                 parts["outside"].append(to_numpy(dec.outside_support).astype(bool))
                 parts["rule_modes"].append(to_numpy(cands.trajectories[:, -1, ..., :2].float()).astype(np.float32))
                 parts["rule_probs"].append(to_numpy(cands.probabilities[:, -1].float()).astype(np.float32))
@@ -117,7 +134,9 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
     out = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in parts.items()}
     out["names"] = tuple(names)
     rule_modes, rule_probs, outside = out.pop("rule_modes"), out.pop("rule_probs"), out.pop("outside")
-    if set_share is not None:
+    if spec is not None:
+        _compose_rows(out, spec, outside if needs_flags else None, set_share, keep_candidates=all_candidates)
+    elif set_share is not None:
         from apekit.routing.set_fallback import set_fallback
 
         rule = len(names) - 1
@@ -126,6 +145,27 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
             out["modes"], out["probabilities"] = rule_modes, rule_probs
         out["outside_share"] = float(outside.mean())
     return out
+
+
+def _compose_rows(out: Dict[str, Any], spec, outside: Optional[np.ndarray], set_share: Optional[float], *,
+                  keep_candidates: bool) -> None:
+    """Replace ``out``'s routed modes by the composed output ``spec`` over the whole set."""
+    import torch
+
+    from apekit.routing.base import Candidates
+    from apekit.routing.output_mode import compose_output, composed_choice, fallback_for
+    from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
+
+    share = DEFAULT_MAX_SHARE if set_share is None else set_share
+    mask = fallback_for(spec.support, outside, max_share=share)
+    cands = Candidates(torch.from_numpy(out["cand_modes"]), torch.from_numpy(out["cand_probs"]), out["names"])
+    pred = compose_output(cands, torch.from_numpy(out["scores"]), fallback=None if mask is None else torch.from_numpy(mask))
+    out["modes"], out["probabilities"] = pred.trajectories.numpy(), pred.probabilities.numpy()
+    out["choice"] = composed_choice(out["scores"], mask).astype(np.int32)
+    if outside is not None:
+        out["outside_share"] = float(outside.mean())
+    if not keep_candidates:
+        out["cand_modes"], out["cand_probs"] = [], []
 
 
 def predictions_table(rows: Dict[str, Any], *, metadata: Dict[str, str]):
@@ -214,26 +254,42 @@ def run_predict_command(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     domain = split_domain(args.data, run.builder(), run.bench(), progress=progress)
     dataset = domain.test if args.split == "test" else domain.all
-    router, set_share = ape.router, None
-    if args.router and args.router != ape.router.name:
-        from apekit.routing.set_fallback import split_support
+    router, set_share, output, asked = ape.router, None, None, args.router
+    if asked is None and ape.router.name == "learned":
+        from apekit.routing.output_mode import DEFAULT_OUTPUT
 
-        entry = split_support(args.router)
-        name = entry.support_row if args.router.startswith("learned+") else entry.spec
-        routers = eval_routers(ape, run, progress=progress, support=[entry.spec])
+        asked = DEFAULT_OUTPUT
+    if asked and asked != ape.router.name:
+        from apekit.routing.output_mode import MIX, parse_output
+
+        spec = parse_output(asked)
+        entry = spec.support
+        output = asked if spec.compose == MIX else None
+        if entry is not None:
+            name = entry.support_row
+            routers = eval_routers(ape, run, progress=progress, support=[entry.spec])
+        else:
+            name = "learned" if output else asked
+            routers = eval_routers(ape, run, progress=progress, support=[])
         if name not in routers:
-            raise ConfigError(f"--router {args.router!r}: not available for this checkpoint; available: "
-                              f"{[r for r in routers if r != 'oracle'] + ['oracle']}")
-        router = routers[name]
-        if entry.at_set:
-            set_share = run.bench().set_fallback_share
-            if not entry.per_sample:
-                router = router.set_level_only()
+            if args.router is None:  # the default APE, where this checkpoint cannot calibrate its support
+                name, output, asked = ape.router.name, None, ape.router.name
+                print("the default APE (mix+cons@set-only) needs the training source's validation split to "
+                      "calibrate its support; routing with the checkpoint's router", file=sys.stderr)
+            else:
+                raise ConfigError(f"--router {args.router!r}: not available for this checkpoint; available: "
+                                  f"{[r for r in routers if r != 'oracle'] + ['oracle', MIX]}")
+        router = routers.get(name, ape.router)
+        if entry is not None and name == entry.support_row and (output is not None or entry.at_set):
+            set_share = run.bench().set_fallback_share if entry.at_set else None
+            if output is not None or not entry.per_sample:
+                router = router.set_level_only()  # the learned router's own scores, with the flags
     rows = predict_rows(ape, router, dataset, batch_size=run.eval_batch_size, all_candidates=args.all_candidates,
-                        set_share=set_share)
+                        set_share=set_share, output=output)
     builder = run.builder()
     table = predictions_table(rows, metadata={
-        "apekit.router": args.router if set_share is not None else getattr(router, "name", type(router).__name__),
+        "apekit.router": asked if (set_share is not None or output is not None)
+        else getattr(router, "name", type(router).__name__),
         "apekit.checkpoint": str(opened.path),
         "apekit.frame": "centre-agent", "apekit.dt_s": builder.dt_s, "apekit.future_len": rows["modes"].shape[2],
         "apekit.num_modes": rows["modes"].shape[1], "apekit.source": args.data, "apekit.split": args.split})

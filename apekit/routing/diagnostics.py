@@ -125,16 +125,40 @@ class DiagnosticsReport:
         return {"overall": self.overall.as_dict(), "per_domain": {k: v.as_dict() for k, v in self.per_domain.items()}}
 
 
+def _closed(ade: np.ndarray, predicted_ade: np.ndarray) -> tuple:
+    """``(routed mean, oracle mean, gap closed)`` of per-sample ``predicted_ade`` ``[N]`` against
+    the candidates' ``ade`` ``[N, E]`` (N ≥ 1, finite)."""
+    rows = np.arange(ade.shape[0])
+    oracle = oracle_labels(ade)
+    per_expert = ade.mean(axis=0)
+    routed = float(predicted_ade.mean())
+    best = float(ade[rows, oracle].mean())
+    noise = gap_noise(ade[:, int(per_expert.argmin())], ade[rows, oracle])
+    return routed, best, gap_closed(float(per_expert.min()), routed, best, noise)
+
+
+def prediction_gap_closed(min_ade: Any, predicted_ade: Any) -> Optional[float]:
+    """The gap closed (:func:`gap_closed`, with :func:`gap_noise`) by any prediction whose
+    per-sample minADE_K is ``predicted_ade`` ``[N]`` (metres) — a composed output, say, which
+    chooses no candidate — against the candidates' ``min_ade`` ``[N, E]``; samples where any
+    value is NaN are left out. None (n/a) with no sample or no gap beyond noise."""
+    ade = _np(min_ade).astype(np.float64)
+    pred = _np(predicted_ade).astype(np.float64)
+    if ade.ndim != 2 or pred.shape != (ade.shape[0],):
+        raise InvalidValueError(f"min_ade {list(ade.shape)} and predicted_ade {list(pred.shape)}: expected [N, E] and [N]",
+                                field="predicted_ade")
+    ok = np.isfinite(ade).all(axis=1) & np.isfinite(pred)
+    if not ok.any():
+        return None
+    return _closed(ade[ok], pred[ok])[2]
+
+
 def _diagnose(ade: np.ndarray, choice: np.ndarray, scores: np.ndarray, names: Sequence[str]) -> RoutingDiagnostics:
     N = ade.shape[0]
     oracle = oracle_labels(ade)
     if N:
-        rows = np.arange(N)
         per_expert = ade.mean(axis=0)
-        routed = float(ade[rows, choice].mean())
-        best = float(ade[rows, oracle].mean())
-        noise = gap_noise(ade[:, int(per_expert.argmin())], ade[rows, oracle])
-        closed = gap_closed(float(per_expert.min()), routed, best, noise)
+        routed, best, closed = _closed(ade, ade[np.arange(N), choice])
         mean_ade = {n: float(a) for n, a in zip(names, per_expert)}
     else:
         routed = best = closed = None

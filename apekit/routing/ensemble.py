@@ -18,7 +18,7 @@ from torch import nn
 from apekit.interfaces import DeepExpert, Expert, Prediction, SceneFeatures
 from apekit.modes import evaluation_mode
 from apekit.routing.base import Candidates, Router, stack_candidates
-from apekit.routing.mixing import mix_candidates
+from apekit.routing.output_mode import compose_output
 from apekit.typing import Batch
 
 
@@ -33,6 +33,8 @@ class APEOutput:
         candidates: every expert's prediction, stacked.
         features: the primary deep expert's scene features (None without a deep expert).
         deep_prediction: the primary deep expert's own prediction (with gradients in training).
+        outside_support: ``[B]`` bool, the samples a support-aware router found outside its
+            calibrated support (None for other routers).
     """
 
     prediction: Prediction
@@ -41,14 +43,18 @@ class APEOutput:
     candidates: Candidates
     features: Optional[SceneFeatures]
     deep_prediction: Optional[Prediction]
+    outside_support: Optional[torch.Tensor] = None
 
-    def mixed(self, k: Optional[int] = None, *, temperature: float = 1.0) -> Prediction:
+    def mixed(self, k: Optional[int] = None, *, fallback: Optional[torch.Tensor] = None,
+              temperature: float = 1.0) -> Prediction:
         """Beyond argmax: the K output modes composed from every candidate's modes under these
-        router scores (:func:`apekit.routing.mixing.mix_candidates`) — what ``apekit bench``'s
-        ``APE (<deep>, mix)`` row scores. ``k``: modes to output (None: the candidates' K).
-        Returns ``trajectories`` ``[B, k, F, 2]`` (metres), ``probabilities`` ``[B, k]``."""
-        k = self.candidates.probabilities.shape[2] if k is None else int(k)
-        return mix_candidates(self.candidates, self.scores.detach(), k, temperature=temperature)
+        router scores, the rule expert's own prediction where ``fallback`` ``[B]`` (bool) is
+        true (:func:`apekit.routing.output_mode.compose_output`) — what ``apekit bench``'s
+        ``APE (<deep>, mix[, <entry>])`` rows score. The default APE (``mix+cons@set-only``) is
+        this with ``fallback`` from a :class:`~apekit.routing.set_fallback.SupportShareMonitor`
+        (``docs/routing.md``). ``k``: modes to output (None: the candidates' K). Returns
+        ``trajectories`` ``[B, k, F, 2]`` (metres), ``probabilities`` ``[B, k]``."""
+        return compose_output(self.candidates, self.scores, k, fallback=fallback, temperature=temperature)
 
     def share_routed(self) -> Dict[str, float]:
         """Share of samples routed to each expert."""
@@ -104,7 +110,8 @@ class APE(nn.Module):
     def forward(self, batch: Batch) -> APEOutput:
         features, deep_pred, cands = self.propose(batch)
         decision = self.router.select(features, batch, cands)
-        return APEOutput(decision.prediction, decision.choice, decision.scores, cands, features, deep_pred)
+        return APEOutput(decision.prediction, decision.choice, decision.scores, cands, features, deep_pred,
+                         decision.outside_support)
 
     @torch.no_grad()
     def predict(self, batch: Batch) -> APEOutput:

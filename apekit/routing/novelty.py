@@ -367,8 +367,8 @@ class SupportAwareRouter(Router):
 def support_aware(ape, spec: str = "cons", *, train_batches, val_batches, bootstrap_router=None,
                   quantile: float = DEFAULT_SUPPORT_QUANTILE) -> SupportAwareRouter:
     """The calibrated support-aware router over ``ape.router`` (the default APE of ``apekit
-    bench`` reads the outside-the-support flags of ``support_aware(ape, "cons", ...)`` and falls
-    back per set: :mod:`apekit.routing.set_fallback`).
+    bench``, ``mix+cons@set-only``, reads the outside-the-support flags of ``support_aware(ape,
+    "cons", ...)`` and falls back per set: :mod:`apekit.routing.output_mode`).
 
     Args:
         ape: a trained :class:`~apekit.routing.ensemble.APE` (its primary deep expert encodes).

@@ -19,8 +19,9 @@ Two set-level forms of a support entry (``apekit bench --support``):
 - ``cons@set-only``: on such a set the learned router's own choices for every sample — the
   support score only decides, per set, whether the learned router is trusted at all.
 
-The default APE is ``cons@set`` calibrated at q = 0.99 (README, "Development protocol", items
-10–11).
+The default APE is the composed output under ``cons@set-only`` calibrated at q = 0.99
+(``mix+cons@set-only``: :mod:`apekit.routing.output_mode`; README, "Development protocol",
+items 10–11 and 21).
 
 :func:`set_fallback` applies the rule to one set (what ``apekit bench`` and ``apekit eval``
 report as ``learned+<novelty>@set`` / ``@set-only``); :func:`fallback_mask` gives the samples an
@@ -181,3 +182,14 @@ class SupportShareMonitor:
     def route(self, choice: ArrayLike, *, rule_index: int) -> ArrayLike:
         """``choice`` unchanged, or all ``rule_index`` while :attr:`falls_back`."""
         return _all(choice, rule_index) if self.falls_back else choice
+
+    def fallback(self, outside: torch.Tensor, *, per_sample: bool = False) -> torch.Tensor:
+        """``[B]`` bool, the streaming :func:`fallback_mask` of a batch: every sample while
+        :attr:`falls_back`; otherwise the samples ``outside`` the support with ``per_sample``
+        (``@set``) and none without (``@set-only``, the default APE). For
+        :meth:`apekit.routing.ensemble.APEOutput.mixed`'s ``fallback``; call :meth:`update`
+        with the batch first."""
+        outside = torch.as_tensor(outside, dtype=torch.bool)
+        if self.falls_back:
+            return torch.ones_like(outside)
+        return outside.clone() if per_sample else torch.zeros_like(outside)

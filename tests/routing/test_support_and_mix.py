@@ -11,7 +11,7 @@ import apekit
 from apekit.bench.seeds import aggregate_rows, paired_interval
 from apekit.interfaces import SceneFeatures
 from apekit.routing.base import Candidates, Router
-from apekit.routing.ensemble import APE
+from apekit.routing.ensemble import APE, APEOutput
 from apekit.routing.mixing import mix_candidates
 from apekit.routing.novelty import EmbeddingKNN, KinematicRange, SupportAwareRouter, history_kinematics
 from apekit.testing import random_batch
@@ -635,3 +635,75 @@ def test_a_predictions_mixed_modes_are_the_benchs_mix_of_its_candidates_and_scor
     prefer_rule = type(out)(out.prediction, out.choice, torch.tensor([[-5.0, 5.0]]).expand(5, 2), out.candidates,
                             out.features, out.deep_prediction).mixed()
     assert torch.equal(prefer_rule.trajectories[:, 0], out.candidates.trajectories[:, 1, 0])
+
+
+def test_compose_output_is_the_mix_except_where_it_falls_back_to_the_rule_expert():
+    """``compose_output``: the composed modes where ``fallback`` is false, the rule expert's (the
+    last candidate's) own modes and probabilities where it is true; shapes checked."""
+    from apekit.routing.output_mode import compose_output
+
+    torch.manual_seed(1)
+    cands = Candidates(torch.randn(4, 2, 3, 5, 2), torch.rand(4, 2, 3) + 0.1, ("deep", "rule"))
+    scores = torch.randn(4, 2)
+    mixed = mix_candidates(cands, scores, 3)
+    fallback = torch.tensor([True, False, True, False])
+    out = compose_output(cands, scores, fallback=fallback)
+    assert torch.equal(out.trajectories[fallback], cands.trajectories[fallback, -1])
+    assert torch.equal(out.probabilities[fallback], cands.probabilities[fallback, -1])
+    assert torch.equal(out.trajectories[~fallback], mixed.trajectories[~fallback])
+    assert torch.equal(compose_output(cands, scores, fallback=torch.zeros(4, dtype=torch.bool)).trajectories,
+                       mixed.trajectories)
+    assert compose_output(cands, scores, 2).trajectories.shape == (4, 2, 5, 2)
+    with pytest.raises(ValueError, match="k = its 3 modes"):
+        compose_output(cands, scores, 2, fallback=fallback)
+    with pytest.raises(ValueError, match=r"fallback must be \[B\]"):
+        compose_output(cands, scores, fallback=torch.ones(3, dtype=torch.bool))
+
+
+def test_output_names_parse_and_fall_back_per_sample_per_set_or_never():
+    from apekit.routing.output_mode import DEFAULT_OUTPUT, composed_choice, fallback_for, parse_output
+
+    spec = parse_output(DEFAULT_OUTPUT)
+    assert (spec.compose, spec.support.spec, spec.support.at_set, spec.support.per_sample) == ("mix", "cons", True, False)
+    assert spec.name == "mix+cons@set-only" and spec.inside.name == "mix"
+    assert parse_output("mix+cons@set").inside.name == "mix+cons"
+    assert parse_output("learned+cons@set").inside.name == "learned+cons"
+    assert parse_output("mix").support is None and parse_output("bootstrap").compose == "argmax"
+    with pytest.raises(ValueError, match="mix\\+<support entry>"):
+        parse_output("mix+")
+    outside = np.array([True, False, False, False])
+    assert fallback_for(None, outside) is None
+    assert fallback_for(parse_output("mix+cons").support, outside).tolist() == outside.tolist()
+    only = parse_output("mix+cons@set-only").support
+    assert not fallback_for(only, outside, max_share=0.45).any()
+    assert fallback_for(only, outside, max_share=0.2).all()
+    assert fallback_for(parse_output("mix+cons@set").support, outside, max_share=0.45).tolist() == outside.tolist()
+    with pytest.raises(ValueError, match="outside-the-support flags"):
+        fallback_for(only, None)
+    assert composed_choice(np.array([[0.0, 1.0], [2.0, 1.0]]), np.array([False, True])).tolist() == [1, 1]
+    assert composed_choice(np.array([[0.0, 1.0], [2.0, 1.0]]), None).tolist() == [1, 0]
+
+
+def test_a_deployment_streams_the_default_ape_with_the_support_share_monitor():
+    """The default APE batch by batch (``docs/routing.md``): the support-aware router's own
+    scores and flags (``set_level_only``), a :class:`SupportShareMonitor` deciding per domain,
+    ``APEOutput.mixed(fallback=...)``: the mix while the domain stays, the rule expert's
+    prediction for every sample once it falls back."""
+    from apekit.routing.set_fallback import SupportShareMonitor
+
+    router = SupportAwareRouter(PreferDeep(), _Fixed("v", torch.tensor([0.5, 2.0, 3.0, 4.0])), quantile=1.0)
+    router.thresholds = [1.0]
+    only = router.set_level_only()
+    cands = _cands(4)
+    dec = only.select(None, None, cands)
+    assert dec.outside_support.tolist() == [False, True, True, True] and dec.choice.tolist() == [0, 0, 0, 0]
+    monitor = SupportShareMonitor(min_samples=8)
+    assert not monitor.update(dec.outside_support).falls_back  # 4 seen: too few to decide
+    assert not monitor.fallback(dec.outside_support).any()
+    assert monitor.fallback(dec.outside_support, per_sample=True).tolist() == [False, True, True, True]
+    assert monitor.update(dec.outside_support).falls_back  # 6 of 8 outside > 0.45
+    mask = monitor.fallback(dec.outside_support)
+    assert mask.all()
+    out = APEOutput(dec.prediction, dec.choice, dec.scores, cands, None, None, dec.outside_support)
+    assert torch.equal(out.mixed(fallback=mask).trajectories, cands.trajectories[:, -1])
+    assert torch.equal(out.mixed(fallback=torch.zeros(4, dtype=torch.bool)).trajectories, out.mixed().trajectories)
