@@ -270,6 +270,31 @@ def test_predict_outputs_the_default_ape_composed_modes_or_the_rule_for_the_whol
     assert default["modes"].shape == (n, 6, 80, 2)
 
 
+def test_predict_without_a_support_to_calibrate_routes_with_the_checkpoints_router(run, capsys, tmp_path,
+                                                                                   monkeypatch):
+    """Where the training source gives no validation split to calibrate the ``cons`` support on,
+    the default output is the checkpoint's router, said on stderr; asking for the default APE by
+    name is a one-line error naming what is available."""
+    import apekit.commands.eval as eval_command
+    from apekit.commands.predict import read_predictions
+    from apekit.registry import create_router
+
+    monkeypatch.setattr(eval_command, "eval_routers",
+                        lambda ape, run, progress, support=None: {"learned": ape.router,
+                                                                  "oracle": create_router("oracle")})
+    path = tmp_path / "p.parquet"
+    rc, out, err = _apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
+                           "--out", path, "--all-candidates", "--no-progress")
+    assert rc == 0, err
+    assert "routing with the checkpoint's router" in err
+    p = read_predictions(path)
+    assert p["metadata"]["apekit.router"] == "learned"
+    assert np.array_equal(p["modes"], p["candidate_modes"][np.arange(len(p["modes"])), p["expert_index"]])
+    line = _one_line_error(*_apekit(capsys, "predict", "--checkpoint", run["out"] / "last.ckpt", "--data", HIGHWAY,
+                                    "--out", path, "--router", "mix+cons@set-only", "--no-progress")[::2])
+    assert "mix+cons@set-only" in line and "not available" in line and "mix" in line
+
+
 # --------------------------------------------------------------------------- errors
 def test_missing_files_are_one_line_errors(capsys, tmp_path):
     line = _one_line_error(*_apekit(capsys, "train", "--config", tmp_path / "nope.yaml")[::2])
