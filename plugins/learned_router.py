@@ -2,7 +2,8 @@
 
 A head on the deep expert's shared scene encoder (``SceneFeatures.center`` ``[B, D]``, detached)
 and a candidate encoder over each candidate's K modes (``[F, 2]`` trajectories and their
-probabilities), then 3 dense layers of width ``width`` (256) to a scalar score per candidate.
+probabilities), then 3 dense layers of width ``width`` (the paper's 256; 128 for a small
+expert: :func:`default_width`) to a scalar score per candidate.
 Objectives: ``"bradley_terry"`` (:func:`bradley_terry_loss`, logistic sigmoid over pairs
 ranked by the footprints' ranking error, minADE_K by default; ``pair_weighting="uniform"`` or
 ``"regret"``) or ``"regression"``.
@@ -62,6 +63,22 @@ def _run(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+#: The paper's width of the dense layers.
+PAPER_WIDTH = 256
+#: The width for a small deep expert: one whose scene embedding has at most
+#: :data:`SMALL_EMBEDDING_DIM` dimensions (the ``small`` MTR and Wayformer variants). Chosen on
+#: the development shifts (README, "Development protocol", item 22); it halves the router's
+#: share of batch-1 latency.
+SMALL_EXPERT_WIDTH = 128
+SMALL_EMBEDDING_DIM = 64
+
+
+def default_width(embedding_dim: int) -> int:
+    """The learned router's default width for a deep expert's embedding of ``embedding_dim``:
+    :data:`SMALL_EXPERT_WIDTH` up to :data:`SMALL_EMBEDDING_DIM`, else :data:`PAPER_WIDTH`."""
+    return SMALL_EXPERT_WIDTH if int(embedding_dim) <= SMALL_EMBEDDING_DIM else PAPER_WIDTH
+
+
 OBJECTIVES = ("bradley_terry", "regression")
 PAIR_WEIGHTINGS = ("uniform", "regret")
 
@@ -97,7 +114,8 @@ class LearnedRouter(Router):
         future_len: F of the candidates.
         num_modes: K of the candidates (max over experts).
         num_experts: E, for the slot embedding.
-        width: width of the dense layers (paper: 256).
+        width: width of the dense layers; None (default): :func:`default_width` — the paper's
+            256, or 128 for a small expert (embedding of at most 64 dimensions).
         num_traj_points: points kept per mode trajectory (evenly spaced, the last included).
         use_expert_embedding: add a learned embedding of the candidate slot.
         objective: ``"bradley_terry"`` or ``"regression"`` (module docstring).
@@ -108,7 +126,7 @@ class LearnedRouter(Router):
     trainable = True
 
     def __init__(self, *, embedding_dim: int, future_len: int, num_modes: int = 6, num_experts: int = 2,
-                 width: int = 256, num_traj_points: int = 16, use_expert_embedding: bool = True,
+                 width: Optional[int] = None, num_traj_points: int = 16, use_expert_embedding: bool = True,
                  compare_candidates: bool = False, objective: str = "bradley_terry",
                  pair_weighting: str = "uniform") -> None:
         super().__init__()
@@ -116,6 +134,7 @@ class LearnedRouter(Router):
             raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
         if pair_weighting not in PAIR_WEIGHTINGS:
             raise ValueError(f"pair_weighting must be one of {PAIR_WEIGHTINGS}, not {pair_weighting!r}")
+        width = default_width(embedding_dim) if width is None else int(width)
         self.config = dict(embedding_dim=int(embedding_dim), future_len=int(future_len), num_modes=int(num_modes),
                            num_experts=int(num_experts), width=int(width), num_traj_points=int(num_traj_points),
                            use_expert_embedding=bool(use_expert_embedding),
