@@ -28,8 +28,9 @@ Configurations (both past 11 / future 80 steps, the paper's 8 s horizon):
 - ``small``: MTR small preset, 32 agents, 128 polylines x 20 points (``builder_config("small")``);
 - ``paper``: MTR paper preset, 64 agents, 768 polylines x 20 points (``builder_config("paper")``).
 
-Router: the learned router with the paper's width 256 (``--router-width`` to try another), on
-the encoder's centre embedding.
+Router: the learned router at its default width (``default_width``: 128 beside the small MTR,
+the paper's 256 beside the paper MTR; ``--router-width`` to try another), on the encoder's
+centre embedding.
 
     python benchmarks/bench_router_overhead.py                      # both configs
     python benchmarks/bench_router_overhead.py --configs small --threads 1
@@ -51,8 +52,8 @@ CONFIGS = {
 PAST, FUTURE = 11, 80
 
 
-#: Width of the learned router's dense layers (``--router-width``; the paper's 256).
-ROUTER_WIDTH = {"width": 256}
+#: Width of the learned router's dense layers (``--router-width``; None: the router's default).
+ROUTER_WIDTH: Dict[str, Optional[int]] = {"width": None}
 #: ``TrainingConfig`` override of the training benchmark (``--router-updates``; empty: the default).
 ROUTER_UPDATES: Dict[str, int] = {}
 
@@ -207,7 +208,8 @@ def main() -> None:
                     help="torch threads (default 1: on a shared machine more threads mostly measure contention)")
     ap.add_argument("--train-batch", type=int, default=16)
     ap.add_argument("--reps", type=float, default=1.0, help="scale every repetition count")
-    ap.add_argument("--router-width", type=int, default=256, help="the learned router's width (paper: 256)")
+    ap.add_argument("--router-width", type=int, default=None,
+                    help="the learned router's width (default: its default_width, 128 for small MTR, 256 for paper)")
     ap.add_argument("--router-updates", type=int, default=None,
                     help="router updates per deep step in the training benchmark (default: TrainingConfig's)")
     args = ap.parse_args()
