@@ -99,6 +99,11 @@ VARIANTS: Dict[str, Dict[str, Any]] = {
     # with four updates per step (the defaults since item 17), the narrower router again: the
     # throughput issue's router overhead at batch 1 and the training step's with four updates
     "defaults, source x2 scenarios, router width 128": {"source_scale": 2, "router_config": {"width": 128}},
+    # since item 22 the defaults themselves take width 128 beside the small MTR (so the two
+    # "router width 128" variants repeat "defaults" / "defaults, source x2 scenarios"); the
+    # paper's width, to reproduce the cells before it
+    "defaults, router width 256": {"router_config": {"width": 256}},
+    "defaults, source x2 scenarios, router width 256": {"source_scale": 2, "router_config": {"width": 256}},
 }
 
 #: Variant keys this script reads itself (not BenchConfig fields): ``source_scale`` multiplies
