@@ -127,6 +127,7 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
                 if dec.outside_support is None:
                     raise ValueError(f"the support fallback needs a support-aware router, got {router.name!r}")
                 parts["outside"].append(to_numpy(dec.outside_support).astype(bool))
+            if set_share is not None and spec is None:  # the argmax set-level fallback swaps these in
                 parts["rule_modes"].append(to_numpy(cands.trajectories[:, -1, ..., :2].float()).astype(np.float32))
                 parts["rule_probs"].append(to_numpy(cands.probabilities[:, -1].float()).astype(np.float32))
     if names is None:
@@ -137,11 +138,10 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
     if spec is not None:
         _compose_rows(out, spec, outside if needs_flags else None, set_share, keep_candidates=all_candidates)
     elif set_share is not None:
-        from apekit.routing.set_fallback import set_fallback
+        from apekit.routing.set_fallback import set_falls_back
 
-        rule = len(names) - 1
-        out["choice"] = set_fallback(out["choice"], outside, rule_index=rule, max_share=set_share)
-        if outside.mean() > set_share:  # the whole set went to the rule expert
+        if set_falls_back(outside, max_share=set_share):  # the whole set goes to the rule expert
+            out["choice"] = np.full_like(out["choice"], len(names) - 1)
             out["modes"], out["probabilities"] = rule_modes, rule_probs
         out["outside_share"] = float(outside.mean())
     return out
