@@ -27,7 +27,7 @@ from apekit.metrics.suite import MetricResult, evaluate
 from apekit.routing.ensemble import APE
 from apekit.routing.base import Candidates, Router
 from apekit.routing.ranking import candidate_min_ade, ground_truth
-from apekit.routing.output_mode import MIX_SCORES, compose_output, fallback_for, parse_output
+from apekit.routing.output_mode import MIX, MIX_SCORES, compose_output, fallback_for, parse_output
 from apekit.routing.set_fallback import DEFAULT_MAX_SHARE
 from apekit.typing import Batch
 
@@ -79,7 +79,7 @@ class Collected:
         under the learned router's scores, the rule expert where the entry falls back over this
         set (``max_share``: the set-level share; ``k``: output modes, None = the candidates')."""
         spec = parse_output(name)
-        if spec.compose != "mix":
+        if spec.compose != MIX:
             return self.routed(name)
         if MIX_SCORES not in self.scores:
             raise KeyError(f"output {name!r} mixes under the {MIX_SCORES!r} router's scores, not collected here")
@@ -98,15 +98,20 @@ class Collected:
         """``[N]`` minADE_K (metres, NaN without a valid step) of :meth:`output` ``name``: the
         chosen candidate's entry of :attr:`min_ade` for a router, the composed modes' own
         (same convention and precision) for ``mix`` / ``mix+<entry>``."""
-        if parse_output(name).compose != "mix":
+        if parse_output(name).compose != MIX:
             return self.min_ade[np.arange(len(self)), self.choices[name]]
-        traj = torch.from_numpy(self.output(name, k=k, max_share=max_share)[0])
+        return self.prediction_min_ade(self.output(name, k=k, max_share=max_share)[0])
+
+    def prediction_min_ade(self, trajectories: np.ndarray) -> np.ndarray:
+        """``[N]`` minADE_K (metres, NaN without a valid step) of any prediction ``[N, K, F, 2]``
+        against this set's ground truth, in :attr:`min_ade`'s convention and precision."""
+        traj = torch.from_numpy(trajectories)
         return to_numpy(tdisp.min_ade(traj, torch.from_numpy(self.gt).to(traj.dtype), torch.from_numpy(self.gt_valid)))
 
     def has_output(self, name: str) -> bool:
         """Whether :meth:`output` can give ``name`` from what was collected."""
         spec = parse_output(name)
-        if spec.compose != "mix":
+        if spec.compose != MIX:
             return name in self.choices
         return MIX_SCORES in self.scores and (spec.support is None or spec.support.support_row in self.outside_support)
 

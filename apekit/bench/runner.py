@@ -312,10 +312,9 @@ def _add_rows(result: DirectionResult, data: Collected, deep_name: str, rule_nam
         result.diagnostics.append(diag)
     if "learned" in router_names:
         for name in composed_outputs(cfg, data):
-            row = _metrics_row(_composed_label(name, deep_name), test, train,
-                               *data.output(name, k=cfg.k, max_share=cfg.set_fallback_share), data, cfg)
-            row["gap_closed_minADE"] = prediction_gap_closed(
-                data.min_ade, data.per_sample_min_ade(name, k=cfg.k, max_share=cfg.set_fallback_share))
+            traj, probs = data.output(name, k=cfg.k, max_share=cfg.set_fallback_share)
+            row = _metrics_row(_composed_label(name, deep_name), test, train, traj, probs, data, cfg)
+            row["gap_closed_minADE"] = prediction_gap_closed(data.min_ade, data.prediction_min_ade(traj))
             row["router"] = name
             rows.append(row)
     rows.append(_metrics_row(f"Oracle ({deep_name})", test, train, *data.routed("oracle"), data, cfg))

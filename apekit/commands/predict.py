@@ -86,10 +86,10 @@ def predict_rows(ape, router, dataset, *, batch_size: int, all_candidates: bool,
     """
     import torch
 
-    from apekit.routing.output_mode import parse_output
+    from apekit.routing.output_mode import is_composed, parse_output
 
     spec = None if output is None else parse_output(output)
-    if spec is not None and spec.compose != "mix":
+    if spec is not None and not is_composed(output):
         raise ValueError(f"output {output!r} is not a composed output (mix, mix+<entry>)")
     needs_flags = set_share is not None or (spec is not None and spec.support is not None)
 

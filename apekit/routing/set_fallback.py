@@ -137,9 +137,18 @@ def fallback_mask(outside: np.ndarray, *, per_sample: bool, max_share: float = D
     outside = np.asarray(outside, dtype=bool)
     if outside.ndim != 1:
         raise ValueError(f"outside must be [N], got {outside.shape}")
-    if set_falls_back(outside, max_share=max_share):
-        return np.ones_like(outside)
-    return outside.copy() if per_sample else np.zeros_like(outside)
+    return _mask(outside, per_sample=per_sample, falls_back=set_falls_back(outside, max_share=max_share))
+
+
+def _mask(outside: ArrayLike, *, per_sample: bool, falls_back: bool) -> ArrayLike:
+    """The rule expert's samples of a set (bool ``outside`` ``[N]``, numpy or torch, as given):
+    all of them when the set ``falls_back``, else those outside (``per_sample``) or none."""
+    lib = torch if isinstance(outside, torch.Tensor) else np
+    if falls_back:
+        return lib.ones_like(outside)
+    if not per_sample:
+        return lib.zeros_like(outside)
+    return outside.clone() if lib is torch else outside.copy()
 
 
 def _all(choice: ArrayLike, rule_index: int) -> ArrayLike:
@@ -189,7 +198,4 @@ class SupportShareMonitor:
         (``@set``) and none without (``@set-only``, the default APE). For
         :meth:`apekit.routing.ensemble.APEOutput.mixed`'s ``fallback``; call :meth:`update`
         with the batch first."""
-        outside = torch.as_tensor(outside, dtype=torch.bool)
-        if self.falls_back:
-            return torch.ones_like(outside)
-        return outside.clone() if per_sample else torch.zeros_like(outside)
+        return _mask(torch.as_tensor(outside, dtype=torch.bool), per_sample=per_sample, falls_back=self.falls_back)
