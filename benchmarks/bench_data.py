@@ -16,9 +16,10 @@ A,B / B,A, with the median batch time of each, their ratio, and whether every ke
 batches is bit-identical.
 
 With ``--map-encodings`` each preset is also assembled with ``map_encoding="type_index"``
-(:mod:`apekit.data.map_encoding`) against the default ``"onehot"`` on the same batches,
-alternating, with the time of expanding it back (``with_dense_map``, what a model pays) and a
-bit-identity check of the expanded batch.
+(:mod:`apekit.data.map_encoding`) and ``"point_index"`` (:mod:`apekit.data.map_points`) against
+the default ``"onehot"`` on the same batches, in rotating order, with the time of expanding them
+back (``with_dense_map``, what a model pays on its device) and a bit-identity check of the
+expanded batches.
 
 Usage: python benchmarks/bench_data.py [--data DIR] [--batch 64] [--stride 1] [--baseline FILE] [--map-encodings]
 """
@@ -93,30 +94,39 @@ def ab_load(store, order, cfg, batch: int, baseline) -> dict:
 
 
 def ab_encoding(store, order, cfg, batch: int) -> dict:
-    """The ``onehot`` map encoding (A) against ``type_index`` (B) on the same batches,
-    alternating; B's batches expanded by :func:`~apekit.data.map_encoding.with_dense_map` (timed
-    apart: where a model pays it) and compared with A's, key by key."""
+    """The ``onehot`` map encoding (A) against ``type_index`` (B) and ``point_index`` (C) on the
+    same batches, in rotating order; B's and C's batches expanded by
+    :func:`~apekit.data.map_encoding.with_dense_map` (timed apart: where a model pays it, on
+    its device) and compared with A's, key by key; C's turned into the ``type_index`` form alone
+    (:func:`~apekit.data.map_points.gathered_map`, what the built-in experts call) timed too."""
     from apekit.data.map_encoding import with_dense_map
+    from apekit.data.map_points import gathered_map
 
-    compact = cfg.replace(map_encoding="type_index")
-    times = {"A": [], "B": [], "expand": []}
+    configs = {"A": cfg, "B": cfg.replace(map_encoding="type_index"), "C": cfg.replace(map_encoding="point_index")}
+    times = {"A": [], "B": [], "C": [], "expand_B": [], "expand_C": [], "gather_C": []}
     nbytes = {}
-    identical = True
+    identical = {"B": True, "C": True}
     for i, start in enumerate(range(0, len(order) - batch + 1, batch)):
         ids = order[start:start + batch]
         out = {}
-        for k in (("A", "B") if i % 2 == 0 else ("B", "A")):
+        keys = ("A", "B", "C")
+        for k in keys[i % 3:] + keys[:i % 3]:
             t0 = time.perf_counter()
-            out[k] = assemble_batch(store, ids, cfg if k == "A" else compact)
+            out[k] = assemble_batch(store, ids, configs[k])
             times[k].append(time.perf_counter() - t0)
+        for k in ("B", "C"):
+            t0 = time.perf_counter()
+            dense = with_dense_map(out[k])
+            times[f"expand_{k}"].append(time.perf_counter() - t0)
+            identical[k] &= same_batch(out["A"], dense)
+            del dense
         t0 = time.perf_counter()
-        dense = with_dense_map(out["B"])
-        times["expand"].append(time.perf_counter() - t0)
-        identical &= same_batch(out["A"], dense)
-        for k in ("A", "B"):
+        gathered_map(out["C"]["input_dict"])
+        times["gather_C"].append(time.perf_counter() - t0)
+        for k in keys:
             nbytes[k] = sum(v.numel() * v.element_size() for v in out[k]["input_dict"].values()
                             if isinstance(v, torch.Tensor))
-        del out, dense
+        del out
     return {**{k: float(np.median(v)) for k, v in times.items()}, "identical": identical,
             "batches": len(times["A"]), "bytes": nbytes}
 
@@ -129,7 +139,8 @@ def main() -> None:
     ap.add_argument("--presets", default="unitraj-mtr,unitraj-wayformer,small")
     ap.add_argument("--baseline", help="another collate.py to time batch assembly against (A/B, see above)")
     ap.add_argument("--map-encodings", action="store_true",
-                    help="also time BuilderConfig.map_encoding='type_index' against 'onehot' (A/B, see ab_encoding)")
+                    help="also time BuilderConfig.map_encoding='type_index' and 'point_index' against 'onehot' "
+                         "(see ab_encoding)")
     args = ap.parse_args()
     baseline = load_baseline(args.baseline) if args.baseline else None
     torch.set_num_threads(1)
@@ -171,12 +182,17 @@ def main() -> None:
                   f"({args.batch / ab['B']:.0f} samples/s): {ab['B'] / ab['A']:.2f}x the baseline's time; "
                   f"batches bit-identical: {ab['identical']}")
         if enc is not None:
-            print(f"  map_encoding A/B ({enc['batches']} batches of {args.batch}, alternating): onehot "
-                  f"{1e3 * enc['A']:.1f} ms ({args.batch / enc['A']:.0f} samples/s, {enc['bytes']['A'] / 1e6:.1f} MB), "
-                  f"type_index {1e3 * enc['B']:.1f} ms ({args.batch / enc['B']:.0f} samples/s, "
-                  f"{enc['bytes']['B'] / 1e6:.1f} MB): {enc['B'] / enc['A']:.2f}x the time; with_dense_map "
-                  f"{1e3 * enc['expand']:.1f} ms (torch, where the model expands it); expanded batches "
-                  f"bit-identical to onehot: {enc['identical']}")
+            rate = {k: args.batch / enc[k] for k in ("A", "B", "C")}
+            mb = {k: enc["bytes"][k] / 1e6 for k in ("A", "B", "C")}
+            print(f"  map_encoding A/B/C ({enc['batches']} batches of {args.batch}, rotating order): onehot "
+                  f"{1e3 * enc['A']:.1f} ms ({rate['A']:.0f} samples/s, {mb['A']:.1f} MB); type_index "
+                  f"{1e3 * enc['B']:.1f} ms ({rate['B']:.0f} samples/s, {mb['B']:.1f} MB, {enc['B'] / enc['A']:.2f}x "
+                  f"onehot's time); point_index {1e3 * enc['C']:.1f} ms ({rate['C']:.0f} samples/s, {mb['C']:.1f} MB, "
+                  f"{enc['C'] / enc['A']:.2f}x)")
+            print(f"    on the model's device (here the CPU, torch): with_dense_map of type_index "
+                  f"{1e3 * enc['expand_B']:.1f} ms, of point_index {1e3 * enc['expand_C']:.1f} ms; point_index -> "
+                  f"type_index (gathered_map) {1e3 * enc['gather_C']:.1f} ms; expanded batches bit-identical to "
+                  f"onehot: type_index {enc['identical']['B']}, point_index {enc['identical']['C']}")
     print("targets: build >= 1000 samples/s per core, load >= 5000 samples/s, <= 300 kB per sample")
 
 

@@ -40,12 +40,13 @@ def test_ab_load_times_both_and_compares_every_bit():
     assert not bench.ab_load(store, order, cfg, 8, _OffByOneUlp)["identical"]
 
 
-def test_ab_encoding_times_both_encodings_and_checks_the_expansion():
+def test_ab_encoding_times_the_three_encodings_and_checks_the_expansions():
     bench = _bench()
     cfg = builder_config("small")
     store = build_store("synthetic:urban?n=4&seed=0", cfg, workers=1, progress=False)
     out = bench.ab_encoding(store, np.arange(len(store)), cfg, 8)
-    assert out["identical"] and out["batches"] == len(store) // 8
-    assert out["A"] > 0 and out["B"] > 0 and out["expand"] > 0
-    # the compact batch is smaller: the 20 one-hot columns are gone from every map point
-    assert out["bytes"]["B"] < out["bytes"]["A"]
+    assert out["identical"] == {"B": True, "C": True} and out["batches"] == len(store) // 8
+    assert all(out[k] > 0 for k in ("A", "B", "C", "expand_B", "expand_C", "gather_C"))
+    # the compact batches are smaller: the 20 one-hot columns are gone from every map point, and
+    # the point table holds each segment's points once
+    assert out["bytes"]["C"] < out["bytes"]["B"] < out["bytes"]["A"]

@@ -360,19 +360,21 @@ def test_config_resolution_and_key_table(tmp_path):
     assert key_table_markdown() in (ROOT / "docs" / "cli.md").read_text()
 
 
-def test_type_index_map_encoding_trains_the_same_numbers(tmp_path, monkeypatch):
-    """``--set map_encoding=type_index``: batches a third of the size, the same training (the
-    experts expand the map back to UniTraj's layout bit for bit)."""
+def test_compact_map_encodings_train_the_same_numbers(tmp_path, monkeypatch):
+    """``--set map_encoding=type_index`` / ``point_index``: smaller batches, the same training
+    (the experts gather and expand the map back to UniTraj's layout bit for bit)."""
     torch.set_num_threads(1)
     monkeypatch.setenv("APEKIT_CACHE", str(tmp_path / "cache"))
     cfg = tmp_path / "ape.yaml"
     cfg.write_text(CONFIG)
     states = {}
-    for encoding in ("onehot", "type_index"):
+    for encoding in ("onehot", "type_index", "point_index"):
         out = tmp_path / encoding
         assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--no-progress",
                          "--set", f"map_encoding={encoding}"]) == 0
         assert f"map_encoding: {encoding}" in (out / "config.yaml").read_text()
         states[encoding] = _state(out / "last.ckpt")
-    a, b = states["onehot"], states["type_index"]
-    assert a["history"] == b["history"] and a["val_history"] == b["val_history"] and a["steps_done"] > 0
+    a = states["onehot"]
+    assert a["steps_done"] > 0
+    for b in (states["type_index"], states["point_index"]):
+        assert a["history"] == b["history"] and a["val_history"] == b["val_history"]

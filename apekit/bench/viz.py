@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from apekit.data.dataset import SampleDataset
+from apekit.data.map_encoding import with_dense_map
 from apekit.devices import module_device, move_batch
 from apekit.metrics.inputs import to_numpy
 from apekit.routing.ensemble import APE
@@ -43,7 +44,7 @@ def _pick(ape: APE, ds: SampleDataset, per_kind: int, max_batches: int = 20):
 
 
 def _draw_one(ax, batch, out, ade, b: int) -> None:
-    d = batch["input_dict"]
+    d = with_dense_map(batch)["input_dict"]
     mp, mm = to_numpy(d["map_polylines"][b]), to_numpy(d["map_polylines_mask"][b])
     types = mp[..., 9:].argmax(-1)
     for r in range(mp.shape[0]):

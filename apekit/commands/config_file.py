@@ -60,7 +60,8 @@ KEYS: Dict[str, Key] = {
     "map_range": Key("builder", "map_range_m", "float", True, "map range around the centre agent (m)"),
     "object_type": Key("builder", "object_types", "strs", True, "centre-agent types where a source designates none"),
     "map_encoding": Key("builder", "map_encoding", "str", True,
-                        "map polylines in the batch: onehot (UniTraj's 29 columns) or type_index (9 + int8 codes)"),
+                        "map polylines in the batch: onehot (UniTraj's 29 columns), type_index (9 + int8 codes) or "
+                        "point_index (a point table gathered on the model's device)"),
     "val_fraction": Key("bench", "val_fraction", "float", False, "validation share of train_data_path's scenarios"),
     "test_fraction": Key("bench", "test_fraction", "float", False, "held-out test share of its scenarios"),
     "build_workers": Key("bench", "workers", "int?", False, "processes building the sample cache (null: all cores)"),

@@ -24,6 +24,7 @@ import torch
 from apekit.data.config import BuilderConfig
 from apekit.data.geometry import BATCH_SPEC, BatchGeometry
 from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY, is_compact
+from apekit.data.map_points import gathered_map
 from apekit.errors import InvalidValueError
 
 __all__ = ["BATCH_SPEC", "validate_batch", "check_batch_finite", "batch_checks_enabled", "CHECK_BATCHES_ENV"]
@@ -70,10 +71,11 @@ def check_batch_finite(input_dict: Mapping[str, Any]) -> None:
 def validate_batch(batch: dict, cfg: Union[BuilderConfig, BatchGeometry]) -> None:
     """Check every key, dtype and shape against :data:`BATCH_SPEC` (shapes from the geometry of
     ``cfg``, a :class:`BuilderConfig` or a :class:`BatchGeometry`; a ``type_index`` map, one
-    holding ``map_polylines_type``, as :mod:`apekit.data.map_encoding` says), and that no float is
+    holding ``map_polylines_type``, as :mod:`apekit.data.map_encoding` says; a ``point_index``
+    map in the ``type_index`` form it gathers to), and that no float is
     NaN/inf. ``center_objects_type`` may also be a numpy int64 array (:data:`NUMPY_OK`). Raises
     :class:`~apekit.errors.InvalidValueError` naming the key."""
-    d = batch["input_dict"]
+    d = gathered_map(batch["input_dict"])  # a point_index map is checked in its type_index form
     B = int(batch["batch_size"])
     geometry = BatchGeometry.coerce(cfg)
     spec = dict(BATCH_SPEC)

@@ -18,7 +18,9 @@ The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (l
 - With ``BuilderConfig.map_encoding = "type_index"`` (opt-in) ``map_polylines`` is ``[B, R, P, 9]``
   and ``map_polylines_type`` ``[B, R, P]`` int8 holds each point's type code
   (:mod:`apekit.data.map_encoding`; :func:`~apekit.data.map_encoding.with_dense_map` gives the
-  29-column layout back, bit-identical).
+  29-column layout back, bit-identical). With ``"point_index"`` (opt-in) the batch holds the
+  world-frame point table and indices of :mod:`apekit.data.map_points` instead of
+  ``map_polylines``, gathered into the agent frame on the model's device.
 
 Map polylines: each segment is a run of the scene's map-point table (:func:`segment_point_index`
 thins a run longer than P as UniTraj does). ``map_selection="pieces"`` takes the previous point
@@ -45,6 +47,9 @@ from apekit.data.batch import batch_checks_enabled, check_batch_finite
 from apekit.data.config import BuilderConfig
 from apekit.data.layout import FUTURE, MAP, WORLD, agent_columns
 from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY
+from apekit.data.map_points import (MAP_POINT_INDEX_KEY, MAP_POINTS_KEY, MAP_POINTS_TYPE_KEY, MAP_PREV_KEY,
+                                    MAP_RULES_KEY, MAP_TO_LOCAL_KEY, POINT_DIM, Z_CODES, local_map_planes,
+                                    map_rules)
 from apekit.data.memory import reuse_freed_memory
 from apekit.data.preprocess import segment_point_index
 from apekit.data.schema import ObjectType
@@ -75,47 +80,55 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     rows_cl = np.where(agent_ok, rows, 0)
     flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
             + t_cl[:, None, :])
-    # np.take, not fancy indexing: the same rows, faster on the (memory-mapped) table
-    win = np.take(a["track_states"], flat.reshape(-1), axis=0).reshape(B, N, T + F, WORLD.dim)
-    valid = (win[..., WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
+    # np.take, not fancy indexing: the same rows, faster on the (memory-mapped) table; made
+    # component-major ([10, B, N, T+F]) by one contiguous transpose, so that every state plane
+    # below is read as one long contiguous row
+    win = np.ascontiguousarray(np.take(a["track_states"], flat.reshape(-1), axis=0).T).reshape(
+        WORLD.dim, B, N, T + F)
+    valid = (win[WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
 
-    center_world = win[:, 0, T - 1].copy()  # [B, 10] the centre agent at the current step
+    center_world = np.ascontiguousarray(win[:, :, 0, T - 1].T)  # [B, 10] the centre agent at the current step
     cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (WORLD.x, WORLD.y, WORLD.z, WORLD.heading))
     cos, sin = np.cos(ch), np.sin(ch)
-    lx, ly = _rotate(win[..., WORLD.x] - cx, win[..., WORLD.y] - cy, cos, sin)
-    lvx, lvy = _rotate(win[..., WORLD.vx], win[..., WORLD.vy], cos, sin)
-    lz = win[..., WORLD.z] - cz
-    lh = win[..., WORLD.heading] - ch
+    lx, ly = _rotate(win[WORLD.x] - cx, win[WORLD.y] - cy, cos, sin)
+    lvx, lvy = _rotate(win[WORLD.vx], win[WORLD.vy], cos, sin)
+    lz = win[WORLD.z] - cz
+    lh = win[WORLD.heading] - ch
     vmask = valid.astype(np.float32)
 
-    # ---- past features [B, N, T, 18 + T]
+    # ---- past features [B, N, T, 18 + T], built as column planes [18 + T, B, N, T] (each write
+    # a contiguous plane, not a strided column) and transposed into place once
     c = agent_columns(T)
     pv = vmask[:, :, :T]
-    obj = np.zeros((B, N, T, c.dim), np.float32)
-    obj[..., c.x] = lx[:, :, :T]
-    obj[..., c.y] = ly[:, :, :T]
+    cols = np.zeros((c.dim, B, N, T), np.float32)
+    cols[c.x] = lx[:, :, :T]
+    cols[c.y] = ly[:, :, :T]
     if not cfg.zero_masked_attributes:
-        obj[..., c.z] = lz[:, :, :T]
-        obj[..., c.size] = win[:, :, :T, WORLD.size]
+        cols[c.z] = lz[:, :, :T]
+        cols[c.size] = win[WORLD.size, :, :, :T]
     otype = a["track_object_type"][a["scene_track_offset"][scn][:, None] + rows_cl]  # [B, N]
     for col, code in ((c.vehicle, ObjectType.VEHICLE), (c.pedestrian, ObjectType.PEDESTRIAN),
                       (c.cyclist, ObjectType.CYCLIST)):
-        obj[..., col] = (otype == int(code))[:, :, None]
-    obj[:, 0, :, c.is_centre] = 1.0
-    obj[..., c.is_sdc] = (rows == a["scene_sdc_row"][scn][:, None])[:, :, None]
-    obj[..., c.time_onehot] = np.eye(T, dtype=np.float32)
-    obj[..., c.timestamp] = np.arange(T, dtype=np.float32) * cfg.dt_s
-    obj[..., c.heading_sin] = np.sin(lh[:, :, :T])
-    obj[..., c.heading_cos] = np.cos(lh[:, :, :T])
-    obj[..., c.vx] = lvx[:, :, :T]
-    obj[..., c.vy] = lvy[:, :, :T]
+        cols[col] = (otype == int(code))[:, :, None]
+    cols[c.is_centre, :, 0] = 1.0
+    cols[c.is_sdc] = (rows == a["scene_sdc_row"][scn][:, None])[:, :, None]
+    steps = np.arange(T)
+    cols[c.time_onehot][steps, :, :, steps] = 1.0  # column 11 + t is 1 at step t
+    cols[c.timestamp] = np.arange(T, dtype=np.float32) * cfg.dt_s
+    cols[c.heading_sin] = np.sin(lh[:, :, :T])
+    cols[c.heading_cos] = np.cos(lh[:, :, :T])
+    cols[c.vx] = lvx[:, :, :T]
+    cols[c.vy] = lvy[:, :, :T]
     acc_x = np.diff(lvx[:, :, :T], axis=2, prepend=lvx[:, :, :1]) / cfg.dt_s
     acc_y = np.diff(lvy[:, :, :T], axis=2, prepend=lvy[:, :, :1]) / cfg.dt_s
     # Acceleration Δv/dt only where this and the previous step are valid (else 0).
     both = pv * np.concatenate([pv[:, :, :1] * 0, pv[:, :, :-1]], axis=2)
-    obj[..., c.ax] = acc_x * both
-    obj[..., c.ay] = acc_y * both
-    obj *= pv[..., None]
+    cols[c.ax] = acc_x * both
+    cols[c.ay] = acc_y * both
+    cols *= pv[None]
+    obj = np.empty((B, N, T, c.dim), np.float32)
+    obj[...] = cols.transpose(1, 2, 3, 0)
+    del cols
     past_mask = valid[:, :, :T]
     pos = np.stack([lx[:, :, :T], ly[:, :, :T], lz[:, :, :T]], axis=-1) * pv[..., None]  # x, y, z
     has_past = past_mask.any(axis=2)
@@ -132,12 +145,11 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     gt_mask = fut_mask[:, 0]
     any_gt = gt_mask.any(axis=1)
     final_idx = np.where(any_gt, F - 1 - np.argmax(gt_mask[:, ::-1], axis=1), -1).astype(np.float32)
-    src = win[:, 0].copy()
+    src = win[:, :, 0].transpose(1, 2, 0).copy()  # [B, T+F, 10]
     src[~valid[:, 0]] = 0.0
 
-    # ---- map [B, R, P, 29]
-    mp, pmask, mcenter, mtype = _map_polylines(a, scn, np.asarray(a["sample_road_rows"][ids], dtype=np.int64),
-                                               center_world, cfg)
+    # ---- map [B, R, P, 29] (or its other encodings)
+    map_keys = _map_polylines(a, scn, np.asarray(a["sample_road_rows"][ids], dtype=np.int64), center_world, cfg)
 
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]
@@ -157,10 +169,8 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
         "center_gt_trajs_mask": gt_mask,
         "center_gt_final_valid_idx": final_idx,
         "center_gt_trajs_src": src.astype(np.float32),
-        "map_polylines": mp,
-        "map_polylines_mask": pmask,
-        "map_polylines_center": mcenter.astype(np.float32),
-        **({} if mtype is None else {MAP_TYPE_KEY: mtype}),
+        **map_keys,
+        "map_polylines_center": map_keys["map_polylines_center"].astype(np.float32),
         "scenario_id": [store.scenario_ids[s] for s in scn.tolist()],
         "dataset_name": [store.dataset_names[s] for s in scn.tolist()],
         "kalman_difficulty": np.asarray(a["sample_kalman_difficulty"][ids], np.float32),
@@ -169,22 +179,24 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     }
 
 
-# the planes of _map_polylines are written as one block: position, direction, previous position
+# the planes of local_map_planes are the first 9 columns: position, direction, previous position
 assert (MAP.position, MAP.direction, MAP.prev_position) == (slice(0, 3), slice(3, 6), slice(6, 9))
 
 
 def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, center_world: np.ndarray,
-                   cfg: BuilderConfig):
-    """``(map_polylines [B, R, P, 29], map_polylines_mask [B, R, P], map_polylines_center [B, R, 3],
-    None)`` of the samples whose scenes are ``scn`` ``[B]`` and road rows ``road`` ``[B, R]`` (−1:
-    none); with ``cfg.map_encoding == "type_index"`` ``map_polylines`` is ``[B, R, P, 9]`` and the
-    last item the ``[B, R, P]`` int8 type codes (−1: no point), :mod:`apekit.data.map_encoding`.
+                   cfg: BuilderConfig) -> Dict[str, np.ndarray]:
+    """The map keys of the samples whose scenes are ``scn`` ``[B]`` and road rows ``road``
+    ``[B, R]`` (−1: none), in ``cfg.map_encoding``: ``map_polylines`` ``[B, R, P, 29]`` (one-hot)
+    or ``[B, R, P, 9]`` with ``map_polylines_type`` ``[B, R, P]`` int8 (``type_index``,
+    :mod:`apekit.data.map_encoding`), or the point table and indices of ``point_index``
+    (:mod:`apekit.data.map_points`); always ``map_polylines_mask`` ``[B, R, P]`` and
+    ``map_polylines_center`` ``[B, R, 3]``.
 
-    The runs of the point table become ``[B, R, P]`` point indices; the points are gathered and
-    rotated component-major (``[B, 9, R·P]``: position, direction, previous position, each a
-    long contiguous plane, so every elementwise pass runs over long rows), then written into the
-    29-column layout in one strided copy, and the type one-hot set by one flat scatter. The
-    rotation is the same batched ``matmul`` (transposed) as a row-vector rotation by −heading.
+    The runs of the point table become ``[B, R, P]`` point indices
+    (:func:`~apekit.data.preprocess.segment_point_index`); the agent-frame planes come from
+    :func:`~apekit.data.map_points.local_map_planes` (torch, on the CPU here; on the model's
+    device for ``point_index``), written into the 29-column layout in one strided copy with the
+    type one-hot set by one flat scatter.
     """
     B, R = road.shape
     P = cfg.num_points_per_polyline
@@ -193,61 +205,74 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
     m = _map_arrays(a)
     point0 = a["scene_point_offset"][scn][:, None]  # [B, 1]
     count = np.where(road_ok, m["segment_count"][seg], 0)
-    pidx, pmask = segment_point_index(point0 + m["segment_start"][seg], count, P)  # [B, R, P]
-    RP = R * P
+    start = point0 + m["segment_start"][seg]  # [B, R] first point of each run
     rot = np.zeros((B, 3, 3), np.float32)  # row-vector rotation by -heading
     ch0, sh0 = np.cos(center_world[:, WORLD.heading]), np.sin(center_world[:, WORLD.heading])
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = ch0, -sh0, sh0, ch0, 1.0
-    rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))  # column-vector form, for [B, 3, RP] planes
+    rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))  # column-vector form
     origin = center_world[:, None, WORLD.position]  # [B, 1, 3]
-    flat = pidx.reshape(-1)
-    planes = np.empty((B, 9, R, P), np.float32)  # position, direction, previous position
-    flat_planes = planes.reshape(B, 9, RP)
-    # gathered point-major, made component-major by one contiguous transpose, then shifted in
-    # place (a broadcast subtract that reads the transposed view directly costs ~2x)
-    rel = np.ascontiguousarray(np.take(m["map_point_xyz"], flat, axis=0).T).reshape(3, B, RP)
-    rel -= origin.transpose(2, 0, 1)
-    np.matmul(rot_t, rel.transpose(1, 0, 2), out=flat_planes[:, 0:3])
-    valid = pmask[:, None].astype(np.float32)  # [B, 1, R, P]
-    local, direction, prev = planes[:, 0:3], planes[:, 3:6], planes[:, 6:9]
-    local *= valid
-    prev[..., 1:] = local[..., :-1]
-    if cfg.map_selection == "pieces":
-        # apekit's pieces: the previous point is the real one before a piece, the direction
-        # the unit step from it.
+    pieces = cfg.map_selection == "pieces"
+    if pieces:  # the real point before each piece (the unitraj rules do not read it)
         prev_idx = np.where(road_ok, point0 + m["segment_prev"][seg], 0)
-        first = np.matmul(np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3) - origin, rot)
-        prev[..., 0] = first.transpose(0, 2, 1)
-        prev *= valid
-        np.subtract(local, prev, out=direction)
-        dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
-        norm = np.sqrt(dx * dx + dy * dy + dz * dz)[:, None]
-        direction /= np.where(norm > 1e-6, norm, np.inf)
+        prev_xyz = np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3)
     else:
-        # UniTraj: a piece's first point is its own previous point; the direction is the one
-        # along the feature's own polyline, before any cut or thinning.
-        prev[..., 0] = local[..., 0]
-        prev *= valid
-        dirs = np.take(m["map_point_dir"], flat, axis=0).T.reshape(3, B, RP).transpose(1, 0, 2)
-        np.matmul(rot_t, dirs, out=flat_planes[:, 3:6])
-        direction *= valid
-    if cfg.map_z != "keep":  # UniTraj's masked_attributes z_axis (after the previous points)
-        local[:, 2] = 0.0
-        if cfg.map_z == "zero":
-            prev[:, 2] = 0.0
+        prev_xyz = np.zeros((B, R, 3), np.float32)
     # Mean of the (kept) points = the stored world-frame segment centre, rotated.
     mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    if cfg.map_encoding == "point_index":
+        table_start, table = _point_table(m, seg, start, count, road_ok)
+        index, pmask = segment_point_index(table_start, count, P)  # [B, R, P] rows of the table
+        return {"map_polylines_mask": pmask, "map_polylines_center": mcenter, **table,
+                MAP_POINT_INDEX_KEY: index.astype(np.int32), MAP_TO_LOCAL_KEY: rot_t, MAP_PREV_KEY: prev_xyz,
+                MAP_RULES_KEY: map_rules(cfg.map_selection, cfg.map_z).numpy()}
+    pidx, pmask = segment_point_index(start, count, P)  # [B, R, P] points of the store
+    out = {"map_polylines_mask": pmask, "map_polylines_center": mcenter}
+    flat = pidx.reshape(-1)
+    # gathered point-major, made component-major by one contiguous transpose (numpy's is fast)
+    world_xyz = torch.from_numpy(np.ascontiguousarray(np.take(m["map_point_xyz"], flat, axis=0).T))
+    world_dir = None if pieces else torch.from_numpy(np.ascontiguousarray(np.take(m["map_point_dir"], flat, axis=0).T))
+    planes = local_map_planes(world_xyz, world_dir, torch.from_numpy(pmask), torch.from_numpy(rot_t),
+                              torch.from_numpy(np.ascontiguousarray(origin[:, 0])),
+                              torch.from_numpy(prev_xyz) if pieces else None,
+                              pieces=pieces, map_z=Z_CODES[cfg.map_z]).numpy()
     if cfg.map_encoding == "type_index":  # every element written: no zero-fill, no one-hot
         mp = np.empty((B, R, P, COMPACT_MAP_DIM), np.float32)
         mp[...] = planes.transpose(0, 2, 3, 1)
         codes = np.take(m["map_point_type"], flat).reshape(B, R, P)
-        return mp, pmask, mcenter, np.where(pmask, codes, -1).astype(np.int8)
+        return {**out, "map_polylines": mp, MAP_TYPE_KEY: np.where(pmask, codes, -1).astype(np.int8)}
     mp = np.zeros((B, R, P, MAP.dim), np.float32)
     mp[..., MAP.position.start:MAP.prev_position.stop] = planes.transpose(0, 2, 3, 1)
     ptype = np.asarray(m["map_point_type"][flat]).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
     mp.reshape(-1)[flat_valid * MAP.dim + MAP.type_offset + ptype[flat_valid]] = 1.0
-    return mp, pmask, mcenter, None
+    return {**out, "map_polylines": mp}
+
+
+def _point_table(m: Dict[str, np.ndarray], seg: np.ndarray, start: np.ndarray, count: np.ndarray,
+                 road_ok: np.ndarray):
+    """The ``point_index`` table (:mod:`apekit.data.map_points`) of the polylines whose store
+    segments are ``seg`` ``[B, R]`` (runs ``start`` / ``count``, rows where ``road_ok``): the
+    store's point 0 first (what every padded slot indexes, as in the other encodings), then the
+    run of every distinct segment the batch uses, once. Returns ``([B, R]`` each polyline's first
+    table row, ``{map_points, map_points_type})``; the table rows of its points are then
+    :func:`~apekit.data.preprocess.segment_point_index` of those starts, as the store's are of
+    ``start``."""
+    rows = np.flatnonzero(road_ok.reshape(-1))
+    useg, which = np.unique(seg.reshape(-1)[rows], return_inverse=True)
+    first = np.zeros(useg.shape[0], np.int64)
+    first[which.reshape(-1)] = rows  # a row of each distinct segment (any: they share the run)
+    ustart, ucount = start.reshape(-1)[first], count.reshape(-1)[first]
+    uoff = 1 + np.cumsum(ucount) - ucount  # table row of each distinct run's first point
+    total = int(ucount.sum())
+    table_rows = np.zeros(1 + total, np.int64)
+    table_rows[1:] = np.repeat(ustart - uoff, ucount) + np.arange(1, 1 + total)
+    table_start = np.zeros(seg.size, np.int64)
+    table_start[rows] = uoff[which.reshape(-1)]
+    table = np.empty((POINT_DIM, 1 + total), np.float32)  # component-major
+    table[0:3] = np.take(m["map_point_xyz"], table_rows, axis=0).T
+    table[3:6] = np.take(m["map_point_dir"], table_rows, axis=0).T
+    types = np.take(m["map_point_type"], table_rows).astype(np.int8)
+    return table_start.reshape(seg.shape), {MAP_POINTS_KEY: table, MAP_POINTS_TYPE_KEY: types}
 
 
 _SEGMENT_ARRAYS = ("segment_start", "segment_count", "segment_prev", "segment_center")

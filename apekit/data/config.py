@@ -31,7 +31,7 @@ from apekit.data.schema import ObjectType
 
 
 #: The values of ``BuilderConfig.map_encoding`` (:mod:`apekit.data.map_encoding`).
-MAP_ENCODINGS: Tuple[str, ...] = ("onehot", "type_index")
+MAP_ENCODINGS: Tuple[str, ...] = ("onehot", "type_index", "point_index")
 
 #: Allowed values of the string fields of :class:`BuilderConfig`.
 _CHOICES: Dict[str, Tuple[str, ...]] = {
@@ -91,11 +91,14 @@ class BuilderConfig:
             history, :func:`apekit.data.difficulty.kalman_difficulty`) or ``"unitraj"``
             (UniTraj's ``estimate_kalman_filter`` over the trailing valid history,
             :func:`apekit.data.difficulty.kalman_difficulty_unitraj`).
-        map_encoding: ``"onehot"`` (UniTraj's ``map_polylines`` ``[B, R, P, 29]``) or
+        map_encoding: ``"onehot"`` (UniTraj's ``map_polylines`` ``[B, R, P, 29]``),
             ``"type_index"`` (``map_polylines`` ``[B, R, P, 9]`` and ``map_polylines_type``
-            ``[B, R, P]`` int8: a third of the bytes, faster to assemble; the built-in experts
-            read either, :func:`apekit.data.map_encoding.with_dense_map` turns it into the
-            one-hot layout). A batch-time choice: both share one cache.
+            ``[B, R, P]`` int8: a third of the bytes, faster to assemble) or ``"point_index"``
+            (a table of the batch's world-frame map points and ``[B, R, P]`` indices into it,
+            gathered into the agent frame on the model's device, :mod:`apekit.data.map_points`).
+            The built-in experts read each; :func:`apekit.data.map_encoding.with_dense_map`
+            turns either compact one into the one-hot layout. A batch-time choice: all share one
+            cache.
         trajectory_type_rules: ``"current"`` or ``"legacy"`` (Waymo's thresholds on the track's
             heading, :mod:`apekit.data.trajectory_type`) or ``"unitraj"`` (the legacy thresholds
             on the heading of the last future step's displacement, as UniTraj's

@@ -33,7 +33,10 @@ class SampleDataset(Dataset):
     def __getitem__(self, i: int) -> Dict[str, Any]:
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} out of range for {len(self)} samples")
-        d = assemble_batch(self.store, self.indices[[i]], self.config)["input_dict"]
+        cfg = self.config
+        if cfg.map_encoding == "point_index":  # a batch's point table is not per sample
+            cfg = cfg.replace(map_encoding="type_index")
+        d = assemble_batch(self.store, self.indices[[i]], cfg)["input_dict"]
         return {k: v[0] for k, v in d.items()}
 
     def __getitems__(self, ids: Sequence[int]) -> Dict[str, Any]:

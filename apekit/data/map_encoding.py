@@ -1,4 +1,4 @@
-"""Two encodings of the map polylines in a batch (``BuilderConfig.map_encoding``).
+"""Three encodings of the map polylines in a batch (``BuilderConfig.map_encoding``).
 
 - ``"onehot"`` (default, UniTraj's layout): ``map_polylines`` ``[B, R, P, 29]`` float32, the
   feature type as a 20-column one-hot (columns 9:29, :data:`apekit.data.layout.MAP`).
@@ -7,13 +7,18 @@
   ``map_polylines_type`` ``[B, R, P]`` int8, the :class:`~apekit.data.schema.MapFeatureType` code
   of each point, −1 where ``map_polylines_mask`` is false. 69% of the one-hot layout's bytes are
   the one-hot; the compact batch is a third of the size and is assembled without writing it.
+- ``"point_index"`` (opt-in, for throughput): no ``map_polylines``; a table of the world-frame
+  points the batch's polylines use and ``[B, R, P]`` indices into it, gathered and turned into
+  the agent frame on the model's device (:mod:`apekit.data.map_points`,
+  :func:`~apekit.data.map_points.gathered_map` gives the ``type_index`` form).
 
-:func:`with_dense_map` turns a ``type_index`` batch into the one-hot layout (bit-identical to the
-batch the ``onehot`` encoding assembles; a ``onehot`` batch is returned as it is). The built-in
-experts expand only what they gather (MTR its non-empty polylines, the Wayformer its real
-points: :func:`expand_map_polylines` on the gathered rows). Either encoding trains and predicts the same
-numbers (tested); a model of one's own that reads ``map_polylines`` calls :func:`with_dense_map`
-first (on the device, where the one-hot costs least).
+:func:`with_dense_map` turns a ``type_index`` or ``point_index`` batch into the one-hot layout
+(bit-identical on the CPU to the batch the ``onehot`` encoding assembles; a ``onehot`` batch is
+returned as it is). The built-in experts expand only what they gather (MTR its non-empty
+polylines, the Wayformer its real points: :func:`expand_map_polylines` on the gathered rows),
+after gathering a ``point_index`` map. Every encoding trains and predicts the same numbers
+(tested); a model of one's own that reads ``map_polylines`` calls :func:`with_dense_map` first
+(on the device, where the one-hot costs least).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import torch
 
 from apekit.data.config import MAP_ENCODINGS
 from apekit.data.layout import MAP
+from apekit.data.map_points import gathered_map, is_point_index
 from apekit.data.schema import NUM_MAP_FEATURE_TYPES
 from apekit.errors import InvalidValueError
 
@@ -86,8 +92,10 @@ def expand_map_polylines(compact: torch.Tensor, types: torch.Tensor) -> torch.Te
 
 
 def dense_input_dict(input_dict: Mapping[str, Any]) -> Mapping[str, Any]:
-    """``input_dict`` itself for a one-hot map; for a ``type_index`` one, a shallow copy with
-    ``map_polylines`` ``[B, R, P, 29]`` and without :data:`MAP_TYPE_KEY`."""
+    """``input_dict`` itself for a one-hot map; for a ``type_index`` or ``point_index`` one, a
+    shallow copy with ``map_polylines`` ``[B, R, P, 29]`` and without :data:`MAP_TYPE_KEY` (or
+    the point-index keys)."""
+    input_dict = gathered_map(input_dict)
     if not is_compact(input_dict):
         return input_dict
     out: Dict[str, Any] = {k: v for k, v in input_dict.items() if k != MAP_TYPE_KEY}
@@ -102,7 +110,7 @@ def with_dense_map(batch: Mapping[str, Any]) -> Mapping[str, Any]:
     the one-hot layout (:func:`dense_input_dict`); returned as it is when it already is."""
     if isinstance(batch, Mapping) and "input_dict" in batch:
         d = batch["input_dict"]
-        if not isinstance(d, Mapping) or not is_compact(d):
+        if not isinstance(d, Mapping) or not (is_compact(d) or is_point_index(d)):
             return batch
         return {**batch, "input_dict": dense_input_dict(d)}
     return dense_input_dict(batch)

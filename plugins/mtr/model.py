@@ -22,6 +22,7 @@ import torch
 
 from apekit.data.layout import DEFAULT_DT_S
 from apekit.data.map_encoding import is_compact, map_input_width
+from apekit.data.map_points import gathered_map
 from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.errors import InvalidValueError, MissingFieldError
 from apekit.interfaces import DeepExpert, Prediction, SceneFeatures
@@ -351,7 +352,7 @@ class MTRExpert(DeepExpert):
     def _check_batch(self, batch: Batch) -> Mapping[str, Any]:
         if not isinstance(batch, Mapping) or "input_dict" not in batch:
             raise MissingFieldError("not a UniTraj batch (no input_dict)", field="input_dict")
-        d = batch["input_dict"]
+        d = gathered_map(batch["input_dict"])  # a point_index map: gathered here, on its device
         for key in self._REQUIRED:
             if key not in d:
                 raise MissingFieldError("MTR needs this batch key", field=f"input_dict.{key}")

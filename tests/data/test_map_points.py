@@ -1,0 +1,165 @@
+"""``BuilderConfig.map_encoding = "point_index"``: the batch's point table and indices, gathered
+into the agent frame on the model's device (:mod:`apekit.data.map_points`) — the same numbers as
+the other encodings, clear errors for a malformed table, experts that read it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from apekit.data.batch import validate_batch
+from apekit.data.cache_build import build_store
+from apekit.data.collate import assemble_batch
+from apekit.data.config import builder_config
+from apekit.data.dataset import SampleDataset
+from apekit.data.map_encoding import MAP_TYPE_KEY, is_compact, with_dense_map
+from apekit.data.map_points import (MAP_POINT_INDEX_KEY, MAP_POINTS_KEY, MAP_POINTS_TYPE_KEY, MAP_PREV_KEY,
+                                    MAP_RULES_KEY, MAP_TO_LOCAL_KEY, POINT_INDEX_KEYS, gathered_map,
+                                    is_point_index)
+from apekit.errors import InvalidValueError
+
+
+def _three(preset: str, source: str, n: int = 16, **overrides):
+    """The same samples as ``onehot``, ``type_index`` and ``point_index`` batches."""
+    cfg = builder_config(preset, **overrides)
+    store = build_store(source, cfg, workers=1, progress=False)
+    ids = np.arange(min(n, len(store)))
+    return cfg, [assemble_batch(store, ids, cfg.replace(map_encoding=e))
+                 for e in ("onehot", "type_index", "point_index")]
+
+
+def _assert_same(a, b):
+    x, y = a["input_dict"], b["input_dict"]
+    assert set(x) == set(y)
+    for k in x:
+        if isinstance(x[k], torch.Tensor):
+            # bytes, not values: -0.0 and 0.0 differ here
+            assert x[k].dtype == y[k].dtype and x[k].shape == y[k].shape, k
+            assert x[k].numpy().tobytes() == y[k].numpy().tobytes(), k
+        elif isinstance(x[k], np.ndarray):
+            assert x[k].tobytes() == y[k].tobytes(), k
+        else:
+            assert x[k] == y[k], k
+
+
+@pytest.mark.parametrize("preset,overrides", [("small", {}), ("small", {"map_z": "zero"}),
+                                              ("unitraj-mtr", {}), ("unitraj-wayformer", {"map_z": "keep"})])
+def test_point_index_gathers_to_the_other_encodings_bit_for_bit(preset, overrides, shared_data):
+    source = str(shared_data / "scenarionet" / "nuscenes-boston")
+    cfg, (onehot, compact, points) = _three(preset, source, **overrides)
+    d = points["input_dict"]
+    assert is_point_index(d) and "map_polylines" not in d and MAP_TYPE_KEY not in d
+    B, R, P = d["map_polylines_mask"].shape
+    assert d[MAP_POINT_INDEX_KEY].shape == (B, R, P) and d[MAP_POINT_INDEX_KEY].dtype == torch.int32
+    assert d[MAP_POINTS_KEY].dtype == torch.float32 and d[MAP_POINTS_KEY].shape[0] == 6
+    assert d["map_polylines_mask"].any()
+    gathered = {**points, "input_dict": dict(gathered_map(d))}
+    _assert_same(compact, gathered)
+    _assert_same(onehot, with_dense_map(points))
+    validate_batch(points, cfg.replace(map_encoding="point_index"))
+
+
+def test_the_table_holds_each_run_once(shared_data):
+    """Samples of one scene share their map: the table (each distinct run once) is far
+    smaller than a point per slot, and so is the batch."""
+    source = str(shared_data / "scenarionet" / "nuscenes-boston")
+    _, (onehot, _, points) = _three("small", source, n=32)
+    d = points["input_dict"]
+    real = int(d["map_polylines_mask"].sum())
+    table = d[MAP_POINTS_KEY]
+    assert table.shape[1] < real / 2
+    nbytes = lambda b: sum(v.numel() * v.element_size() for v in b["input_dict"].values()  # noqa: E731
+                           if isinstance(v, torch.Tensor))
+    assert nbytes(points) < nbytes(onehot) / 3
+
+
+def test_point_index_without_any_map_gathers_all_invalid_polylines():
+    cfg, (onehot, _, points) = _three("small", "synthetic:urban?n=2&seed=0", n=2)
+    d = dict(points["input_dict"])
+    d["map_polylines_mask"] = torch.zeros_like(d["map_polylines_mask"])
+    d[MAP_POINT_INDEX_KEY] = torch.zeros_like(d[MAP_POINT_INDEX_KEY])
+    g = gathered_map(d)
+    assert not bool(g["map_polylines"].abs().sum()) and bool((g[MAP_TYPE_KEY] == -1).all())
+
+
+def _malformed(d, key, value):
+    out = dict(d)
+    if value is None:
+        del out[key]
+    else:
+        out[key] = value
+    return out
+
+
+@pytest.mark.parametrize("key,make", [
+    (MAP_POINT_INDEX_KEY, lambda d: d[MAP_POINT_INDEX_KEY] + d[MAP_POINTS_KEY].shape[1]),  # past the table
+    (MAP_POINT_INDEX_KEY, lambda d: d[MAP_POINT_INDEX_KEY] - 1 - d[MAP_POINT_INDEX_KEY].max()),  # negative
+    (MAP_POINT_INDEX_KEY, lambda d: d[MAP_POINT_INDEX_KEY][:, :1]),  # not the mask's shape
+    (MAP_POINTS_KEY, lambda d: d[MAP_POINTS_KEY][:3]),
+    (MAP_POINTS_KEY, lambda d: d[MAP_POINTS_KEY].double()),
+    (MAP_POINTS_TYPE_KEY, lambda d: d[MAP_POINTS_TYPE_KEY][1:]),
+    (MAP_TO_LOCAL_KEY, lambda d: d[MAP_TO_LOCAL_KEY][1:]),
+    (MAP_RULES_KEY, lambda d: torch.tensor([3, 0], dtype=torch.int8)),
+    (MAP_PREV_KEY, lambda d: d[MAP_PREV_KEY][:, 1:]),
+    (MAP_PREV_KEY, lambda d: None),
+    (MAP_POINTS_KEY, lambda d: None),
+    (MAP_RULES_KEY, lambda d: [0, 0]),
+])
+def test_a_malformed_point_table_names_its_key(key, make):
+    _, (_, _, points) = _three("small", "synthetic:urban?n=2&seed=0", n=3)
+    d = points["input_dict"]
+    bad = _malformed(d, key, make(d))
+    with pytest.raises(InvalidValueError) as err:
+        gathered_map(bad)
+    assert err.value.field == key
+
+
+def test_validate_batch_and_the_experts_refuse_a_bad_index():
+    import apekit
+    from apekit.data.geometry import BatchGeometry
+
+    cfg, (_, _, points) = _three("small", "synthetic:urban?n=2&seed=0", n=3)
+    d = points["input_dict"]
+    bad = {**points, "input_dict": _malformed(d, MAP_POINT_INDEX_KEY, d[MAP_POINT_INDEX_KEY] + 10 ** 6)}
+    with pytest.raises(InvalidValueError, match=MAP_POINT_INDEX_KEY):
+        validate_batch(bad, cfg.replace(map_encoding="point_index"))
+    model = apekit.create_expert("mtr", variant="small", geometry=BatchGeometry.from_builder(cfg)).eval()
+    with pytest.raises(InvalidValueError) as err, torch.no_grad():
+        model.predict(bad)
+    assert err.value.field == MAP_POINT_INDEX_KEY
+
+
+@pytest.mark.parametrize("expert", ["mtr", "wayformer"])
+def test_experts_predict_and_train_the_same_from_a_point_index_batch(expert):
+    import apekit
+    from apekit.data.geometry import BatchGeometry
+
+    cfg, (dense, _, points) = _three("small", "synthetic:urban?n=3&seed=0", n=4)
+    torch.manual_seed(0)
+    model = apekit.create_expert(expert, variant="small", geometry=BatchGeometry.from_builder(cfg)).eval()
+    with torch.no_grad():
+        a, b = model.predict(dense), model.predict(points)
+    assert torch.equal(a.trajectories, b.trajectories) and torch.equal(a.probabilities, b.probabilities)
+    model.train()
+    torch.manual_seed(1)
+    la = model.loss(dense, model.decode(model.encode(dense), dense))
+    torch.manual_seed(1)
+    lb = model.loss(points, model.decode(model.encode(points), points))
+    total = lambda losses: sum(v for v in losses.values() if isinstance(v, torch.Tensor) and v.dim() == 0)  # noqa: E731
+    assert torch.equal(total(la), total(lb))
+
+
+def test_a_single_sample_of_a_point_index_dataset_is_type_index():
+    """``SampleDataset[i]`` cannot split a batch's table: a sample comes in the type_index
+    form, and its collated batch holds the same map as the point_index batch gathered."""
+    from apekit.data.collate import collate
+
+    cfg = builder_config("small", map_encoding="point_index")
+    ds = SampleDataset(build_store("synthetic:urban?n=2&seed=0", cfg, workers=1, progress=False))
+    one = ds[0]
+    assert MAP_TYPE_KEY in one and not any(k in one for k in POINT_INDEX_KEYS)
+    stacked = collate([ds[0], ds[1]])["input_dict"]
+    batch = gathered_map(ds.batch([0, 1])["input_dict"])
+    assert is_compact(stacked) and torch.equal(stacked["map_polylines"], batch["map_polylines"])
+    assert torch.equal(stacked[MAP_TYPE_KEY], batch[MAP_TYPE_KEY])
