@@ -24,7 +24,7 @@ import torch
 from apekit.data.config import BuilderConfig
 from apekit.data.geometry import BATCH_SPEC, BatchGeometry
 from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY, is_compact
-from apekit.data.map_points import gathered_map
+from apekit.data.map_points import MAP_POINTS_KEY, gathered_map
 from apekit.errors import InvalidValueError
 
 __all__ = ["BATCH_SPEC", "validate_batch", "check_batch_finite", "batch_checks_enabled", "CHECK_BATCHES_ENV"]
@@ -57,6 +57,9 @@ def check_batch_finite(input_dict: Mapping[str, Any]) -> None:
         else:
             continue
         first = tuple(int(i) for i in np.argwhere(bad)[0])
+        if key == MAP_POINTS_KEY:  # a point_index table [6, M] is not batch-first
+            raise InvalidValueError(f"{key} has {int(bad.sum())} NaN/inf value(s), first in table row "
+                                    f"{first[1]} (component {first[0]})", field=key)
         b = first[0] if first else 0
         scenarios, centres = input_dict.get("scenario_id"), input_dict.get("center_objects_id")
         record = scenarios[b] if isinstance(scenarios, list) and b < len(scenarios) else None

@@ -125,9 +125,8 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     both = pv * np.concatenate([pv[:, :, :1] * 0, pv[:, :, :-1]], axis=2)
     cols[c.ax] = acc_x * both
     cols[c.ay] = acc_y * both
-    cols *= pv[None]
     obj = np.empty((B, N, T, c.dim), np.float32)
-    obj[...] = cols.transpose(1, 2, 3, 0)
+    np.multiply(cols.transpose(1, 2, 3, 0), pv[..., None], out=obj)  # masked while transposed
     del cols
     past_mask = valid[:, :, :T]
     pos = np.stack([lx[:, :, :T], ly[:, :, :T], lz[:, :, :T]], axis=-1) * pv[..., None]  # x, y, z

@@ -163,3 +163,22 @@ def test_a_single_sample_of_a_point_index_dataset_is_type_index():
     batch = gathered_map(ds.batch([0, 1])["input_dict"])
     assert is_compact(stacked) and torch.equal(stacked["map_polylines"], batch["map_polylines"])
     assert torch.equal(stacked[MAP_TYPE_KEY], batch[MAP_TYPE_KEY])
+
+
+def test_the_loader_guard_names_the_table_row_of_a_nan_point(monkeypatch):
+    """``APEKIT_CHECK_BATCHES=1``: a NaN in the point table is reported by its table row (the
+    table is not batch-first), and the gathered batch names the sample that reads it."""
+    from apekit.data.batch import check_batch_finite
+
+    _, (_, _, points) = _three("small", "synthetic:urban?n=2&seed=0", n=3)
+    d = dict(points["input_dict"])
+    row = int(d[MAP_POINT_INDEX_KEY][d["map_polylines_mask"]][0])
+    table = d[MAP_POINTS_KEY].clone()
+    table[1, row] = float("nan")
+    d[MAP_POINTS_KEY] = table
+    with pytest.raises(InvalidValueError, match=f"table row {row}") as err:
+        check_batch_finite(d)
+    assert err.value.field == MAP_POINTS_KEY
+    with pytest.raises(InvalidValueError) as err:
+        check_batch_finite(gathered_map(d))
+    assert err.value.field == "map_polylines" and "sample 0" in str(err.value)
