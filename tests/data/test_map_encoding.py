@@ -17,9 +17,9 @@ from apekit.data.map_encoding import (COMPACT_MAP_DIM, MAP_TYPE_KEY, expand_map_
 from apekit.errors import InvalidValueError
 
 
-def _batches(preset: str, source: str, n: int = 16):
+def _batches(preset: str, source: str, n: int = 16, encoding: str = "type_index"):
     dense_cfg = builder_config(preset)
-    compact_cfg = dense_cfg.replace(map_encoding="type_index")
+    compact_cfg = dense_cfg.replace(map_encoding=encoding)
     store = build_store(source, dense_cfg, workers=1, progress=False)
     ids = np.arange(min(n, len(store)))
     return dense_cfg, compact_cfg, assemble_batch(store, ids, dense_cfg), assemble_batch(store, ids, compact_cfg)
@@ -105,12 +105,15 @@ def test_validate_batch_checks_the_compact_map_and_its_codes():
         validate_batch(onehot_width, compact_cfg)
 
 
+@pytest.mark.parametrize("encoding", ["type_index", "point_index"])
 @pytest.mark.parametrize("expert", ["mtr", "wayformer"])
-def test_experts_predict_the_same_from_either_encoding(expert):
+def test_experts_predict_the_same_from_every_encoding(expert, encoding):
+    """The compact batch (``type_index``, or ``point_index`` gathered by the expert itself)
+    predicts and trains the same numbers as the one-hot one."""
     import apekit
     from apekit.data.geometry import BatchGeometry
 
-    dense_cfg, _, dense, compact = _batches("small", "synthetic:urban?n=3&seed=0", n=4)
+    dense_cfg, _, dense, compact = _batches("small", "synthetic:urban?n=3&seed=0", n=4, encoding=encoding)
     torch.manual_seed(0)
     model = apekit.create_expert(expert, variant="small", geometry=BatchGeometry.from_builder(dense_cfg)).eval()
     with torch.no_grad():

@@ -1,6 +1,7 @@
 """``BuilderConfig.map_encoding = "point_index"``: the batch's point table and indices, gathered
 into the agent frame on the model's device (:mod:`apekit.data.map_points`) — the same numbers as
-the other encodings, clear errors for a malformed table, experts that read it."""
+the other encodings, clear errors for a malformed table (the experts reading it:
+``test_map_encoding.py``)."""
 
 from __future__ import annotations
 
@@ -128,26 +129,6 @@ def test_validate_batch_and_the_experts_refuse_a_bad_index():
     with pytest.raises(InvalidValueError) as err, torch.no_grad():
         model.predict(bad)
     assert err.value.field == MAP_POINT_INDEX_KEY
-
-
-@pytest.mark.parametrize("expert", ["mtr", "wayformer"])
-def test_experts_predict_and_train_the_same_from_a_point_index_batch(expert):
-    import apekit
-    from apekit.data.geometry import BatchGeometry
-
-    cfg, (dense, _, points) = _three("small", "synthetic:urban?n=3&seed=0", n=4)
-    torch.manual_seed(0)
-    model = apekit.create_expert(expert, variant="small", geometry=BatchGeometry.from_builder(cfg)).eval()
-    with torch.no_grad():
-        a, b = model.predict(dense), model.predict(points)
-    assert torch.equal(a.trajectories, b.trajectories) and torch.equal(a.probabilities, b.probabilities)
-    model.train()
-    torch.manual_seed(1)
-    la = model.loss(dense, model.decode(model.encode(dense), dense))
-    torch.manual_seed(1)
-    lb = model.loss(points, model.decode(model.encode(points), points))
-    total = lambda losses: sum(v for v in losses.values() if isinstance(v, torch.Tensor) and v.dim() == 0)  # noqa: E731
-    assert torch.equal(total(la), total(lb))
 
 
 def test_a_single_sample_of_a_point_index_dataset_is_type_index():
