@@ -220,9 +220,10 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
     mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
     if cfg.map_encoding == "point_index":
         table_start, table = _point_table(m, seg, start, count, road_ok)
-        index, pmask = segment_point_index(table_start, count, P)  # [B, R, P] rows of the table
+        # [B, R, P] rows of the table (int32: a batch's table is far below 2^31 points)
+        index, pmask = segment_point_index(table_start, count, P, index_dtype=np.int32)
         return {"map_polylines_mask": pmask, "map_polylines_center": mcenter, **table,
-                MAP_POINT_INDEX_KEY: index.astype(np.int32), MAP_TO_LOCAL_KEY: rot_t, MAP_PREV_KEY: prev_xyz,
+                MAP_POINT_INDEX_KEY: index, MAP_TO_LOCAL_KEY: rot_t, MAP_PREV_KEY: prev_xyz,
                 MAP_RULES_KEY: map_rules(cfg.map_selection, cfg.map_z).numpy()}
     pidx, pmask = segment_point_index(start, count, P)  # [B, R, P] points of the store
     out = {"map_polylines_mask": pmask, "map_polylines_center": mcenter}
@@ -247,6 +248,11 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
     return {**out, "map_polylines": mp}
 
 
+#: A batch's distinct segments are found by marking the store's segments when it has at most this
+#: many per polyline slot of the batch, else by a sort (the same table either way).
+MARK_LIMIT = 16
+
+
 def _point_table(m: Dict[str, np.ndarray], seg: np.ndarray, start: np.ndarray, count: np.ndarray,
                  road_ok: np.ndarray):
     """The ``point_index`` table (:mod:`apekit.data.map_points`) of the polylines whose store
@@ -257,7 +263,15 @@ def _point_table(m: Dict[str, np.ndarray], seg: np.ndarray, start: np.ndarray, c
     :func:`~apekit.data.preprocess.segment_point_index` of those starts, as the store's are of
     ``start``."""
     rows = np.flatnonzero(road_ok.reshape(-1))
-    useg, which = np.unique(seg.reshape(-1)[rows], return_inverse=True)
+    used = seg.reshape(-1)[rows]
+    n_segments = m["segment_count"].shape[0]
+    if n_segments <= MARK_LIMIT * seg.size:  # a mark per store segment costs less than a sort
+        marked = np.zeros(n_segments, bool)
+        marked[used] = True
+        useg = np.flatnonzero(marked)
+        which = (np.cumsum(marked) - 1)[used]
+    else:
+        useg, which = np.unique(used, return_inverse=True)
     first = np.zeros(useg.shape[0], np.int64)
     first[which.reshape(-1)] = rows  # a row of each distinct segment (any: they share the run)
     ustart, ucount = start.reshape(-1)[first], count.reshape(-1)[first]

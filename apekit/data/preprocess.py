@@ -61,15 +61,18 @@ def unitraj_group(codes: np.ndarray) -> np.ndarray:
     return np.select([codes <= 3, codes <= 16, codes == 17], [0, 1, 2], 3).astype(np.int8)
 
 
-def segment_point_index(start: NDArrayInt, count: NDArrayInt, num_points: int) -> tuple[NDArrayInt, NDArrayBool]:
+def segment_point_index(start: NDArrayInt, count: NDArrayInt, num_points: int,
+                        index_dtype: type = np.int64) -> tuple[NDArrayInt, NDArrayBool]:
     """Point indices ``[..., P]`` and validity ``[..., P]`` of segments given as runs.
 
     A segment is the run ``start .. start + count - 1`` of a point table. A run of at most P
     points fills its first ``count`` slots; a longer one is thinned to P points exactly as
     UniTraj's ``segment[np.linspace(0, count - 1, P, dtype=int)]`` (float64 ``k * step``,
     the last one ``count - 1`` when P > 1, floored). Invalid slots index 0 (a caller's guard).
+    ``index_dtype`` (int64; int32 for a table known to be smaller than 2³¹ points, half the
+    bytes to write) is the dtype of the indices.
     """
-    start = np.asarray(start, np.int64)
+    start = np.asarray(start, index_dtype)
     count = np.asarray(count, np.int64)
     # the offsets depend on the count alone: computed once per distinct count, then gathered
     counts, which = np.unique(count.reshape(-1), return_inverse=True)
@@ -81,11 +84,16 @@ def segment_point_index(start: NDArrayInt, count: NDArrayInt, num_points: int) -
     if num_points > 1:  # np.linspace's endpoint; with one slot linspace gives the first point
         thinned[..., -1] = n[..., 0] - 1
     thin = n > num_points
-    off = np.where(thin, thinned, k)  # [U, P]
+    off = np.where(thin, thinned, k).astype(index_dtype, copy=False)  # [U, P]
     valid = k < np.minimum(n, num_points)
     shape = count.shape + (num_points,)
-    off, valid = off[which].reshape(shape), valid[which].reshape(shape)
-    return np.where(valid, start[..., None] + off, 0), valid
+    # np.take (not fancy indexing) gathers the rows; a multiply by the mask (not np.where)
+    # zeroes the invalid slots: the same values, fewer and cheaper passes
+    which = which.reshape(-1)
+    off, valid = np.take(off, which, axis=0).reshape(shape), np.take(valid, which, axis=0).reshape(shape)
+    index = start[..., None] + off
+    index *= valid
+    return index, valid
 
 
 @dataclass(frozen=True)

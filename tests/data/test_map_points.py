@@ -163,3 +163,14 @@ def test_the_loader_guard_names_the_table_row_of_a_nan_point(monkeypatch):
     with pytest.raises(InvalidValueError) as err:
         check_batch_finite(gathered_map(d))
     assert err.value.field == "map_polylines" and "sample 0" in str(err.value)
+
+
+def test_the_table_is_the_same_whether_segments_are_marked_or_sorted(monkeypatch):
+    """A store with many segments finds a batch's distinct ones by a sort instead of marking
+    every store segment: the same batch either way."""
+    import apekit.data.collate as collate
+
+    _, (_, _, marked) = _three("small", "synthetic:urban?n=3&seed=0", n=4)
+    monkeypatch.setattr(collate, "MARK_LIMIT", 0)
+    _, (_, _, sorted_) = _three("small", "synthetic:urban?n=3&seed=0", n=4)
+    _assert_same(marked, sorted_)
