@@ -182,7 +182,8 @@ def gathered_map(input_dict: Mapping[str, Any]) -> Mapping[str, Any]:
         prev = _field(d, MAP_PREV_KEY).to(device)
         if tuple(prev.shape) != (B, R, 3):
             raise InvalidValueError(f"{MAP_PREV_KEY} must be [{B}, {R}, 3], got {list(prev.shape)}", field=MAP_PREV_KEY)
-    points = table.index_select(1, flat)  # [6, B·R·P]
+    # [3 or 6, B·R·P]: the pieces rule reads no stored direction
+    points = (table[0:3] if pieces else table).index_select(1, flat)
     planes = local_map_planes(points[0:3], None if pieces else points[3:6], mask, to_local.to(device),
                               world.to(device)[:, 0:3].contiguous(), prev, pieces=pieces, map_z=map_z)
     compact = planes.permute(0, 2, 3, 1).contiguous()
