@@ -378,3 +378,11 @@ def test_compact_map_encodings_train_the_same_numbers(tmp_path, monkeypatch):
     assert a["steps_done"] > 0
     for b in (states["type_index"], states["point_index"]):
         assert a["history"] == b["history"] and a["val_history"] == b["val_history"]
+    # eval reads the run's encoding back: a point_index run scores the same table
+    rows = {}
+    for encoding in ("onehot", "point_index"):
+        ev = tmp_path / f"eval-{encoding}"
+        assert cli.main(["eval", "--checkpoint", str(tmp_path / encoding / "last.ckpt"), "--data", HIGHWAY,
+                         "--out", str(ev), "--format", "json", "--no-progress"]) == 0
+        rows[encoding] = json.loads((ev / "results.json").read_text())["rows"]
+    assert rows["onehot"] == rows["point_index"] and rows["onehot"]
