@@ -186,7 +186,8 @@ def gathered_map(input_dict: Mapping[str, Any]) -> Mapping[str, Any]:
     points = (table[0:3] if pieces else table).index_select(1, flat)
     planes = local_map_planes(points[0:3], None if pieces else points[3:6], mask, to_local.to(device),
                               world.to(device)[:, 0:3].contiguous(), prev, pieces=pieces, map_z=map_z)
-    compact = planes.permute(0, 2, 3, 1).contiguous()
+    # a 3-d transpose of [B, 9, R·P]: torch copies it ~3x faster than the 4-d permute
+    compact = planes.view(B, 9, R * P).transpose(1, 2).contiguous().view(B, R, P, 9)
     codes = torch.where(mask, types.to(device).index_select(0, flat).view(B, R, P),
                         torch.full((), -1, dtype=torch.int8, device=device))
     out: Dict[str, Any] = {k: v for k, v in d.items() if k not in POINT_INDEX_KEYS}
