@@ -194,3 +194,10 @@ def gathered_map(input_dict: Mapping[str, Any]) -> Mapping[str, Any]:
     out["map_polylines"] = compact
     out[MAP_TYPE_KEY] = codes
     return out
+
+
+def gathered_batch(batch: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A collated batch ``{"batch_size", "input_dict"}`` with its map gathered
+    (:func:`gathered_map`); the batch itself unless it is ``point_index``-encoded."""
+    d = batch["input_dict"]
+    return {**batch, "input_dict": gathered_map(d)} if is_point_index(d) else batch

@@ -15,6 +15,7 @@ from typing import Dict, List, Optional, Sequence
 import torch
 from torch import nn
 
+from apekit.data.map_points import gathered_batch
 from apekit.interfaces import DeepExpert, Expert, Prediction, SceneFeatures
 from apekit.modes import evaluation_mode
 from apekit.routing.base import Candidates, Router, stack_candidates
@@ -91,6 +92,7 @@ class APE(nn.Module):
     def propose_all(self, batch: Batch) -> tuple:
         """``(features, deep_predictions, candidates)``: the primary expert's scene features,
         every deep expert's prediction (with its autograd graph) and the stacked candidates."""
+        batch = gathered_batch(batch)  # a point_index map: gathered once for every expert
         deep_preds: List[Prediction] = []
         features = None
         for i, expert in enumerate(self.deep_experts):
@@ -108,6 +110,7 @@ class APE(nn.Module):
         return features, (deep_preds[0] if deep_preds else None), cands
 
     def forward(self, batch: Batch) -> APEOutput:
+        batch = gathered_batch(batch)  # once, for the experts and the router
         features, deep_pred, cands = self.propose(batch)
         decision = self.router.select(features, batch, cands)
         return APEOutput(decision.prediction, decision.choice, decision.scores, cands, features, deep_pred,

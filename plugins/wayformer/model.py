@@ -21,7 +21,7 @@ from torch import nn
 
 from apekit.data.geometry import BatchGeometry, apply_geometry
 from apekit.data.map_encoding import MAP_TYPE_KEY, expand_map_polylines, is_compact, map_input_width
-from apekit.data.map_points import gathered_map, is_point_index
+from apekit.data.map_points import gathered_batch
 from apekit.data.layout import (
     AGENT_STATIC_DIM,
     FUTURE,
@@ -347,8 +347,7 @@ class WayformerExpert(DeepExpert):
     # ------------------------------------------------------------------ expert API
     def encode(self, batch: Batch) -> SceneFeatures:
         """Scene encoder → ``SceneFeatures`` (``center`` ``[B, D]`` = mean of the latents)."""
-        if is_point_index(batch["input_dict"]):  # gathered here, on the table's device
-            batch = {**batch, "input_dict": gathered_map(batch["input_dict"])}
+        batch = gathered_batch(batch)  # a point_index map: gathered here, on the table's device
         self._check_sizes(_field(batch, "obj_trajs"), _field(batch, "map_polylines"), batch["input_dict"])
         agents, agent_mask, center = self._agent_tokens(batch)
         for block in self.factorized:

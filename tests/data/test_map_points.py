@@ -174,3 +174,29 @@ def test_the_table_is_the_same_whether_segments_are_marked_or_sorted(monkeypatch
     monkeypatch.setattr(collate, "MARK_LIMIT", 0)
     _, (_, _, sorted_) = _three("small", "synthetic:urban?n=3&seed=0", n=4)
     _assert_same(marked, sorted_)
+
+
+def test_an_ensemble_gathers_a_point_index_map_once_for_all_its_experts(monkeypatch):
+    """``APE.predict`` gathers the map once, before its deep experts and its router read it,
+    and predicts what it predicts from the one-hot batch."""
+    import apekit
+    import apekit.data.map_points as map_points
+    from apekit.data.geometry import BatchGeometry
+    from apekit.routing.ensemble import APE
+
+    cfg, (dense, _, points) = _three("small", "synthetic:urban?n=3&seed=0", n=4)
+    geometry = BatchGeometry.from_builder(cfg)
+    torch.manual_seed(0)
+    mtr = apekit.create_expert("mtr", variant="small", geometry=geometry)
+    wayformer = apekit.create_expert("wayformer", variant="small", geometry=geometry)
+    cv = apekit.create_expert("constvel", future_len=cfg.future_len)
+    router = apekit.create_router("learned", embedding_dim=mtr.embedding_dim, future_len=cfg.future_len,
+                                  num_modes=6, num_experts=3)
+    ape = APE([mtr, wayformer, cv], router).eval()
+    a = ape.predict(dense)
+    calls = []
+    real = map_points.local_map_planes
+    monkeypatch.setattr(map_points, "local_map_planes", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+    b = ape.predict(points)
+    assert len(calls) == 1
+    assert torch.equal(a.prediction.trajectories, b.prediction.trajectories) and torch.equal(a.choice, b.choice)
