@@ -8,7 +8,7 @@ Each case is a mutated copy of a shared real file (``../shared/data``; copies in
 directory, the originals are never written), read with ``iter_scenarios``, built with the
 ``unitraj-mtr`` preset into a temporary cache, assembled into batches and checked finite, in a
 forked child with a wall-clock limit (``--timeout``, 10 s) and an address-space limit
-(``--memory-mb``, 2048). Outcomes per format: ok / typed (a ``DataError``) / untyped / memory /
+(``--memory-mb``, 2048 MiB on top of what the child was forked with). Outcomes per format: ok / typed (a ``DataError``) / untyped / memory /
 timeout / signal / nan (a batch holds NaN or inf). ``--cli`` also checks that
 ``apekit data inspect --deep`` exits 0 on ok inputs and 2 with one line naming the file on
 refused ones. Exit status 1 when any case is untyped, memory, timeout, signal or nan.
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--formats", default=",".join(FORMATS), help="comma-separated subset of: " + ", ".join(FORMATS))
     p.add_argument("--timeout", type=float, default=10.0, help="wall-clock seconds per case")
-    p.add_argument("--memory-mb", type=int, default=2048, help="RLIMIT_AS of each case's process")
+    p.add_argument("--memory-mb", type=int, default=2048, help="address space each case's process may add to the zygote's (its RLIMIT_AS)")
     p.add_argument("--cli", action="store_true", help="also check `apekit data inspect --deep` on every case")
     p.add_argument("--no-shrink", action="store_true", help="print first reproducers without minimising them")
     p.add_argument("--replay", metavar="JSON", help="run one case (as printed in a reproducer line)")

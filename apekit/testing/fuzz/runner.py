@@ -2,9 +2,10 @@
 
 :class:`Runner` starts a *zygote* (``python -m apekit.testing.fuzz.runner``): a process that
 imports numpy, torch, pyarrow and apekit's data layer once and then forks one child per case,
-so each case costs a fork instead of a 2-second import. The child sets ``RLIMIT_AS`` (address
-space, default 2 GiB), ``RLIMIT_CORE`` 0 and a CPU limit, enables ``faulthandler`` and runs
-:func:`pipeline`:
+so each case costs a fork instead of a 2-second import. The child sets ``RLIMIT_AS`` to the
+address space it was forked with plus a budget (``memory_bytes``, default 2 GiB: what a case
+may add, so that the libraries' own mappings — torch, pyarrow, numba's compiler — do not eat
+into it), ``RLIMIT_CORE`` 0 and a CPU limit, enables ``faulthandler`` and runs :func:`pipeline`:
 
 1. ``apekit.data.sources.iter_scenarios(path)`` over every scenario;
 2. ``apekit.data.cache_build.load_or_build(path, "unitraj-mtr", workers=1)`` into a
@@ -169,12 +170,25 @@ def check_cli(path: str, outcome: str) -> str:
     return "ok"
 
 
+def _address_space_bytes() -> int:
+    """This process's virtual address space (``VmSize`` of ``/proc/self/status``; 0 where there is
+    none, so that the budget is then the whole limit)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmSize:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
 def _child(req: Dict[str, Any], w: int) -> None:
     """In the forked child: limits, then the pipeline; results written to ``w`` as lines."""
     import faulthandler
     import resource
 
-    mem = int(req["memory_bytes"])
+    mem = _address_space_bytes() + int(req["memory_bytes"])
     resource.setrlimit(resource.RLIMIT_AS, (mem, mem))
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
     cpu = int(req["timeout_s"]) * 3 + 5
@@ -318,7 +332,8 @@ class Runner:
 
     Args:
         timeout_s: wall-clock limit per case.
-        memory_bytes: ``RLIMIT_AS`` of each child.
+        memory_bytes: address space each child may add to what it was forked with (its
+            ``RLIMIT_AS`` is that plus this).
         cli: also check ``apekit data inspect --deep`` on every case.
     """
 
