@@ -13,7 +13,9 @@ With ``--baseline FILE`` (another version of ``apekit/data/collate.py``, e.g. ``
 REV:apekit/data/collate.py > /tmp/collate_old.py``) the load figure is an A/B in one process:
 the baseline's ``assemble_batch`` (A) and this tree's (B) on the same batches, alternating
 A,B / B,A, with the median batch time of each, their ratio, and whether every key of the two
-batches is bit-identical.
+batches is bit-identical; with ``--map-encodings`` too, one A/B per map encoding. The baseline
+imports the rest of apekit from this tree: to time a whole older assembly, inline into it what
+it imports that has changed since.
 
 With ``--map-encodings`` each preset is also assembled with ``map_encoding="type_index"``
 (:mod:`apekit.data.map_encoding`) and ``"point_index"`` (:mod:`apekit.data.map_points`) against
@@ -168,7 +170,9 @@ def main() -> None:
                 assemble_batch(cached, order[start : start + args.batch], cfg)
                 done += args.batch
             load_s = time.perf_counter() - t0
-            ab = ab_load(cached, order, cfg, args.batch, baseline) if baseline is not None else None
+            encodings = ("onehot", "type_index", "point_index") if args.map_encodings else (cfg.map_encoding,)
+            ab = ({e: ab_load(cached, order, cfg.replace(map_encoding=e), args.batch, baseline) for e in encodings}
+                  if baseline is not None else None)
             enc = ab_encoding(cached, order, cfg, args.batch) if args.map_encodings else None
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -176,11 +180,11 @@ def main() -> None:
         print(f"{preset:<18} {n:>7} {b_rate:>9.0f} {b_rate / ANCHOR_BUILD[1]:>6.0f}-{b_rate / ANCHOR_BUILD[0]:.0f}x "
               f"{l_rate:>8.0f} {l_rate / ANCHOR_LOAD[1]:>6.1f}-{l_rate / ANCHOR_LOAD[0]:.1f}x "
               f"{per / 1e3:>10.1f} {ANCHOR_BYTES[0] / per:>6.0f}-{ANCHOR_BYTES[1] / per:.0f}x smaller")
-        if ab is not None:
-            print(f"  A/B batch assembly ({ab['batches']} batches of {args.batch}, alternating): baseline "
-                  f"{1e3 * ab['A']:.1f} ms ({args.batch / ab['A']:.0f} samples/s), this tree {1e3 * ab['B']:.1f} ms "
-                  f"({args.batch / ab['B']:.0f} samples/s): {ab['B'] / ab['A']:.2f}x the baseline's time; "
-                  f"batches bit-identical: {ab['identical']}")
+        for e, r in (ab or {}).items():
+            print(f"  A/B batch assembly, map_encoding {e} ({r['batches']} batches of {args.batch}, alternating): "
+                  f"baseline {1e3 * r['A']:.1f} ms ({args.batch / r['A']:.0f} samples/s), this tree "
+                  f"{1e3 * r['B']:.1f} ms ({args.batch / r['B']:.0f} samples/s): {r['B'] / r['A']:.2f}x the "
+                  f"baseline's time; batches bit-identical: {r['identical']}")
         if enc is not None:
             rate = {k: args.batch / enc[k] for k in ("A", "B", "C")}
             mb = {k: enc["bytes"][k] / 1e6 for k in ("A", "B", "C")}

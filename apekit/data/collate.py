@@ -1,7 +1,9 @@
 """Load-time assembly of UniTraj-format batches from a :class:`~apekit.data.store.SampleStore`.
 
-One call gathers every sample of a batch with fancy indexing over the flat store and applies
-the agent-centric transform to all of them at once: no Python loop over samples, agents, time
+One call assembles every sample of a batch from the flat store: the agent keys in one compiled
+pass over the track windows (:func:`apekit.data.agent_frame.agent_tensors`), the map from the
+segments' point runs (:mod:`apekit.data.point_runs`) and the agent-frame planes of
+:func:`~apekit.data.map_points.local_map_planes`; no Python loop over samples, agents, time
 steps or points (only the string fields are built with list comprehensions).
 
 The keys, dtypes and shapes are those of ``../shared/specs/unitraj-batch.md`` (listed in
@@ -43,21 +45,18 @@ from typing import Any, Dict, Sequence
 import numpy as np
 import torch
 
+from apekit.data.agent_frame import agent_tensors
 from apekit.data.batch import batch_checks_enabled, check_batch_finite
 from apekit.data.config import BuilderConfig
-from apekit.data.layout import FUTURE, MAP, WORLD, agent_columns
+from apekit.data.layout import MAP, WORLD
 from apekit.data.map_encoding import COMPACT_MAP_DIM, MAP_TYPE_KEY
 from apekit.data.map_points import (MAP_POINT_INDEX_KEY, MAP_POINTS_KEY, MAP_POINTS_TYPE_KEY, MAP_PREV_KEY,
-                                    MAP_RULES_KEY, MAP_TO_LOCAL_KEY, POINT_DIM, Z_CODES, local_map_planes,
+                                    MAP_RULES_KEY, MAP_TO_LOCAL_KEY, Z_CODES, local_map_planes,
                                     map_rules)
 from apekit.data.memory import reuse_freed_memory
+from apekit.data.point_runs import copy_runs
 from apekit.data.preprocess import segment_point_index
-from apekit.data.schema import ObjectType
 from apekit.data.store import SampleStore
-
-
-def _rotate(x: np.ndarray, y: np.ndarray, cos: np.ndarray, sin: np.ndarray):
-    return cos * x + sin * y, -sin * x + cos * y
 
 
 def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -> Dict[str, Any]:
@@ -70,82 +69,18 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     scn = a["sample_scene"][ids].astype(np.int64)
     cur = a["sample_current_step"][ids].astype(np.int64)
     rows = np.asarray(a["sample_agent_rows"][ids], dtype=np.int64)  # [B, N]
-    N = rows.shape[1]
-    n_steps = a["scene_num_steps"][scn]  # [B]
-    rel = np.arange(-T + 1, F + 1)
-    t_idx = cur[:, None] + rel[None, :]  # [B, T+F]
-    in_t = (t_idx >= 0) & (t_idx < n_steps[:, None])
-    t_cl = np.clip(t_idx, 0, n_steps[:, None] - 1)
+    n_steps = a["scene_num_steps"][scn].astype(np.int64)  # [B]
+    t_idx = cur[:, None] + np.arange(-T + 1, F + 1)[None, :]  # [B, T+F] scene step of each window step
     agent_ok = rows >= 0
     rows_cl = np.where(agent_ok, rows, 0)
-    flat = (a["scene_state_offset"][scn][:, None, None] + rows_cl[:, :, None] * n_steps[:, None, None]
-            + t_cl[:, None, :])
-    # np.take, not fancy indexing: the same rows, faster on the (memory-mapped) table; made
-    # component-major ([10, B, N, T+F]) by one contiguous transpose, so that every state plane
-    # below is read as one long contiguous row
-    win = np.ascontiguousarray(np.take(a["track_states"], flat.reshape(-1), axis=0).T).reshape(
-        WORLD.dim, B, N, T + F)
-    valid = (win[WORLD.valid] > 0.5) & agent_ok[:, :, None] & in_t[:, None, :]
-
-    center_world = np.ascontiguousarray(win[:, :, 0, T - 1].T)  # [B, 10] the centre agent at the current step
-    cx, cy, cz, ch = (center_world[:, i][:, None, None] for i in (WORLD.x, WORLD.y, WORLD.z, WORLD.heading))
-    cos, sin = np.cos(ch), np.sin(ch)
-    lx, ly = _rotate(win[WORLD.x] - cx, win[WORLD.y] - cy, cos, sin)
-    lvx, lvy = _rotate(win[WORLD.vx], win[WORLD.vy], cos, sin)
-    lz = win[WORLD.z] - cz
-    lh = win[WORLD.heading] - ch
-    vmask = valid.astype(np.float32)
-
-    # ---- past features [B, N, T, 18 + T], built as column planes [18 + T, B, N, T] (each write
-    # a contiguous plane, not a strided column) and transposed into place once
-    c = agent_columns(T)
-    pv = vmask[:, :, :T]
-    cols = np.zeros((c.dim, B, N, T), np.float32)
-    cols[c.x] = lx[:, :, :T]
-    cols[c.y] = ly[:, :, :T]
-    if not cfg.zero_masked_attributes:
-        cols[c.z] = lz[:, :, :T]
-        cols[c.size] = win[WORLD.size, :, :, :T]
     otype = a["track_object_type"][a["scene_track_offset"][scn][:, None] + rows_cl]  # [B, N]
-    for col, code in ((c.vehicle, ObjectType.VEHICLE), (c.pedestrian, ObjectType.PEDESTRIAN),
-                      (c.cyclist, ObjectType.CYCLIST)):
-        cols[col] = (otype == int(code))[:, :, None]
-    cols[c.is_centre, :, 0] = 1.0
-    cols[c.is_sdc] = (rows == a["scene_sdc_row"][scn][:, None])[:, :, None]
-    steps = np.arange(T)
-    cols[c.time_onehot][steps, :, :, steps] = 1.0  # column 11 + t is 1 at step t
-    cols[c.timestamp] = np.arange(T, dtype=np.float32) * cfg.dt_s
-    cols[c.heading_sin] = np.sin(lh[:, :, :T])
-    cols[c.heading_cos] = np.cos(lh[:, :, :T])
-    cols[c.vx] = lvx[:, :, :T]
-    cols[c.vy] = lvy[:, :, :T]
-    acc_x = np.diff(lvx[:, :, :T], axis=2, prepend=lvx[:, :, :1]) / cfg.dt_s
-    acc_y = np.diff(lvy[:, :, :T], axis=2, prepend=lvy[:, :, :1]) / cfg.dt_s
-    # Acceleration Δv/dt only where this and the previous step are valid (else 0).
-    both = pv * np.concatenate([pv[:, :, :1] * 0, pv[:, :, :-1]], axis=2)
-    cols[c.ax] = acc_x * both
-    cols[c.ay] = acc_y * both
-    obj = np.empty((B, N, T, c.dim), np.float32)
-    np.multiply(cols.transpose(1, 2, 3, 0), pv[..., None], out=obj)  # masked while transposed
-    del cols
-    past_mask = valid[:, :, :T]
-    pos = np.stack([lx[:, :, :T], ly[:, :, :T], lz[:, :, :T]], axis=-1) * pv[..., None]  # x, y, z
-    has_past = past_mask.any(axis=2)
-    last_t = T - 1 - np.argmax(past_mask[:, :, ::-1], axis=2)
-    last_pos = np.take_along_axis(pos, last_t[:, :, None, None], axis=2)[:, :, 0] * has_past[..., None]
-
-    # ---- futures
-    fv = vmask[:, :, T:]
-    fut = np.empty((B, N, F, FUTURE.dim), np.float32)
-    fut[..., FUTURE.x], fut[..., FUTURE.y] = lx[:, :, T:], ly[:, :, T:]
-    fut[..., FUTURE.vx], fut[..., FUTURE.vy] = lvx[:, :, T:], lvy[:, :, T:]
-    fut *= fv[..., None]
-    fut_mask = valid[:, :, T:]
-    gt_mask = fut_mask[:, 0]
+    agents = agent_tensors(a["track_states"], a["scene_state_offset"][scn][:, None] + rows_cl * n_steps[:, None],
+                           t_idx, n_steps, agent_ok, rows == a["scene_sdc_row"][scn][:, None], otype, T, cfg.dt_s,
+                           cfg.zero_masked_attributes)
+    center_world = agents["center_objects_world"]  # [B, 10] the centre agent at the current step
+    gt_mask = agents["obj_trajs_future_mask"][:, 0]
     any_gt = gt_mask.any(axis=1)
     final_idx = np.where(any_gt, F - 1 - np.argmax(gt_mask[:, ::-1], axis=1), -1).astype(np.float32)
-    src = win[:, :, 0].transpose(1, 2, 0).copy()  # [B, T+F, 10]
-    src[~valid[:, 0]] = 0.0
 
     # ---- map [B, R, P, 29] (or its other encodings)
     map_keys = _map_polylines(a, scn, np.asarray(a["sample_road_rows"][ids], dtype=np.int64), center_world, cfg)
@@ -153,21 +88,18 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
     track_ids = store.track_ids
     center_rows = a["sample_center_row"][ids]
     return {
-        "obj_trajs": obj,
-        "obj_trajs_mask": past_mask,
-        "obj_trajs_pos": pos.astype(np.float32),
-        "obj_trajs_last_pos": last_pos.astype(np.float32),
+        **{k: agents[k] for k in ("obj_trajs", "obj_trajs_mask", "obj_trajs_pos", "obj_trajs_last_pos")},
         "track_index_to_predict": np.zeros(B, np.int64),
-        "center_objects_world": center_world.astype(np.float32),
+        "center_objects_world": center_world,
         "center_objects_id": [track_ids[s][r] for s, r in zip(scn.tolist(), center_rows.tolist())],
         "center_objects_type": otype[:, 0].astype(np.int64),  # stays numpy in assemble_batch if configured
         "map_center": np.asarray(a["scene_map_center"][scn], np.float32),
-        "obj_trajs_future_state": fut.astype(np.float32),
-        "obj_trajs_future_mask": fut_mask,
-        "center_gt_trajs": fut[:, 0].astype(np.float32),
+        "obj_trajs_future_state": agents["obj_trajs_future_state"],
+        "obj_trajs_future_mask": agents["obj_trajs_future_mask"],
+        "center_gt_trajs": agents["obj_trajs_future_state"][:, 0].copy(),
         "center_gt_trajs_mask": gt_mask,
         "center_gt_final_valid_idx": final_idx,
-        "center_gt_trajs_src": src.astype(np.float32),
+        "center_gt_trajs_src": agents["center_gt_trajs_src"],
         **map_keys,
         "map_polylines_center": map_keys["map_polylines_center"].astype(np.float32),
         "scenario_id": [store.scenario_ids[s] for s in scn.tolist()],
@@ -213,11 +145,12 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
     pieces = cfg.map_selection == "pieces"
     if pieces:  # the real point before each piece (the unitraj rules do not read it)
         prev_idx = np.where(road_ok, point0 + m["segment_prev"][seg], 0)
-        prev_xyz = np.asarray(m["map_point_xyz"][prev_idx.reshape(-1)]).reshape(B, R, 3)
+        prev_xyz = np.take(m["map_point_xyz"], prev_idx.reshape(-1), axis=0).reshape(B, R, 3)
     else:
         prev_xyz = np.zeros((B, R, 3), np.float32)
     # Mean of the (kept) points = the stored world-frame segment centre, rotated.
-    mcenter = np.matmul(np.asarray(m["segment_center"][seg]).reshape(B, R, 3) - origin, rot) * road_ok[..., None]
+    mcenter = np.matmul(np.take(m["segment_center"], seg.reshape(-1), axis=0).reshape(B, R, 3) - origin,
+                        rot) * road_ok[..., None]
     if cfg.map_encoding == "point_index":
         table_start, table = _point_table(m, seg, start, count, road_ok)
         # [B, R, P] rows of the table (int32: a batch's table is far below 2^31 points)
@@ -276,15 +209,10 @@ def _point_table(m: Dict[str, np.ndarray], seg: np.ndarray, start: np.ndarray, c
     first[which.reshape(-1)] = rows  # a row of each distinct segment (any: they share the run)
     ustart, ucount = start.reshape(-1)[first], count.reshape(-1)[first]
     uoff = 1 + np.cumsum(ucount) - ucount  # table row of each distinct run's first point
-    total = int(ucount.sum())
-    table_rows = np.zeros(1 + total, np.int64)
-    table_rows[1:] = np.repeat(ustart - uoff, ucount) + np.arange(1, 1 + total)
     table_start = np.zeros(seg.size, np.int64)
     table_start[rows] = uoff[which.reshape(-1)]
-    table = np.empty((POINT_DIM, 1 + total), np.float32)  # component-major
-    table[0:3] = np.take(m["map_point_xyz"], table_rows, axis=0).T
-    table[3:6] = np.take(m["map_point_dir"], table_rows, axis=0).T
-    types = np.take(m["map_point_type"], table_rows).astype(np.int8)
+    table, types = copy_runs(m["map_point_xyz"], m["map_point_dir"], m["map_point_type"], ustart, ucount, uoff,
+                             1 + int(ucount.sum()))
     return table_start.reshape(seg.shape), {MAP_POINTS_KEY: table, MAP_POINTS_TYPE_KEY: types}
 
 

@@ -41,6 +41,7 @@ from apekit.data.bounds import (
     check_nbytes,
     checked_count,
 )
+from apekit.data.point_runs import run_point_index
 from apekit.data.schema import MapFeatures, Scenario
 from apekit.errors import InvalidValueError, LimitExceededError
 from apekit.typing import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
@@ -70,30 +71,10 @@ def segment_point_index(start: NDArrayInt, count: NDArrayInt, num_points: int,
     UniTraj's ``segment[np.linspace(0, count - 1, P, dtype=int)]`` (float64 ``k * step``,
     the last one ``count - 1`` when P > 1, floored). Invalid slots index 0 (a caller's guard).
     ``index_dtype`` (int64; int32 for a table known to be smaller than 2³¹ points, half the
-    bytes to write) is the dtype of the indices.
+    bytes to write) is the dtype of the indices. One compiled pass
+    (:func:`apekit.data.point_runs.run_point_index`).
     """
-    start = np.asarray(start, index_dtype)
-    count = np.asarray(count, np.int64)
-    # the offsets depend on the count alone: computed once per distinct count, then gathered
-    counts, which = np.unique(count.reshape(-1), return_inverse=True)
-    n = counts[:, None]  # [U, 1]
-    k = np.arange(num_points, dtype=np.int64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        step = (n - 1).astype(np.float64) / max(num_points - 1, 1)
-        thinned = np.floor(k.astype(np.float64) * step).astype(np.int64)
-    if num_points > 1:  # np.linspace's endpoint; with one slot linspace gives the first point
-        thinned[..., -1] = n[..., 0] - 1
-    thin = n > num_points
-    off = np.where(thin, thinned, k).astype(index_dtype, copy=False)  # [U, P]
-    valid = k < np.minimum(n, num_points)
-    shape = count.shape + (num_points,)
-    # np.take (not fancy indexing) gathers the rows; a multiply by the mask (not np.where)
-    # zeroes the invalid slots: the same values, fewer and cheaper passes
-    which = which.reshape(-1)
-    off, valid = np.take(off, which, axis=0).reshape(shape), np.take(valid, which, axis=0).reshape(shape)
-    index = start[..., None] + off
-    index *= valid
-    return index, valid
+    return run_point_index(start, count, num_points, index_dtype)
 
 
 @dataclass(frozen=True)

@@ -42,3 +42,16 @@ def test_runs_with_the_same_count_share_offsets_but_keep_their_starts():
     idx, valid = segment_point_index(np.array([0, 100, 5000]), np.array([45, 45, 3]), 20)
     assert np.array_equal(idx[1] - 100, idx[0]) and valid[0].all() and valid[1].all()
     assert idx[2].tolist() == [5000, 5001, 5002] + [0] * 17 and valid[2].sum() == 3
+
+
+def test_int32_indices_are_the_same_numbers():
+    rng = np.random.default_rng(5)
+    start, count = rng.integers(0, 1 << 20, (6, 9)), rng.integers(0, 70, (6, 9))
+    idx64, valid64 = segment_point_index(start, count, 20)
+    idx32, valid32 = segment_point_index(start, count, 20, index_dtype=np.int32)
+    assert idx32.dtype == np.int32 and np.array_equal(idx32, idx64) and np.array_equal(valid32, valid64)
+
+
+def test_start_and_count_of_different_shapes_are_refused():
+    with pytest.raises(ValueError, match="differ in shape"):
+        segment_point_index(np.zeros(3, np.int64), np.zeros(4, np.int64), 20)
