@@ -152,11 +152,10 @@ def _agent_window(states, window_row, t_cl, agent_ok, in_t, centre, cos, sin, is
                     fut[b, n, f, fvx] = lvx * pv
                     fut[b, n, f, fvy] = lvy * pv
                     fut_mask[b, n, f] = v
-            # the last valid past position (the last step's, zeroed, when none is valid)
-            keep = one if last >= 0 else zero
+            # the last valid past position; when none is valid, the last step's, already zero
             at = last if last >= 0 else T - 1
             for k in range(3):
-                last_pos[b, n, k] = pos[b, n, at, k] * keep
+                last_pos[b, n, k] = pos[b, n, at, k]
 
 
 def agent_tensors(states: np.ndarray, window_row: np.ndarray, t_idx: np.ndarray, n_steps: np.ndarray,
