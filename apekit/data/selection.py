@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from apekit.data.bounds import CHUNK_ELEMENTS
 from apekit.data.config import BuilderConfig
@@ -240,6 +241,61 @@ def select_roads_ahead(segments: MapSegments, tracks: NDArrayFloat32, current_st
     return order.astype(np.int32)
 
 
+@njit(cache=True, nogil=True)
+def _box_runs_kernel(xy, first, ox, oy, cos, sin, off, half, lx, ly, run_at, run_sample, run_point):  # pragma: no cover
+    q = xy.shape[0]
+    k = 0
+    runs = 0
+    last = -2  # flat index of the last inside point
+    for i in range(ox.shape[0]):
+        c = cos[i]
+        s = sin[i]
+        ns = -s
+        for j in range(q):
+            dx = xy[j, 0] - ox[i]
+            dy = xy[j, 1] - oy[i]
+            x = c * dx + s * dy
+            y = ns * dx + c * dy
+            if abs(x - off) < half and abs(y) < half:
+                f = i * q + j
+                if f != last + 1 or first[j]:
+                    run_at[runs] = k
+                    run_sample[runs] = i
+                    run_point[runs] = j
+                    runs += 1
+                last = f
+                lx[k] = x
+                ly[k] = y
+                k += 1
+    return k, runs
+
+
+def _box_runs(xy: np.ndarray, first: np.ndarray, ox: np.ndarray, oy: np.ndarray, cos: np.ndarray,
+              sin: np.ndarray, off: float, half: float):
+    """The map points inside each sample's box and the runs they form.
+
+    A point is inside when, in the sample's centre frame (float64 metres: ``lx = cos·dx +
+    sin·dy``, ``ly = −sin·dx + cos·dy``), ``|lx − off| < half`` and ``|ly| < half``; the inside
+    points, sample after sample and in point order, form runs — a run starts at a feature's first
+    point (``first``) or after a point that is not inside.
+
+    Args:
+        xy: ``[Q, 2]`` float64 map points (world frame, metres).
+        first: ``[Q]`` bool, the point starts a feature.
+        ox, oy, cos, sin: ``[n]`` float64 each sample's centre position and heading's cosine, sine.
+
+    Returns:
+        ``(lx [K], ly [K], run_at [U], run_sample [U], run_point [U])``: the inside points in the
+        centre frame, and each run's first position among them, its sample and its first point.
+    """
+    n, q = ox.shape[0], xy.shape[0]
+    lx, ly = np.empty(n * q, np.float64), np.empty(n * q, np.float64)
+    run_at, run_sample, run_point = (np.empty(n * q, np.int64) for _ in range(3))
+    k, u = _box_runs_kernel(np.ascontiguousarray(xy), np.ascontiguousarray(first, bool), ox, oy, cos, sin,
+                            float(off), float(half), lx, ly, run_at, run_sample, run_point)
+    return lx[:k], ly[:k], run_at[:u], run_sample[:u], run_point[:u]
+
+
 def select_box_pieces(features: MapSegments, tracks: NDArrayFloat32, current_step: np.ndarray,
                       center_row: np.ndarray, cfg: BuilderConfig) -> tuple[MapSegments, NDArrayInt]:
     """Per-sample pieces by UniTraj's ``get_map_data`` rule (``manually_split_lane: False``).
@@ -286,23 +342,15 @@ def select_box_pieces(features: MapSegments, tracks: NDArrayFloat32, current_ste
         cs, cr = current_step[c0 : c0 + step], center_row[c0 : c0 + step]
         n_s = cs.shape[0]
         state = tracks[cr, cs].astype(np.float64)
-        c, s = np.cos(state[:, 6])[:, None], np.sin(state[:, 6])[:, None]
-        dx, dy = xy[None, :, 0] - state[:, None, 0], xy[None, :, 1] - state[:, None, 1]
-        lx, ly = c * dx + s * dy, -s * dx + c * dy  # [n, Q] centre frame
-        del dx, dy
-        inside = (np.abs(lx - off) < half) & (np.abs(ly) < half)
-        # Runs over the inside points only (a few thousand per sample, of Q): a run starts at a
-        # feature's first point or after a gap in the flat indices.
-        flat = np.flatnonzero(inside)
-        sample, pt = np.divmod(flat, q)
-        gap = np.ones(flat.size, bool)
-        gap[1:] = np.diff(flat) != 1
-        run_c = np.flatnonzero(gap | first[pt])  # run starts, as positions in `flat`
-        n = np.diff(np.append(run_c, flat.size))
-        sample, q0 = sample[run_c], pt[run_c]
+        # the points inside each sample's box, in the centre frame, and their runs (one
+        # compiled pass over [n, Q]; nothing of that size is kept): a run starts at a feature's
+        # first point or after a point outside the box
+        lx, ly, run_c, sample, q0 = _box_runs(xy, first, state[:, 0].copy(), state[:, 1].copy(),
+                                              np.cos(state[:, 6]), np.sin(state[:, 6]), off, half)
+        n = np.diff(np.append(run_c, lx.size))
         # UniTraj's ranking distance of every run.
-        d = np.hypot(lx.reshape(-1)[flat] - off, ly.reshape(-1)[flat])
-        del lx, ly, inside
+        d = np.hypot(lx - off, ly)
+        del lx, ly
         total = np.add.reduceat(d, run_c) if run_c.size else np.zeros(0)
         long = np.flatnonzero(n > p)
         if long.size:

@@ -471,3 +471,27 @@ def test_split_and_box_rules_on_a_small_map():
     lane = [i for i in range(pieces.num_segments) if pieces.start[i] == 0][0]
     assert idx[lane].tolist() == np.linspace(0, 19, 8, dtype=int).tolist() and valid[lane].all()
     assert (rows[0] >= 0).sum() == 3
+
+
+def test_box_points_and_runs_at_the_box_edges():
+    """The box is open (``|lx − off| < half``, ``|ly| < half``, as UniTraj's comparison); inside
+    points form runs broken by an outside point, by a feature's first point and between samples."""
+    from apekit.data.selection import _box_runs
+
+    half, off = 10.0, 2.0
+    xy = np.array([[0.0, 0.0], [1.0, half], [2.0, half - 1e-9], [3.0, 0.0], [off + half, 0.0],
+                   [off - half + 1e-9, 0.0], [4.0, -half + 1e-9], [5.0, 1.0]])
+    first = np.zeros(len(xy), bool)
+    first[[0, 6]] = True  # features start at points 0 and 6
+    zero, one = np.zeros(2), np.ones(2)
+    ox = np.array([0.0, 0.0])
+    lx, ly, run_at, run_sample, run_point = _box_runs(xy, first, ox, ox.copy(), one, zero, off, half)
+    inside = [0, 2, 3, 5, 6, 7]  # 1 sits on y = half, 4 on x = off + half: outside
+    assert np.array_equal(lx, np.tile(xy[inside, 0], 2)) and np.array_equal(ly, np.tile(xy[inside, 1], 2))
+    # runs per sample: [0], [2, 3] (after the outside 1), [5] (after the outside 4), [6, 7] (a feature start)
+    assert run_at.tolist() == [0, 1, 3, 4, 6, 7, 9, 10]
+    assert run_sample.tolist() == [0] * 4 + [1] * 4 and run_point.tolist() == [0, 2, 5, 6] * 2
+    # a heading of 90°: the frame turns, the world point (0, 5) lies ahead at lx = 5
+    lx, ly, *_ = _box_runs(np.array([[0.0, 5.0]]), np.array([True]), np.zeros(1), np.zeros(1), np.array([0.0]),
+                           np.array([1.0]), off, half)
+    assert lx.tolist() == [5.0] and ly.tolist() == [0.0]
