@@ -28,6 +28,7 @@ from numba import njit
 
 from apekit.data.layout import FUTURE, WORLD, agent_columns
 from apekit.data.schema import ObjectType
+from apekit.errors import InvalidValueError
 
 # column numbers handed to the kernel, in this order (agent_columns(T) supplies the T-dependent ones)
 _WORLD_COLS = np.array([WORLD.x, WORLD.y, WORLD.z, WORLD.size.start, WORLD.heading, WORLD.vx, WORLD.vy,
@@ -158,6 +159,31 @@ def _agent_window(states, window_row, t_cl, agent_ok, in_t, centre, cos, sin, is
                 last_pos[b, n, k] = pos[b, n, at, k]
 
 
+def _check_windows(num_rows: int, window_row: np.ndarray, t_idx: np.ndarray, n_steps: np.ndarray, past_len: int,
+                   **per_slot: np.ndarray) -> None:
+    """The kernel reads rows ``window_row + clip(t, 0, n_steps − 1)`` of the state table without
+    bounds checks: refuse shapes that disagree and windows that leave the table (a corrupt
+    cache), naming the field."""
+    B, N = window_row.shape
+    if t_idx.ndim != 2 or t_idx.shape[0] != B or t_idx.shape[1] <= past_len or past_len < 1:
+        raise InvalidValueError(f"window steps must be [B={B}, T+F] with T={past_len} < T+F, got "
+                                f"{list(t_idx.shape)}", field="sample_current_step")
+    if n_steps.shape != (B,):
+        raise InvalidValueError(f"scene step counts must be [B={B}], got {list(n_steps.shape)}",
+                                field="scene_num_steps")
+    for name, v in per_slot.items():
+        if np.shape(v) != (B, N):
+            raise InvalidValueError(f"{name} must be [B={B}, N={N}], got {list(np.shape(v))}", field="sample_agent_rows")
+    if B == 0 or N == 0:
+        return
+    if int(n_steps.min()) < 1:
+        raise InvalidValueError("a sample's scene has no step", field="scene_num_steps")
+    lo, hi = int(window_row.min()), int((window_row + (n_steps - 1)[:, None]).max())
+    if lo < 0 or hi >= num_rows:
+        raise InvalidValueError(f"the samples' track windows reach rows {lo}..{hi} of a track-state table of "
+                                f"{num_rows} rows (a corrupt cache: rebuild it)", field="track_states")
+
+
 def agent_tensors(states: np.ndarray, window_row: np.ndarray, t_idx: np.ndarray, n_steps: np.ndarray,
                   agent_ok: np.ndarray, is_sdc: np.ndarray, otype: np.ndarray, past_len: int, dt_s: float,
                   zero_masked_attributes: bool) -> Dict[str, np.ndarray]:
@@ -188,12 +214,15 @@ def agent_tensors(states: np.ndarray, window_row: np.ndarray, t_idx: np.ndarray,
     """
     states = np.asarray(states)
     if states.dtype != np.float32 or states.ndim != 2 or states.shape[1] != WORLD.dim:
-        raise ValueError(f"track states must be [S, {WORLD.dim}] float32, got {states.dtype} {list(states.shape)}")
+        raise InvalidValueError(f"track states must be [S, {WORLD.dim}] float32, got {states.dtype} "
+                                f"{list(states.shape)}", field="track_states")
     window_row = np.ascontiguousarray(window_row, np.int64)
     B, N = window_row.shape
     T = int(past_len)
+    t_idx = np.asarray(t_idx, np.int64)
     F = t_idx.shape[1] - T
     n_steps = np.asarray(n_steps, np.int64)
+    _check_windows(states.shape[0], window_row, t_idx, n_steps, T, agent_ok=agent_ok, is_sdc=is_sdc, otype=otype)
     in_t = (t_idx >= 0) & (t_idx < n_steps[:, None])
     t_cl = np.ascontiguousarray(np.clip(t_idx, 0, n_steps[:, None] - 1), np.int64)
     centre = np.ascontiguousarray(states[window_row[:, 0] + t_cl[:, T - 1]])  # [B, 10]

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from apekit.errors import InvalidValueError
+
 
 @njit(cache=True, nogil=True)
 def _run_index(start, count, num_points, index, valid):  # pragma: no cover
@@ -76,6 +78,25 @@ def _copy_runs(xyz, direction, point_type, run_start, run_count, run_row, table,
             table_type[dst + j] = point_type[src + j]
 
 
+def _check_runs(xyz, direction, point_type, run_start, run_count, run_row, total: int) -> None:
+    """The copy reads and writes without bounds checks: refuse what would leave the arrays (a
+    corrupt cache), naming the field."""
+    q = xyz.shape[0]
+    if xyz.shape != (q, 3) or direction.shape != (q, 3) or point_type.shape != (q,) or q == 0:
+        raise InvalidValueError(f"map points must be [Q, 3], [Q, 3] and [Q] with Q >= 1, got {list(xyz.shape)}, "
+                                f"{list(direction.shape)}, {list(point_type.shape)}", field="map_point_xyz")
+    if not run_start.shape == run_count.shape == run_row.shape or run_start.ndim != 1:
+        raise InvalidValueError("run starts, counts and rows must be [U] each", field="segment_start")
+    if run_start.size == 0:
+        return
+    end = run_start + run_count
+    if int(run_start.min()) < 0 or int(run_count.min()) < 0 or int(end.max()) > q:
+        raise InvalidValueError(f"map segment runs reach points {int(run_start.min())}..{int(end.max()) - 1} of a "
+                                f"table of {q} (a corrupt cache: rebuild it)", field="segment_start")
+    if int(run_row.min()) < 1 or int((run_row + run_count).max()) > total:
+        raise InvalidValueError(f"runs do not fit a table of {total} columns", field="map_points")
+
+
 def copy_runs(xyz: np.ndarray, direction: np.ndarray, point_type: np.ndarray, run_start: np.ndarray,
               run_count: np.ndarray, run_row: np.ndarray, total: int):
     """The point table of runs of the store's points: the store's point 0 in column 0, then run
@@ -90,8 +111,10 @@ def copy_runs(xyz: np.ndarray, direction: np.ndarray, point_type: np.ndarray, ru
     Returns:
         ``(table [6, total] float32, types [total] int8)``: rows x, y, z, dx, dy, dz.
     """
+    xyz, direction, point_type = np.asarray(xyz), np.asarray(direction), np.asarray(point_type)
+    run_start, run_count, run_row = (np.ascontiguousarray(v, np.int64) for v in (run_start, run_count, run_row))
+    _check_runs(xyz, direction, point_type, run_start, run_count, run_row, int(total))
     table = np.empty((6, int(total)), np.float32)
     types = np.empty(int(total), np.int8)
-    _copy_runs(np.asarray(xyz), np.asarray(direction), np.asarray(point_type), np.ascontiguousarray(run_start, np.int64),
-               np.ascontiguousarray(run_count, np.int64), np.ascontiguousarray(run_row, np.int64), table, types)
+    _copy_runs(xyz, direction, point_type, run_start, run_count, run_row, table, types)
     return table, types

@@ -289,6 +289,9 @@ def _box_runs(xy: np.ndarray, first: np.ndarray, ox: np.ndarray, oy: np.ndarray,
         centre frame, and each run's first position among them, its sample and its first point.
     """
     n, q = ox.shape[0], xy.shape[0]
+    if xy.shape != (q, 2) or np.shape(first) != (q,) or not ox.shape == oy.shape == cos.shape == sin.shape == (n,):
+        raise ValueError(f"box points: xy {list(xy.shape)}, first {list(np.shape(first))} and the [n] centres "
+                         "disagree in shape")
     lx, ly = np.empty(n * q, np.float64), np.empty(n * q, np.float64)
     run_at, run_sample, run_point = (np.empty(n * q, np.int64) for _ in range(3))
     k, u = _box_runs_kernel(np.ascontiguousarray(xy), np.ascontiguousarray(first, bool), ox, oy, cos, sin,

@@ -12,6 +12,7 @@ import pytest
 from apekit.data.agent_frame import agent_tensors
 from apekit.data.layout import FUTURE, WORLD, agent_columns
 from apekit.data.schema import ObjectType
+from apekit.errors import InvalidValueError
 
 
 def _reference(states, window_row, t_idx, n_steps, agent_ok, is_sdc, otype, T, dt, zero_masked):
@@ -127,10 +128,44 @@ def test_the_centre_agent_sits_at_the_origin_heading_along_x():
 
 def test_wrong_state_table_is_refused():
     states, *rest = _random_windows(0)
-    with pytest.raises(ValueError, match="float32"):
+    with pytest.raises(InvalidValueError, match="float32") as err:
         agent_tensors(states.astype(np.float64), *rest, 0.1, True)
-    with pytest.raises(ValueError, match=r"\[S, 10\]"):
+    assert err.value.field == "track_states"
+    with pytest.raises(InvalidValueError, match=r"\[S, 10\]"):
         agent_tensors(states[:, :9], *rest, 0.1, True)
+
+
+def test_windows_that_leave_the_table_are_refused_before_the_kernel_reads():
+    """The kernel reads without bounds checks: a corrupt cache's rows must not reach it."""
+    states, window_row, t_idx, n_steps, agent_ok, is_sdc, otype, T = _random_windows(2)
+    rest = (agent_ok, is_sdc, otype, T, 0.1, True)
+    past_end = window_row.copy()
+    past_end[1, 2] = states.shape[0] - 1  # its window runs n_steps - 1 rows past the last one
+    for bad, field in ((past_end, "track_states"), (window_row - window_row.max() - 1, "track_states")):
+        with pytest.raises(InvalidValueError, match="corrupt cache") as err:
+            agent_tensors(states, bad, t_idx, n_steps, *rest)
+        assert err.value.field == field
+    with pytest.raises(InvalidValueError, match="no step") as err:
+        agent_tensors(states, window_row, t_idx, np.where(np.arange(len(n_steps)) == 0, 0, n_steps), *rest)
+    assert err.value.field == "scene_num_steps"
+    with pytest.raises(InvalidValueError, match="must be"):
+        agent_tensors(states, window_row, t_idx[:-1], n_steps, *rest)
+    with pytest.raises(InvalidValueError, match="otype"):
+        agent_tensors(states, window_row, t_idx, n_steps, agent_ok, is_sdc, otype[:, :-1], T, 0.1, True)
+
+
+def test_map_runs_that_leave_the_point_table_are_refused():
+    from apekit.data.point_runs import copy_runs
+
+    xyz = np.arange(30, dtype=np.float32).reshape(10, 3)
+    table, types = copy_runs(xyz, -xyz, np.arange(10, dtype=np.int8), [2, 7], [3, 2], [1, 4], 6)
+    assert table[0:3].T.tolist() == xyz[[0, 2, 3, 4, 7, 8]].tolist() and types.tolist() == [0, 2, 3, 4, 7, 8]
+    assert table[3:6].T.tolist() == (-xyz[[0, 2, 3, 4, 7, 8]]).tolist()
+    for start, count, row, total in (([8], [3], [1], 4), ([-1], [2], [1], 3), ([0], [3], [1], 3), ([0], [2], [0], 3)):
+        with pytest.raises(InvalidValueError):
+            copy_runs(xyz, xyz, np.zeros(10, np.int8), start, count, row, total)
+    with pytest.raises(InvalidValueError, match="Q >= 1"):
+        copy_runs(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.int8), [], [], [], 1)
 
 
 @pytest.mark.parametrize("preset", ["small", "unitraj-mtr"])
