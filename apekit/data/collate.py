@@ -101,7 +101,6 @@ def assemble_numpy(store: SampleStore, ids: Sequence[int], cfg: BuilderConfig) -
         "center_gt_final_valid_idx": final_idx,
         "center_gt_trajs_src": agents["center_gt_trajs_src"],
         **map_keys,
-        "map_polylines_center": map_keys["map_polylines_center"].astype(np.float32),
         "scenario_id": [store.scenario_ids[s] for s in scn.tolist()],
         "dataset_name": [store.dataset_names[s] for s in scn.tolist()],
         "kalman_difficulty": np.asarray(a["sample_kalman_difficulty"][ids], np.float32),
@@ -150,7 +149,7 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
         prev_xyz = np.zeros((B, R, 3), np.float32)
     # Mean of the (kept) points = the stored world-frame segment centre, rotated.
     mcenter = np.matmul(np.take(m["segment_center"], seg.reshape(-1), axis=0).reshape(B, R, 3) - origin,
-                        rot) * road_ok[..., None]
+                        rot) * road_ok[..., None]  # float32 (every operand is)
     if cfg.map_encoding == "point_index":
         table_start, table = _point_table(m, seg, start, count, road_ok)
         # [B, R, P] rows of the table (int32: a batch's table is far below 2^31 points)
@@ -175,7 +174,7 @@ def _map_polylines(a: Dict[str, np.ndarray], scn: np.ndarray, road: np.ndarray, 
         return {**out, "map_polylines": mp, MAP_TYPE_KEY: np.where(pmask, codes, -1).astype(np.int8)}
     mp = np.zeros((B, R, P, MAP.dim), np.float32)
     mp[..., MAP.position.start:MAP.prev_position.stop] = planes.transpose(0, 2, 3, 1)
-    ptype = np.asarray(m["map_point_type"][flat]).astype(np.int64)
+    ptype = np.take(m["map_point_type"], flat).astype(np.int64)
     flat_valid = np.flatnonzero(pmask)
     mp.reshape(-1)[flat_valid * MAP.dim + MAP.type_offset + ptype[flat_valid]] = 1.0
     return {**out, "map_polylines": mp}
